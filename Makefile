@@ -1,0 +1,40 @@
+# selfgeom: `make demo` runs the main job, `make test` the test suite.
+# Both create or update the project's virtual environment (.venv) when needed.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.selfgeom-env
+TORCH  ?= torch==2.13.0
+CONSTRAINTS := requirements/constraints.txt
+
+.PHONY: demo test env lock clean-env bench
+
+demo: $(STAMP)
+	$(VENV)/bin/selfgeom demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+env: $(STAMP)
+
+# torch first (a local CPU build here; GPU users keep their CUDA build since the package asks for torch>=2.4),
+# then the package with its extras, pinned to the set CI used. Test-only packages that must skip their
+# dependency resolution (the official DA3 metric code for the cross-check) come last, with --no-deps.
+$(STAMP): pyproject.toml $(CONSTRAINTS) requirements/test-nodeps.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e ".[dask,eval,test]"
+	$(PY) -m pip install -q --no-deps -c $(CONSTRAINTS) -r requirements/test-nodeps.txt
+	touch $(STAMP)
+
+# Record the exact package set of this environment (what CI installs).
+lock: $(STAMP)
+	$(PY) -m pip freeze --exclude-editable | grep -v '^selfgeom' > $(CONSTRAINTS)
+
+bench: $(STAMP)
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean-env:
+	rm -rf $(VENV)

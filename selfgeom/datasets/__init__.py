@@ -1,0 +1,1 @@
+"""selfgeom.datasets."""

@@ -1,0 +1,193 @@
+"""Scene manifest: the one description of a scene that every stage reads.
+
+Conventions: ``K`` is in pixels of the *original* image with the OpenCV centre-origin convention
+(the centre of the top-left pixel is (0, 0)); ``cam_from_world`` is 4x4 row-major, OpenCV axes
+(x right, y down, z forward); GT depth is z-depth and becomes metres after ``* depth_scale``.
+Relative paths are resolved against ``SceneManifest.root``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import unicodedata
+from pathlib import Path
+from typing import Any, Literal
+
+from selfgeom.errors import BadInputError, SchemaError
+
+__all__ = [
+    "MANIFEST_SCHEMA_VERSION",
+    "DepthFormat",
+    "MaskRule",
+    "ViewGT",
+    "ViewRecord",
+    "SceneGT",
+    "SceneManifest",
+    "sanitize_scene_id",
+]
+
+MANIFEST_SCHEMA_VERSION = 1
+
+DepthFormat = Literal["npy", "png_u16", "raw_f32"]
+"""``npy``: float array; ``png_u16``: 16-bit PNG; ``raw_f32``: headerless float32 H×W (ETH3D)."""
+
+MaskRule = Literal["valid_if_ne_1", "valid_if_eq_0"]
+"""How a GT mask image marks valid pixels (ETH3D: value 1 = invalid; HiRoom aliasing: 0 = valid)."""
+
+_ID_BAD = re.compile(r"[^\w.\-]+", re.UNICODE)
+
+
+def sanitize_scene_id(raw: str) -> str:
+    """A filesystem-safe, stable scene id: NFC-normalised, path separators and ``..`` removed.
+
+    ``"eth3d/courtyard"`` → ``"eth3d-courtyard"``; ``"../x"`` → ``"x"``.
+    """
+    text = unicodedata.normalize("NFC", str(raw)).strip()
+    text = text.replace("\\", "/")
+    parts = [p for p in text.split("/") if p not in ("", ".", "..")]
+    text = "-".join(parts)
+    text = _ID_BAD.sub("_", text).strip("._-")
+    while ".." in text:
+        text = text.replace("..", ".")
+    if not text:
+        raise BadInputError(f"scene id {raw!r} is empty after sanitising", fix="give the scene a name")
+    return text
+
+
+def _matrix(value: Any, shape: tuple[int, int], what: str) -> tuple[tuple[float, ...], ...]:
+    rows = tuple(tuple(float(x) for x in row) for row in value)
+    if len(rows) != shape[0] or any(len(r) != shape[1] for r in rows):
+        raise SchemaError(f"{what} must be {shape[0]}x{shape[1]}")
+    if not all(math.isfinite(x) for r in rows for x in r):
+        raise SchemaError(f"{what} has non-finite entries")
+    return rows
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ViewGT:
+    """Ground truth of one view. Optional fields are ``None`` when the dataset lacks them."""
+
+    K: tuple[tuple[float, ...], ...] | None = None
+    cam_from_world: tuple[tuple[float, ...], ...] | None = None
+    depth_path: str | None = None
+    depth_format: DepthFormat = "npy"
+    depth_scale: float = 1.0
+    depth_invalid_value: float | None = None
+    mask_path: str | None = None
+    mask_rule: MaskRule = "valid_if_ne_1"
+
+    def __post_init__(self) -> None:
+        if self.K is not None:
+            object.__setattr__(self, "K", _matrix(self.K, (3, 3), "K"))
+        if self.cam_from_world is not None:
+            m = self.cam_from_world
+            if len(m) == 3:
+                m = [*m, [0.0, 0.0, 0.0, 1.0]]
+            object.__setattr__(self, "cam_from_world", _matrix(m, (4, 4), "cam_from_world"))
+        if not (self.depth_scale > 0 and math.isfinite(self.depth_scale)):
+            raise SchemaError(f"depth_scale must be positive, got {self.depth_scale}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ViewRecord:
+    """One input view, in scene order."""
+
+    name: str
+    image_path: str
+    width: int
+    height: int
+    gt: ViewGT | None = None
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise SchemaError(f"view {self.name!r}: non-positive size {self.width}x{self.height}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SceneGT:
+    """Scene-level ground truth: geometry for the F-score, and the evaluation protocol preset."""
+
+    geometry_path: str | None = None
+    geometry_kind: Literal["mesh", "points"] | None = None
+    eval_preset: str | None = None
+    """Name of the reconstruction-metric constants (``7scenes``, ``eth3d``, ``scannetpp``, ``hiroom``, ``synthetic``)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SceneManifest:
+    """A scene: id, root, ordered views, optional GT, provenance."""
+
+    scene_id: str
+    root: str
+    views: tuple[ViewRecord, ...]
+    gt: SceneGT | None = None
+    dataset: str = "folder"
+    provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
+    schema_version: int = MANIFEST_SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if self.schema_version != MANIFEST_SCHEMA_VERSION:
+            raise SchemaError(
+                f"manifest schema_version {self.schema_version} != {MANIFEST_SCHEMA_VERSION}; "
+                "re-run the ingest stage"
+            )
+        if sanitize_scene_id(self.scene_id) != self.scene_id:
+            raise SchemaError(f"scene id {self.scene_id!r} is not sanitised; use sanitize_scene_id()")
+        object.__setattr__(self, "views", tuple(self.views))
+        names = [v.name for v in self.views]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise BadInputError(f"duplicate view names {dup}", scene=self.scene_id)
+
+    @property
+    def has_gt_poses(self) -> bool:
+        return bool(self.views) and all(v.gt is not None and v.gt.cam_from_world is not None for v in self.views)
+
+    def resolve(self, path: str) -> Path:
+        """Absolute path of a manifest path (relative paths are under ``root``)."""
+        p = Path(path)
+        return p if p.is_absolute() else Path(self.root) / p
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, indent=1, ensure_ascii=False)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SceneManifest:
+        try:
+            version = data.get("schema_version")
+            if version != MANIFEST_SCHEMA_VERSION:
+                raise SchemaError(
+                    f"manifest schema_version {version} != {MANIFEST_SCHEMA_VERSION}; re-run the ingest stage"
+                )
+            views = tuple(
+                ViewRecord(**{**v, "gt": None if v.get("gt") is None else ViewGT(**v["gt"])})
+                for v in data["views"]
+            )
+            gt = None if data.get("gt") is None else SceneGT(**data["gt"])
+            return cls(**{**data, "views": views, "gt": gt})
+        except (KeyError, TypeError) as exc:
+            raise SchemaError(f"malformed scene manifest: {exc}") from exc
+
+    @classmethod
+    def from_json(cls, text: str) -> SceneManifest:
+        return cls.from_dict(json.loads(text))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json(), encoding="utf-8")
+
+    @classmethod
+    def load(cls, path: str | Path) -> SceneManifest:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise BadInputError(f"cannot read manifest: {exc}", path=path) from exc
+        try:
+            return cls.from_json(text)
+        except json.JSONDecodeError as exc:
+            raise SchemaError(f"manifest {path} is not valid JSON: {exc}") from exc
