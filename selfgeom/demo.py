@@ -51,7 +51,7 @@ def _print_selfcheck(console: Console, seed: int) -> bool:
     for col in ("check", "max error", "tolerance", "result"):
         table.add_column(col)
     for r in results:
-        table.add_row(r.name, f"{r.max_error:.3g}", f"{r.tolerance:.1g}", "[green]ok" if r.passed else "[red]FAIL")
+        table.add_row(r.name, f"{r.max_error:.3g} {r.unit}", f"{r.tolerance:.1g}", "[green]ok" if r.passed else "[red]FAIL")
     console.print(table)
     return all(r.passed for r in results)
 

@@ -1,16 +1,21 @@
 """Frozen, typed stage configs with strict parsing, presets and a canonical JSON hash.
 
 A stage config is a ``@dataclass(frozen=True, kw_only=True)`` subclass of :class:`StageConfig`.
-Field values are primitives, tuples, ``Literal`` choices or nested ``StageConfig`` s, so the
-canonical JSON (sorted keys, no whitespace, floats via ``repr``) is identical across processes and
-its sha256 is a stable content key.
+Field values are primitives (``bool``, ``int``, finite ``float``, ``str``), ``None``, tuples,
+``Literal`` choices or nested ``StageConfig`` s, so the canonical JSON (sorted keys, no whitespace,
+floats via ``repr``, UTF-8) is identical across processes and its sha256 is a stable content key.
+
+Presets: ``PRESETS`` maps a name to a mapping of overrides on the defaults (nested mappings are
+merged into nested configs) or to a ready instance of the class.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -24,15 +29,26 @@ C = TypeVar("C", bound="StageConfig")
 
 
 def canonical_json(obj: Any) -> str:
-    """Serialise ``obj`` (a config, dict, list or primitive) to canonical JSON."""
+    """Serialise ``obj`` (a config, dict, list or primitive) to canonical JSON.
+
+    Raises :class:`ConfigError` for values JSON cannot represent exactly (NaN, inf, non-str keys).
+    """
     if isinstance(obj, StageConfig):
         obj = obj.to_dict()
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    try:
+        return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"value cannot be serialised to canonical JSON: {exc}") from exc
 
 
 def config_hash(obj: Any) -> str:
     """sha256 hex digest of :func:`canonical_json`."""
     return hashlib.sha256(canonical_json(obj).encode("utf-8")).hexdigest()
+
+
+def _literal_ok(value: Any, choices: tuple[Any, ...]) -> bool:
+    # ``True == 1`` in Python, so compare types too: Literal[0, 1] must reject True.
+    return any(value == c and type(value) is type(c) for c in choices)
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -42,7 +58,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         return value
     if origin is Literal:
         choices = get_args(tp)
-        if value not in choices:
+        if not _literal_ok(value, choices):
             raise ConfigError(f"{where}: {value!r} is not one of {list(choices)}")
         return value
     if origin in (typing.Union, types.UnionType):
@@ -65,12 +81,12 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
-        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if isinstance(tp, type) and issubclass(tp, StageConfig):
         if isinstance(value, tp):
             return value
         if not isinstance(value, Mapping):
-            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}")
+            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {type(value).__name__}")
         return tp.from_dict(value, _where=where)
     if tp is bool:
         if not isinstance(value, bool):
@@ -83,7 +99,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected float, got {value!r}")
-        return float(value)
+        out = float(value)
+        if not math.isfinite(out):
+            raise ConfigError(f"{where}: {value!r} is not finite (canonical JSON has no NaN/inf)")
+        return out + 0.0  # -0.0 -> 0.0, so equal configs hash equally
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected str, got {value!r}")
@@ -91,22 +110,40 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported config field type {tp!r}")
 
 
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    """Resolved field annotations of a config class (checked to really be a dataclass)."""
+    if "__dataclass_fields__" not in cls.__dict__:
+        raise ConfigError(f"{cls.__name__} must be decorated with @dataclasses.dataclass(frozen=True, kw_only=True)")
+    hints = get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        old = out.get(k)
+        if isinstance(old, StageConfig):
+            old = old.to_dict()
+        out[k] = _deep_merge(old, v) if isinstance(v, Mapping) and isinstance(old, Mapping) else v
+    return out
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class StageConfig:
     """Base of all stage configs. Subclasses are frozen, keyword-only dataclasses.
 
-    ``PRESETS`` maps a preset name to a dict of overrides applied on the defaults.
+    ``PRESETS`` maps a preset name to a mapping of overrides on the defaults, or to an instance.
     """
 
-    PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
+    PRESETS: ClassVar[Mapping[str, Mapping[str, Any] | StageConfig]] = {}
 
     def __post_init__(self) -> None:
-        hints = get_type_hints(type(self))
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            coerced = _coerce(value, hints[f.name], f"{type(self).__name__}.{f.name}")
+        for name, tp in _field_types(type(self)).items():
+            value = getattr(self, name)
+            coerced = _coerce(value, tp, f"{type(self).__name__}.{name}")
             if coerced is not value:
-                object.__setattr__(self, f.name, coerced)
+                object.__setattr__(self, name, coerced)
         self.validate()
 
     def validate(self) -> None:
@@ -114,35 +151,51 @@ class StageConfig:
 
     @classmethod
     def from_dict(cls: type[C], data: Mapping[str, Any], *, _where: str | None = None) -> C:
-        """Build from a mapping; unknown keys are an error."""
+        """Build from a mapping; unknown keys and missing required keys are errors."""
         where = _where or cls.__name__
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+        fields = dataclasses.fields(cls)
+        names = {f.name for f in fields}
+        unknown = sorted(set(data) - names, key=str)
         if unknown:
             raise ConfigError(f"{where}: unknown keys {unknown}; valid keys are {sorted(names)}")
+        missing = sorted(
+            f.name
+            for f in fields
+            if f.name not in data and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        )
+        if missing:
+            raise ConfigError(f"{where}: missing required keys {missing}")
         return cls(**dict(data))
 
     @classmethod
-    def preset(cls: type[C], name: str, **overrides: Any) -> C:
-        """The named preset with optional field overrides."""
+    def preset(cls: type[C], name: str, /, **overrides: Any) -> C:
+        """The named preset with optional field overrides (nested mappings merge into nested configs)."""
         if name not in cls.PRESETS:
             raise ConfigError(f"{cls.__name__}: unknown preset {name!r}; choose from {sorted(cls.PRESETS)}")
-        merged = {**cls.PRESETS[name], **overrides}
-        return cls.from_dict(merged)
+        base = cls.PRESETS[name]
+        if isinstance(base, StageConfig):
+            if type(base) is not cls:
+                raise ConfigError(f"{cls.__name__}: preset {name!r} is a {type(base).__name__}")
+            base = base.to_dict()
+        return cls.from_dict(_deep_merge(base, overrides))
+
+    @classmethod
+    def presets(cls: type[C]) -> dict[str, C]:
+        """Every preset, built and validated (a bad preset raises here, not at use)."""
+        return {name: cls.preset(name) for name in sorted(cls.PRESETS)}
 
     def replace(self: C, **changes: Any) -> C:
-        """A copy with fields changed (validated)."""
-        return self.from_dict({**self.to_dict(shallow=True), **changes})
+        """A copy with fields changed (validated; nested mappings merge into nested configs)."""
+        return self.from_dict(_deep_merge(self.to_dict(shallow=True), changes))
 
     def to_dict(self, *, shallow: bool = False) -> dict[str, Any]:
-        """Plain JSON-ready dict (tuples become lists unless ``shallow``)."""
+        """Plain JSON-ready dict (tuples become lists, nested configs dicts) unless ``shallow``."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if shallow:
-                out[f.name] = value
-            else:
-                out[f.name] = _to_plain(value)
+            out[f.name] = value if shallow else _to_plain(value)
         return out
 
     def to_json(self) -> str:
@@ -152,7 +205,11 @@ class StageConfig:
     @classmethod
     def from_json(cls: type[C], text: str) -> C:
         """Inverse of :meth:`to_json`."""
-        return cls.from_dict(json.loads(text))
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{cls.__name__}: invalid JSON: {exc}") from exc
+        return cls.from_dict(data)
 
     def key(self) -> str:
         """Content hash of the canonical JSON, including the class name."""

@@ -9,6 +9,7 @@ Relative paths are resolved against ``SceneManifest.root``.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import re
@@ -16,16 +17,17 @@ import unicodedata
 from pathlib import Path
 from typing import Any, Literal
 
-from selfgeom.errors import BadInputError, SchemaError
+from selfgeom.errors import BadInputError, SchemaError, SelfGeomError
 
 __all__ = [
     "MANIFEST_SCHEMA_VERSION",
+    "MAX_SCENE_ID_BYTES",
     "DepthFormat",
     "MaskRule",
-    "ViewGT",
-    "ViewRecord",
     "SceneGT",
     "SceneManifest",
+    "ViewGT",
+    "ViewRecord",
     "sanitize_scene_id",
 ]
 
@@ -37,21 +39,46 @@ DepthFormat = Literal["npy", "png_u16", "raw_f32"]
 MaskRule = Literal["valid_if_ne_1", "valid_if_eq_0"]
 """How a GT mask image marks valid pixels (ETH3D: value 1 = invalid; HiRoom aliasing: 0 = valid)."""
 
-_ID_BAD = re.compile(r"[^\w.\-]+", re.UNICODE)
+MAX_SCENE_ID_BYTES = 120
+"""Longer ids are cut and get a hash suffix, so a scene directory name always fits a filesystem."""
+
+
+def _safe_char(ch: str) -> bool:
+    # Letters, digits and "_" (any script), "." and "-", and combining marks, so that ids in
+    # scripts with vowel signs (Devanagari, Thai) keep their meaning instead of collapsing.
+    return ch.isalnum() or ch in "_.-" or unicodedata.category(ch).startswith("M")
+
+
+def _sanitize_pass(text: str) -> str:
+    text = unicodedata.normalize("NFC", text).strip().replace("\\", "/")
+    text = "-".join(p for p in text.split("/") if p not in ("", ".", ".."))
+    text = "".join(ch if _safe_char(ch) else "\0" for ch in text)
+    text = re.sub("\0+", "_", text).strip("._-")
+    while ".." in text:
+        text = text.replace("..", ".")
+    return unicodedata.normalize("NFC", text)
 
 
 def sanitize_scene_id(raw: str) -> str:
-    """A filesystem-safe, stable scene id: NFC-normalised, path separators and ``..`` removed.
+    """A filesystem-safe, stable scene id.
+
+    NFC-normalised; path separators become ``-``; ``.``/``..`` components are dropped; runs of
+    other characters become ``_``; no leading/trailing ``._-`` (so ids never look hidden and never
+    collide with the layout's ``_``-prefixed directories); no ``..`` inside. Ids longer than
+    :data:`MAX_SCENE_ID_BYTES` (UTF-8) are cut and get an 8-hex sha256 suffix of the full id.
+    Idempotent: ``sanitize_scene_id(sanitize_scene_id(x)) == sanitize_scene_id(x)``.
 
     ``"eth3d/courtyard"`` → ``"eth3d-courtyard"``; ``"../x"`` → ``"x"``.
     """
-    text = unicodedata.normalize("NFC", str(raw)).strip()
-    text = text.replace("\\", "/")
-    parts = [p for p in text.split("/") if p not in ("", ".", "..")]
-    text = "-".join(parts)
-    text = _ID_BAD.sub("_", text).strip("._-")
-    while ".." in text:
-        text = text.replace("..", ".")
+    text, prev = str(raw), None
+    while text != prev:
+        prev, text = text, _sanitize_pass(text)
+    if len(text.encode("utf-8")) > MAX_SCENE_ID_BYTES:
+        digest = hashlib.sha256(text.encode("utf-8")).hexdigest()[:8]
+        head = text
+        while len(head.encode("utf-8")) > MAX_SCENE_ID_BYTES - 9:
+            head = head[:-1]
+        text = f"{_sanitize_pass(head)}-{digest}"
     if not text:
         raise BadInputError(f"scene id {raw!r} is empty after sanitising", fix="give the scene a name")
     return text
@@ -86,7 +113,10 @@ class ViewGT:
             m = self.cam_from_world
             if len(m) == 3:
                 m = [*m, [0.0, 0.0, 0.0, 1.0]]
-            object.__setattr__(self, "cam_from_world", _matrix(m, (4, 4), "cam_from_world"))
+            m = _matrix(m, (4, 4), "cam_from_world")
+            if max(abs(a - b) for a, b in zip(m[3], (0.0, 0.0, 0.0, 1.0), strict=True)) > 1e-6:
+                raise SchemaError(f"cam_from_world last row must be [0, 0, 0, 1], got {list(m[3])}")
+            object.__setattr__(self, "cam_from_world", (*m[:3], (0.0, 0.0, 0.0, 1.0)))
         if not (self.depth_scale > 0 and math.isfinite(self.depth_scale)):
             raise SchemaError(f"depth_scale must be positive, got {self.depth_scale}")
 
@@ -102,6 +132,11 @@ class ViewRecord:
     gt: ViewGT | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise SchemaError(f"view name must be a non-empty string, got {self.name!r}")
+        for dim in (self.width, self.height):
+            if isinstance(dim, bool) or not isinstance(dim, int):
+                raise SchemaError(f"view {self.name!r}: width/height must be ints, got {self.width!r}x{self.height!r}")
         if self.width <= 0 or self.height <= 0:
             raise SchemaError(f"view {self.name!r}: non-positive size {self.width}x{self.height}")
 
@@ -113,7 +148,9 @@ class SceneGT:
     geometry_path: str | None = None
     geometry_kind: Literal["mesh", "points"] | None = None
     eval_preset: str | None = None
-    """Name of the reconstruction-metric constants (``7scenes``, ``eth3d``, ``scannetpp``, ``hiroom``, ``synthetic``)."""
+    """Name of the reconstruction-metric constants.
+
+    One of ``7scenes``, ``eth3d``, ``scannetpp``, ``hiroom``, ``synthetic``."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -131,8 +168,7 @@ class SceneManifest:
     def __post_init__(self) -> None:
         if self.schema_version != MANIFEST_SCHEMA_VERSION:
             raise SchemaError(
-                f"manifest schema_version {self.schema_version} != {MANIFEST_SCHEMA_VERSION}; "
-                "re-run the ingest stage"
+                f"manifest schema_version {self.schema_version} != {MANIFEST_SCHEMA_VERSION}; re-run the ingest stage"
             )
         if sanitize_scene_id(self.scene_id) != self.scene_id:
             raise SchemaError(f"scene id {self.scene_id!r} is not sanitised; use sanitize_scene_id()")
@@ -141,6 +177,11 @@ class SceneManifest:
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise BadInputError(f"duplicate view names {dup}", scene=self.scene_id)
+
+    @property
+    def view_names(self) -> tuple[str, ...]:
+        """View names in scene order (the keys used by match tables and view arrays)."""
+        return tuple(v.name for v in self.views)
 
     @property
     def has_gt_poses(self) -> bool:
@@ -166,20 +207,24 @@ class SceneManifest:
                     f"manifest schema_version {version} != {MANIFEST_SCHEMA_VERSION}; re-run the ingest stage"
                 )
             views = tuple(
-                ViewRecord(**{**v, "gt": None if v.get("gt") is None else ViewGT(**v["gt"])})
-                for v in data["views"]
+                ViewRecord(**{**v, "gt": None if v.get("gt") is None else ViewGT(**v["gt"])}) for v in data["views"]
             )
             gt = None if data.get("gt") is None else SceneGT(**data["gt"])
             return cls(**{**data, "views": views, "gt": gt})
-        except (KeyError, TypeError) as exc:
-            raise SchemaError(f"malformed scene manifest: {exc}") from exc
+        except SelfGeomError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise SchemaError(f"malformed scene manifest: {exc!r}; re-run the ingest stage") from exc
 
     @classmethod
     def from_json(cls, text: str) -> SceneManifest:
         return cls.from_dict(json.loads(text))
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json(), encoding="utf-8")
+        """Write atomically (temporary file, fsync, rename)."""
+        from selfgeom.schemas.artifacts import atomic_write_bytes
+
+        atomic_write_bytes(Path(path), self.to_json().encode("utf-8"))
 
     @classmethod
     def load(cls, path: str | Path) -> SceneManifest:
@@ -190,4 +235,6 @@ class SceneManifest:
         try:
             return cls.from_json(text)
         except json.JSONDecodeError as exc:
-            raise SchemaError(f"manifest {path} is not valid JSON: {exc}") from exc
+            raise SchemaError(f"manifest {path} is not valid JSON: {exc}; re-run the ingest stage") from exc
+        except SchemaError as exc:
+            raise SchemaError(f"manifest {path}: {exc}") from exc
