@@ -20,13 +20,15 @@ env: $(STAMP)
 
 # torch first (a local CPU build here; GPU users keep their CUDA build since the package asks for torch>=2.4),
 # then the package with its extras, pinned to the set CI used. Test-only packages that must skip their
-# dependency resolution (the official DA3 metric code for the cross-check) come last, with --no-deps.
-$(STAMP): pyproject.toml $(CONSTRAINTS) requirements/test-nodeps.txt
+# dependency resolution (DA3's network and metric code) come last, with --no-deps.
+$(STAMP): pyproject.toml $(CONSTRAINTS) requirements/nodeps.txt
+	@# Open3D (TSDF fusion of the DA3 protocol) needs libusb on Debian.
+	ldconfig -p | grep -q libusb-1.0.so.0 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -c $(CONSTRAINTS) -e ".[dask,eval,test]"
-	$(PY) -m pip install -q --no-deps -c $(CONSTRAINTS) -r requirements/test-nodeps.txt
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e ".[dask,eval,da3,test]"
+	$(PY) -m pip install -q --no-deps -c $(CONSTRAINTS) -r requirements/nodeps.txt
 	touch $(STAMP)
 
 # Record the exact package set of this environment (what CI installs).
