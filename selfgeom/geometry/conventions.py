@@ -13,7 +13,9 @@ Foreign conventions handled here (facts from ``docs/vfm-adapters.md`` and the da
   principal point always ``(W/2, H/2)``.
 - DA3 ``extrinsics [..., 3, 4]`` are world-to-camera (OpenCV); its ``intrinsics`` follow the same
   FoV rule as VGGT with principal point ``(W/2, H/2)``.
-- pi3 ``camera_poses [..., 4, 4]`` are camera-to-world (OpenCV); pi3 has no intrinsics output.
+- pi3 ``camera_poses [..., 4, 4]`` are camera-to-world (OpenCV); pi3 has no intrinsics output,
+  so ``K`` is fit to its camera-frame ``local_points`` by least squares
+  (:func:`intrinsics_from_local_points`).
 - COLMAP: ``images.txt`` ``qvec`` is scalar-first ``(qw, qx, qy, qz)`` and ``(qvec, tvec)`` is
   ``cam_from_world``; pixel coordinates are corner-origin (the centre of the top-left pixel is
   ``(0.5, 0.5)``), so ``cx_colmap = cx + 0.5``.
@@ -38,10 +40,11 @@ import logging
 
 import torch
 
-from selfgeom.errors import ShapeError
+from selfgeom.errors import GeometryError, ShapeError
 from selfgeom.geometry.camera import (
     intrinsics_from_params,
     invert_pose,
+    pixel_grid,
     to_homogeneous_pose,
 )
 from selfgeom.geometry.checks import (
@@ -70,6 +73,7 @@ __all__ = [
     "da3_extrinsics_to_cam_from_world",
     "fov_from_intrinsics",
     "intrinsics_from_fov",
+    "intrinsics_from_local_points",
     "middlebury_to_cam_from_world",
     "opengl_world_from_cam_to_cam_from_world",
     "pi3_camera_poses_to_cam_from_world",
@@ -206,6 +210,66 @@ def cam_from_world_to_pi3_camera_poses(cam_from_world: torch.Tensor) -> torch.Te
         ``(*B, 4, 4)`` world_from_cam.
     """
     return invert_pose(check_pose("cam_from_world", cam_from_world))
+
+
+def intrinsics_from_local_points(
+    local_points: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    *,
+    center_principal_point: bool = False,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Zero-skew ``K`` fit by weighted least squares to a camera-frame point map (pi3
+    ``local_points``): ``u = fx x/z + cx``, ``v = fy y/z + cy`` over the centre-origin pixel grid
+    (pixel ``(r, c)`` at ``(u, v) = (c, r)``), each axis a closed-form line fit, so the result is
+    differentiable in the points.
+
+    Args:
+        local_points: ``(*B, H, W, 3)`` points in the camera frame (OpenCV axes).
+        weights: ``(*B, H, W)`` non-negative weights, or ``None`` for uniform. Pixels with
+            ``z <= eps`` always get weight 0.
+        center_principal_point: fix ``(cx, cy) = (W/2, H/2)`` (the VGGT/DA3 rule) and fit only
+            the focal lengths.
+
+    Returns:
+        ``(*B, 3, 3)``.
+
+    Raises:
+        GeometryError: no valid pixel, or the normalised coordinates have no spread along an
+            axis (the focal length is then undetermined).
+    """
+    check_tensor("local_points", local_points, (None, None, 3))
+    H, W = int(local_points.shape[-3]), int(local_points.shape[-2])
+    z = local_points[..., 2]
+    valid = z > eps
+    w = valid.to(local_points.dtype)
+    if weights is not None:
+        check_tensor("weights", weights, (H, W))
+        check_same_dtype(local_points=local_points, weights=weights)
+        w = w * weights
+    z_safe = torch.where(valid, z, torch.ones_like(z))
+    grid = pixel_grid(H, W, dtype=local_points.dtype, device=local_points.device)
+    total = w.sum(dim=(-2, -1))
+    if bool((total <= 0).any()):
+        raise GeometryError("intrinsics fit: no pixel with positive depth and weight")
+
+    def fit(coord: torch.Tensor, pix: torch.Tensor, center: float) -> tuple[torch.Tensor, torch.Tensor]:
+        if center_principal_point:
+            m_coord, m_pix = torch.zeros_like(total), torch.full_like(total, center)
+            dc, dp = coord, pix - center
+        else:
+            m_coord = (w * coord).sum(dim=(-2, -1)) / total
+            m_pix = (w * pix).sum(dim=(-2, -1)) / total
+            dc, dp = coord - m_coord[..., None, None], pix - m_pix[..., None, None]
+        den = (w * dc * dc).sum(dim=(-2, -1))
+        if bool((den <= torch.finfo(den.dtype).eps * total).any()):
+            raise GeometryError("intrinsics fit: the point map has no spread along an image axis")
+        f = (w * dc * dp).sum(dim=(-2, -1)) / den
+        return f, m_pix - f * m_coord
+
+    fx, cx = fit(local_points[..., 0] / z_safe, grid[..., 0], W / 2.0)
+    fy, cy = fit(local_points[..., 1] / z_safe, grid[..., 1], H / 2.0)
+    return intrinsics_from_params(fx, fy, cx, cy)
 
 
 def da3_extrinsics_to_cam_from_world(extrinsics: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,196 @@
+"""The adapter protocol every multi-view VFM implements, so the TTA never knows which model runs.
+
+Shapes: N views, model input ``h x w``. Outputs are in selfgeom conventions: ``cam_from_world``
+(N,4,4) OpenCV, ``K`` (N,3,3) in pixels *of the model input*, z-depth (N,h,w) and a positive depth
+confidence (N,h,w). Pixel convention: ``*_px`` coordinates and ``K`` are centre-origin, the centre
+of the top-left pixel is (0, 0) (OpenCV). Whether view 0 is the reference frame is a property of
+the model (``reference_view_is_first``).
+
+Constructor contract (what :func:`selfgeom.models.registry.get_adapter` calls): every adapter
+class accepts the keyword arguments ``weights`` (local path or ``None``), ``device`` and
+``random_init``; weights load strictly *before* LoRA is injected.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import logging
+import re
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from selfgeom.errors import BadInputError, ConfigError, ShapeError
+
+__all__ = [
+    "InputRule",
+    "ModelInput",
+    "VFMAdapter",
+    "VFMOutput",
+    "match_module_names",
+    "resolve_target_modules",
+]
+
+logger = logging.getLogger(__name__)
+
+Normalisation = Literal["imagenet", "unit"]
+
+
+@dataclasses.dataclass(frozen=True)
+class InputRule:
+    """How images are resized for the model: long side to ``long_side``, sides rounded to ``multiple``.
+
+    ``normalisation``: ``"imagenet"`` (the preprocessing applies ImageNet mean/std, DA3 and
+    sg-tiny) or ``"unit"`` (RGB in [0, 1]; VGGT and π3 normalise inside their forward).
+    """
+
+    long_side: int
+    multiple: int
+    normalisation: Normalisation
+
+    def __post_init__(self) -> None:
+        if self.multiple < 1 or self.long_side < self.multiple:
+            raise ConfigError(
+                f"InputRule needs 1 <= multiple <= long_side, got long_side={self.long_side}, multiple={self.multiple}"
+            )
+        if self.normalisation not in ("imagenet", "unit"):
+            raise ConfigError(f"InputRule.normalisation must be 'imagenet' or 'unit', got {self.normalisation!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelInput:
+    """Preprocessed views: ``images`` (1,N,3,h,w) float32 as the model expects them.
+
+    ``original_hw`` is each view's (H, W) before resizing; ``input_hw`` is the model's (h, w).
+    """
+
+    images: torch.Tensor
+    original_hw: tuple[tuple[int, int], ...]
+    input_hw: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        im = self.images
+        if im.ndim != 5 or im.shape[0] != 1 or im.shape[2] != 3:
+            raise ShapeError(f"ModelInput.images must be (1, N, 3, h, w), got {tuple(im.shape)}")
+        if tuple(im.shape[-2:]) != tuple(self.input_hw):
+            raise ShapeError(f"ModelInput.input_hw {self.input_hw} != images (h, w) {tuple(im.shape[-2:])}")
+        if len(self.original_hw) != im.shape[1]:
+            raise ShapeError(f"ModelInput has {im.shape[1]} views but {len(self.original_hw)} original sizes")
+
+    @property
+    def n_views(self) -> int:
+        return int(self.images.shape[1])
+
+
+@dataclasses.dataclass(frozen=True)
+class VFMOutput:
+    """Differentiable predictions for N views (no batch dim); shapes are checked on construction."""
+
+    cam_from_world: torch.Tensor  # (N,4,4)
+    K: torch.Tensor  # (N,3,3) pixels of the model input
+    depth: torch.Tensor  # (N,h,w) z-depth
+    depth_conf: torch.Tensor  # (N,h,w) > 0
+
+    def __post_init__(self) -> None:
+        c, k, d, s = self.cam_from_world, self.K, self.depth, self.depth_conf
+        n = c.shape[0] if c.ndim == 3 else 0
+        if not (
+            n >= 1
+            and tuple(c.shape[1:]) == (4, 4)
+            and tuple(k.shape) == (n, 3, 3)
+            and d.ndim == 3
+            and d.shape[0] == n
+            and s.shape == d.shape
+        ):
+            raise ShapeError(
+                "VFMOutput expects cam_from_world (N,4,4), K (N,3,3), depth and depth_conf (N,h,w); got "
+                f"{tuple(c.shape)}, {tuple(k.shape)}, {tuple(d.shape)}, {tuple(s.shape)}"
+            )
+
+    @property
+    def n_views(self) -> int:
+        return int(self.depth.shape[0])
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        return int(self.depth.shape[1]), int(self.depth.shape[2])
+
+    def check_finite(self, where: str) -> None:
+        """Raise BadInputError naming the tensor if any output is NaN/inf (never fed to losses)."""
+        for name in ("cam_from_world", "K", "depth", "depth_conf"):
+            t = getattr(self, name)
+            finite = torch.isfinite(t)
+            if not bool(finite.all()):
+                bad = int((~finite).sum())
+                raise BadInputError(
+                    f"{where}: model output {name} has {bad} non-finite values",
+                    fix="check the input images and weights; lower the learning rate if this happens during TTA",
+                )
+
+
+class VFMAdapter(abc.ABC):
+    """Wraps one model. ``module`` is the nn.Module LoRA is injected into; weights load strictly.
+
+    Call the adapter (``adapter(inputs)``) rather than ``forward``: the call also rejects
+    non-finite outputs with :class:`BadInputError`.
+    """
+
+    name: str
+    reference_view_is_first: bool
+    qkv_target_regex: str
+    """Anchored regex (``^…$``) over ``module.named_modules()`` names of the attention QKV linears."""
+    input_rule: InputRule
+
+    @property
+    @abc.abstractmethod
+    def module(self) -> nn.Module: ...
+
+    def preprocess(self, images: Sequence[np.ndarray | torch.Tensor]) -> ModelInput:
+        """Resize/normalise uint8 RGB images (each (H,W,3)) per ``input_rule``."""
+        from selfgeom.models.preprocess import preprocess_images
+
+        return preprocess_images(images, self.input_rule)
+
+    @abc.abstractmethod
+    def forward(self, inputs: ModelInput) -> VFMOutput:
+        """Differentiable forward on all views of ``inputs``."""
+
+    @abc.abstractmethod
+    def load_weights(self, path: str | Path) -> None:
+        """Strict load from a local safetensors file/dir (or ``torch.load(weights_only=True)``)."""
+
+    def __call__(self, inputs: ModelInput, **kwargs: object) -> VFMOutput:
+        out = self.forward(inputs, **kwargs)
+        out.check_finite(self.name)
+        return out
+
+
+def _compile_anchored(pattern: str) -> re.Pattern[str]:
+    if not (pattern.startswith("^") and pattern.endswith("$")):
+        raise ConfigError(
+            f"LoRA target pattern {pattern!r} must be anchored as '^…$' so that re.search and peft's "
+            "re.fullmatch select the same modules"
+        )
+    try:
+        return re.compile(pattern)
+    except re.error as exc:
+        raise ConfigError(f"LoRA target pattern {pattern!r} is not a valid regex: {exc}") from exc
+
+
+def match_module_names(names: Iterable[str], pattern: str) -> list[str]:
+    """The ``names`` fully matching the anchored ``pattern``, in input order (may be empty)."""
+    rx = _compile_anchored(pattern)
+    return [n for n in names if rx.fullmatch(n)]
+
+
+def resolve_target_modules(module: nn.Module, pattern: str) -> list[str]:
+    """Names of modules fully matching the anchored ``pattern``; zero matches is an error."""
+    names = match_module_names((n for n, _ in module.named_modules()), pattern)
+    if not names:
+        raise ConfigError(f"LoRA target pattern {pattern!r} matches no module of {type(module).__name__}")
+    return names
