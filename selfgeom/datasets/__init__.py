@@ -8,10 +8,23 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["DatasetConfig", "load_scene", "list_scenes", "load_from_config", "scene_names"]
+_EXPORTS = {
+    "DatasetConfig": "selfgeom.datasets.registry",
+    "load_scene": "selfgeom.datasets.registry",
+    "list_scenes": "selfgeom.datasets.registry",
+    "load_from_config": "selfgeom.datasets.registry",
+    "scene_names": "selfgeom.datasets.registry",
+    "SyntheticSceneConfig": "selfgeom.datasets.synthetic",
+    "generate_scene": "selfgeom.datasets.synthetic",
+    "load_or_generate": "selfgeom.datasets.synthetic",
+    "generate_sample": "selfgeom.datasets.synthetic",
+    "gt_correspondences": "selfgeom.datasets.synthetic",
+}
+
+__all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    if name in __all__:
-        return getattr(importlib.import_module("selfgeom.datasets.registry"), name)
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
     raise AttributeError(f"module 'selfgeom.datasets' has no attribute {name!r}")

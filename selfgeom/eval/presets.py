@@ -78,6 +78,15 @@ class EvalPreset(StageConfig):
             "eval_voxel_m": 4.0 / 512.0,
         },
         "synthetic": {},
+        # Our outdoor scenes span ~180 m (buildings up to 60 m out): ETH3D-like threshold, coarser voxels.
+        "synthetic-outdoor": {
+            "dataset": "synthetic-outdoor",
+            "tsdf_voxel_length_m": 0.1,
+            "tsdf_sdf_trunc_m": 0.5,
+            "tsdf_depth_trunc_m": 1e4,
+            "fscore_threshold_m": 0.25,
+            "eval_voxel_m": 0.1,
+        },
     }
 
     def validate(self) -> None:
@@ -98,7 +107,7 @@ class EvalPreset(StageConfig):
             raise ConfigError(f"EvalPreset.crop_margin_m must be >= 0, got {self.crop_margin_m}")
 
 
-DATASETS: tuple[str, ...] = ("7scenes", "eth3d", "scannetpp", "hiroom", "synthetic")
+DATASETS: tuple[str, ...] = ("7scenes", "eth3d", "scannetpp", "hiroom", "synthetic", "synthetic-outdoor")
 """Preset names; the first four are the DA3 benchmark datasets of the paper's tables."""
 
 

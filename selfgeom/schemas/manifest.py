@@ -233,8 +233,12 @@ class SceneManifest:
         except OSError as exc:
             raise BadInputError(f"cannot read manifest: {exc}", path=path) from exc
         try:
-            return cls.from_json(text)
+            manifest = cls.from_json(text)
         except json.JSONDecodeError as exc:
             raise SchemaError(f"manifest {path} is not valid JSON: {exc}; re-run the ingest stage") from exc
         except SchemaError as exc:
             raise SchemaError(f"manifest {path}: {exc}") from exc
+        if not Path(manifest.root).is_absolute():
+            # A relative root is relative to the manifest's folder, so scene folders can move.
+            manifest = dataclasses.replace(manifest, root=str((Path(path).parent / manifest.root).resolve()))
+        return manifest

@@ -184,3 +184,15 @@ def test_malformed_json_gives_schema_errors(tmp_path: Path) -> None:
         SceneManifest.load(broken)
     with pytest.raises(BadInputError, match="cannot read manifest"):
         SceneManifest.load(tmp_path / "absent.json")
+
+
+def test_relative_root_is_resolved_against_the_manifest_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "moved" / "scene"
+    folder.mkdir(parents=True)
+    _manifest(root=".").save(folder / "manifest.json")
+    loaded = SceneManifest.load(folder / "manifest.json")
+    assert Path(loaded.root) == folder.resolve()
+    assert loaded.resolve("img/a.png") == folder.resolve() / "img" / "a.png"
+    absolute = tmp_path / "elsewhere"
+    _manifest(root=str(absolute)).save(folder / "abs.json")
+    assert Path(SceneManifest.load(folder / "abs.json").root) == absolute

@@ -3,7 +3,7 @@
 Disk layout of a scene directory (all paths in ``manifest.json`` are relative to it; the stored
 ``root`` is ``"."`` and :func:`read_scene_manifest` rebinds it to the directory)::
 
-    manifest.json          SceneManifest (dataset "synthetic", eval_preset "synthetic")
+    manifest.json          SceneManifest (dataset "synthetic", eval_preset "synthetic" or "synthetic-outdoor")
     images/view_000.png    RGB uint8
     depth/view_000.npy     z-depth float32 metres, 0 = invalid (sky), depth_scale 1
     masks/view_000.png     uint8, 1 = invalid depth, 0 = valid (mask_rule "valid_if_ne_1")
@@ -57,6 +57,8 @@ SAMPLE_PRESET = "demo"
 """The preset shipped in ``data/sample_scene``."""
 
 _MANIFEST = "manifest.json"
+_EVAL_PRESET = {"indoor": "synthetic", "outdoor": "synthetic-outdoor"}
+"""Reconstruction-metric constants per scene kind (see :mod:`selfgeom.eval.presets`)."""
 _VISIBILITY_TOL = 1e-6
 
 
@@ -244,7 +246,7 @@ def write_scene(scene: SyntheticScene, out_dir: str | Path, *, overwrite: bool =
         scene_id=scene.scene_id,
         root=".",
         views=tuple(records),
-        gt=SceneGT(geometry_path="gt_points.ply", geometry_kind="points", eval_preset="synthetic"),
+        gt=SceneGT(geometry_path="gt_points.ply", geometry_kind="points", eval_preset=_EVAL_PRESET[c.kind]),
         dataset="synthetic",
         provenance=provenance,
     )
