@@ -46,6 +46,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "TriangleMesh",
+    "require_open3d",
     "resize_depth",
     "prepare_depth",
     "scale_intrinsics_rows",
@@ -133,7 +134,7 @@ _OPEN3D_FIX = "pip install open3d==0.19.0 (on Debian also: apt-get install libus
 
 
 @functools.lru_cache(maxsize=1)
-def _open3d() -> ModuleType:
+def require_open3d() -> ModuleType:
     """Import Open3D once and check that its ScalableTSDFVolume works.
 
     The probe fuses one fronto-parallel plane (a few ms): Open3D 0.20.0's CPU wheel returns an
@@ -185,7 +186,7 @@ def tsdf_fuse(
         cam_from_world: ``(N, 4, 4)`` or ``(N, 3, 4)``.
         images: optional ``(N, H, W, 3)`` uint8 RGB.
     """
-    o3d = _open3d()
+    o3d = require_open3d()
     depth_m = np.asarray(depth_m, dtype=np.float32)
     K = np.asarray(K, dtype=np.float64)
     poses = np.asarray(cam_from_world, dtype=np.float64)
