@@ -1,0 +1,402 @@
+"""The ``lightglue`` backend: kornia's LightGlue on SuperPoint, DISK, ALIKED or SIFT features.
+
+Pixel convention: keypoints are centre-origin pixels of the original image (see
+:mod:`selfgeom.matching.base`). SuperPoint and DISK detect at integer pixel indices (= centres),
+ALIKED maps its normalised grid with ``align_corners=True`` (first centre at 0), SIFT comes from
+OpenCV; all are rescaled from the extraction image with ``x = (x' + 0.5) / s - 0.5``.
+
+Weights load OFFLINE only. Every network is first built with random weights (kornia's
+``LightGlue(features=None)``, ``DISK()``, ``ALIKED()``, and our SuperPoint), which never touches
+the network; then, unless ``random_init=True``, each checkpoint is read with
+``torch.load(weights_only=True)`` from the first directory that holds it:
+
+1. ``MatcherConfig.weights_dir`` (when given),
+2. the torch-hub cache ``$TORCH_HOME/hub/checkpoints`` (``torch.hub.get_dir()``), where kornia
+   caches its downloads.
+
+File names (kornia's cache names first; the original release name is accepted too):
+
+=========== ========================================================= =====================
+features    LightGlue                                                 extractor
+=========== ========================================================= =====================
+superpoint  ``superpoint_lightglue_v0-1_arxiv-pth``, ``superpoint_lightglue.pth`` ``superpoint_v1.pth``
+disk        ``disk_lightglue_v0-1_arxiv-pth``, ``disk_lightglue.pth``              ``depth-save.pth``
+aliked      ``aliked_lightglue_v0-1_arxiv-pth``, ``aliked_lightglue.pth``          ``aliked-n16.pth``
+sift        ``sift_lightglue_v0-1_arxiv-pth``, ``sift_lightglue.pth``              (OpenCV, none)
+=========== ========================================================= =====================
+
+A missing file raises :class:`~selfgeom.errors.BadInputError` that lists every missing file name
+and every directory searched. After loading (or random initialisation) the code path is the same:
+the models move to the device and switch to eval mode.
+
+Batching: extraction runs ``batch_size`` images of one size per call; LightGlue runs
+``batch_size`` pairs per call when their keypoint counts agree (kornia's LightGlue has no padding
+mask), otherwise one pair per call. On CPU kornia runs a batch pair by pair anyway.
+
+SIFT inputs follow kornia's convention for the ``sift`` weights (trained on COLMAP keypoints):
+``scales`` is the detection sigma (half OpenCV's ``size``) and ``oris`` the image-frame angle in
+``(-pi, pi]``, both at the extraction resolution.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from selfgeom.errors import BadInputError, ConfigError
+from selfgeom.matching.base import (
+    FeatureType,
+    Matcher,
+    MatcherConfig,
+    ViewFeatures,
+    resize_for_extraction,
+    to_original_px,
+)
+from selfgeom.matching.sift import detect_sift
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "LightGlueMatcher",
+    "SuperPoint",
+    "find_weight_files",
+    "required_weight_files",
+    "weight_search_dirs",
+]
+
+_LIGHTGLUE_FILES: dict[str, tuple[str, ...]] = {
+    f: (f"{f}_lightglue_v0-1_arxiv-pth", f"{f}_lightglue.pth") for f in ("superpoint", "disk", "aliked", "sift")
+}
+_EXTRACTOR_FILES: dict[str, tuple[str, ...]] = {
+    "superpoint": ("superpoint_v1.pth",),
+    "disk": ("depth-save.pth",),
+    "aliked": ("aliked-n16.pth",),
+}
+# Derived buffers that a LightGlue checkpoint need not carry (rebuilt from the config).
+_LIGHTGLUE_DERIVED = {"confidence_thresholds"}
+
+
+def required_weight_files(features: FeatureType) -> dict[str, tuple[str, ...]]:
+    """Accepted file names per role (``lightglue``, ``extractor``), preferred name first."""
+    out = {"lightglue": _LIGHTGLUE_FILES[features]}
+    if features in _EXTRACTOR_FILES:
+        out["extractor"] = _EXTRACTOR_FILES[features]
+    return out
+
+
+def weight_search_dirs(weights_dir: str | Path | None) -> list[Path]:
+    """Directories searched, in order: ``weights_dir``, then ``torch.hub.get_dir()/checkpoints``."""
+    dirs = [] if weights_dir is None else [Path(weights_dir).expanduser()]
+    dirs.append(Path(torch.hub.get_dir()) / "checkpoints")
+    return dirs
+
+
+def find_weight_files(features: FeatureType, weights_dir: str | Path | None) -> dict[str, Path]:
+    """Locate every checkpoint of ``features``; never downloads.
+
+    Raises:
+        BadInputError: a file is missing; the message lists the names and the directories searched.
+    """
+    dirs = weight_search_dirs(weights_dir)
+    found: dict[str, Path] = {}
+    missing: list[str] = []
+    for role, names in required_weight_files(features).items():
+        hit = next((d / n for d in dirs for n in names if (d / n).is_file()), None)
+        if hit is None:
+            missing.append(f"{role}: {' or '.join(names)}")
+        else:
+            found[role] = hit
+    if missing:
+        raise BadInputError(
+            f"LightGlue/{features} weights not found offline. Missing files: {'; '.join(missing)}. "
+            f"Searched directories: {', '.join(str(d) for d in dirs)}",
+            fix="copy the files into MatcherConfig.weights_dir or the torch-hub cache "
+            "($TORCH_HOME/hub/checkpoints); an original cvg 'disk_lightglue.pth' may keep its name",
+        )
+    return found
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _load_checkpoint(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt or unsafe file
+        raise BadInputError(f"cannot load checkpoint: {exc}", path=path) from exc
+    if not isinstance(state, dict):
+        raise BadInputError(f"checkpoint holds a {type(state).__name__}, not a state dict", path=path)
+    return state
+
+
+def _lightglue_state(state: dict[str, torch.Tensor], n_layers: int) -> dict[str, torch.Tensor]:
+    """Strip a ``matcher.`` prefix and rename the legacy ``self_attn.{i}`` / ``cross_attn.{i}`` keys
+    of the original release to kornia's ``transformers.{i}.*``."""
+    out = {}
+    for key, value in state.items():
+        k = key.removeprefix("matcher.")
+        for i in range(n_layers):
+            k = k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.")
+            k = k.replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn.")
+        out[k] = value
+    return out
+
+
+def _load_into(module: nn.Module, state: dict[str, torch.Tensor], path: Path, allow_missing: set[str]) -> None:
+    result = module.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if k.split(".")[-1] not in allow_missing]
+    if missing or result.unexpected_keys:
+        raise BadInputError(
+            f"checkpoint does not fit {type(module).__name__}: missing {missing[:5]}"
+            f"{'...' if len(missing) > 5 else ''}, unexpected {result.unexpected_keys[:5]}"
+            f"{'...' if len(result.unexpected_keys) > 5 else ''}",
+            path=path,
+            fix="use the checkpoint of the configured features",
+        )
+
+
+class SuperPoint(nn.Module):
+    """SuperPoint detector/descriptor (DeTone et al. 2018), module names as the released
+    ``superpoint_v1.pth``. Input ``(B, 1, H, W)`` gray in ``[0, 1]``, ``H`` and ``W`` multiples of 8.
+
+    Detection: per-pixel keypoint probability from the 65-way cell softmax (dustbin dropped),
+    strict local maxima in a ``2 * nms_radius + 1`` window, ``remove_borders`` px from the valid
+    image edge dropped, probability above ``detection_threshold``, strongest ``max_keypoints``.
+    Descriptors are bilinear samples of the 1/8 map at ``(x - 3.5) / 8`` (a cell's centre), L2-normalised.
+    """
+
+    def __init__(self, *, nms_radius: int = 4, detection_threshold: float = 5e-4, remove_borders: int = 4) -> None:
+        super().__init__()
+        self.nms_radius = nms_radius
+        self.detection_threshold = detection_threshold
+        self.remove_borders = remove_borders
+        c1, c2, c3, c4, c5 = 64, 64, 128, 128, 256
+        chans = [(1, c1), (c1, c1), (c1, c2), (c2, c2), (c2, c3), (c3, c3), (c3, c4), (c4, c4)]
+        for name, (cin, cout) in zip(
+            ("conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b"), chans, strict=True
+        ):
+            setattr(self, name, nn.Conv2d(cin, cout, 3, padding=1))
+        self.convPa = nn.Conv2d(c4, c5, 3, padding=1)
+        self.convPb = nn.Conv2d(c5, 65, 1)
+        self.convDa = nn.Conv2d(c4, c5, 3, padding=1)
+        self.convDb = nn.Conv2d(c5, 256, 1)
+
+    def dense(self, gray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keypoint probability ``(B, H, W)`` and unit descriptor map ``(B, 256, H/8, W/8)``."""
+        x = gray
+        for stage in range(1, 5):
+            x = F.relu(getattr(self, f"conv{stage}a")(x))
+            x = F.relu(getattr(self, f"conv{stage}b")(x))
+            if stage < 4:
+                x = F.max_pool2d(x, 2)
+        prob = F.softmax(self.convPb(F.relu(self.convPa(x))), dim=1)[:, :64]
+        prob = F.pixel_shuffle(prob, 8)[:, 0]
+        desc = F.normalize(self.convDb(F.relu(self.convDa(x))), dim=1)
+        return prob, desc
+
+    def forward(
+        self, gray: torch.Tensor, valid_hw: tuple[int, int], max_keypoints: int
+    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per image: keypoints ``(K, 2)`` (x, y) pixels, scores ``(K,)``, descriptors ``(K, 256)``;
+        only the top-left ``valid_hw`` of the (padded) input is searched."""
+        from kornia.geometry import subpix
+
+        prob, desc = self.dense(gray)
+        k = 2 * self.nms_radius + 1
+        is_max = subpix.nms2d(prob[:, None], (k, k), mask_only=True)[:, 0]
+        h, w = valid_hw
+        b = self.remove_borders
+        inside = torch.zeros_like(is_max)
+        inside[:, b : h - b, b : w - b] = True
+        keep = is_max & inside & (prob > self.detection_threshold)
+        out = []
+        for n in range(gray.shape[0]):
+            flat = torch.nonzero(keep[n].flatten()).squeeze(1)
+            scores = prob[n].flatten()[flat]
+            order = torch.sort(scores, descending=True, stable=True).indices[:max_keypoints]
+            flat, scores = flat[order], scores[order]
+            width = prob.shape[-1]
+            xy = torch.stack([flat % width, flat // width], dim=-1).to(prob.dtype)
+            hc, wc = desc.shape[-2:]
+            coarse = (xy - 3.5) / 8.0
+            grid = torch.stack(
+                [2.0 * coarse[:, 0] / max(wc - 1, 1) - 1.0, 2.0 * coarse[:, 1] / max(hc - 1, 1) - 1.0], dim=-1
+            )
+            d = F.grid_sample(desc[n : n + 1], grid[None, None], mode="bilinear", align_corners=True)
+            out.append((xy, scores, F.normalize(d[0, :, 0].T, dim=1)))
+        return out
+
+
+@contextlib.contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
+
+
+class LightGlueMatcher(Matcher):
+    """LightGlue with the configured features; see the module docstring for weights and batching.
+
+    Args:
+        config: ``backend='lightglue'``.
+        random_init: build the real architectures with random weights (seeded by ``seed``)
+            instead of loading checkpoints; for tests and offline smoke runs.
+        seed: seed of the random initialisation.
+    """
+
+    def __init__(self, config: MatcherConfig, *, random_init: bool = False, seed: int = 0) -> None:
+        if config.backend != "lightglue":
+            raise ConfigError(f"LightGlueMatcher needs backend='lightglue', got {config.backend!r}")
+        super().__init__(config)
+        import kornia.feature as KF
+
+        files = None if random_init else find_weight_files(config.features, config.weights_dir)
+        feat = config.features
+        preset = {k: v for k, v in KF.LightGlue.features[feat].items() if k != "weights"}
+        with _seeded(seed):
+            self.lightglue = KF.LightGlue(None, filter_threshold=config.filter_threshold, **preset)
+            self.extractor: nn.Module | None = {
+                "superpoint": SuperPoint,
+                "disk": KF.DISK,
+                "aliked": lambda: KF.ALIKED("aliked-n16", max_num_keypoints=config.max_keypoints),
+                "sift": lambda: None,
+            }[feat]()
+        if files is not None:
+            state = _lightglue_state(_load_checkpoint(files["lightglue"]), self.lightglue.conf.n_layers)
+            _load_into(self.lightglue, state, files["lightglue"], _LIGHTGLUE_DERIVED)
+            if self.extractor is not None:
+                state = _load_checkpoint(files["extractor"])
+                state = state.get("extractor", state) if feat == "disk" else state
+                _load_into(self.extractor, state, files["extractor"], {"hw_grid"})
+        self.weight_files = files
+        # identity of the loaded weights (file name and content hash), for the stage's cache key
+        self.weight_ids = (
+            {"random_init": f"seed={seed}"}
+            if files is None
+            else {role: f"{path.name}:{_sha256(path)[:16]}" for role, path in files.items()}
+        )
+        self.lightglue.to(self.device).eval()
+        if self.extractor is not None:
+            self.extractor.to(self.device).eval()
+
+    # ---------------------------------------------------------------- extraction
+    def _extract(self, images: Sequence[np.ndarray]) -> list[ViewFeatures]:
+        cfg = self.config
+        resized = [resize_for_extraction(im, cfg.image_scale) for im in images]
+        if cfg.features == "sift":
+            return [self._extract_sift(im, small, s_xy) for im, (small, s_xy) in zip(images, resized, strict=True)]
+        out: dict[int, ViewFeatures] = {}
+        by_size: dict[tuple[int, int], list[int]] = {}
+        for k, (small, _) in enumerate(resized):
+            by_size.setdefault(small.shape[:2], []).append(k)
+        for hw, ids in by_size.items():
+            for start in range(0, len(ids), cfg.batch_size):
+                chunk = ids[start : start + cfg.batch_size]
+                batch = np.stack([resized[k][0] for k in chunk])
+                tensor = torch.from_numpy(batch).to(self.device).permute(0, 3, 1, 2).float() / 255.0
+                with torch.inference_mode():
+                    raw = self._extract_batch(tensor, hw)
+                for k, (xy, sc, desc) in zip(chunk, raw, strict=True):
+                    out[k] = self._features(images[k], resized[k][1], hw, xy, sc, desc, {})
+        return [out[k] for k in range(len(images))]
+
+    def _extract_batch(
+        self, rgb: torch.Tensor, hw: tuple[int, int]
+    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        feat, budget = self.config.features, self.config.max_keypoints
+        extractor = self.extractor
+        if extractor is None:
+            raise ConfigError(f"features {feat!r} have no network extractor")
+        if feat == "superpoint":
+            gray = (rgb * rgb.new_tensor([0.299, 0.587, 0.114])[None, :, None, None]).sum(1, keepdim=True)
+            pad_h, pad_w = -hw[0] % 8, -hw[1] % 8
+            return extractor(F.pad(gray, (0, pad_w, 0, pad_h)), hw, budget)
+        if feat == "disk":
+            res = extractor(rgb, n=budget, pad_if_not_divisible=True)
+            return [(f.keypoints, f.detection_scores, f.descriptors) for f in res]
+        res = extractor(rgb)
+        return [(f.keypoints, f.keypoint_scores, f.descriptors) for f in res]
+
+    def _features(
+        self,
+        image: np.ndarray,
+        s_xy: tuple[float, float],
+        net_hw: tuple[int, int],
+        xy: torch.Tensor,
+        scores: torch.Tensor,
+        desc: torch.Tensor,
+        extra: dict[str, torch.Tensor],
+    ) -> ViewFeatures:
+        """Original-pixel features; ``extra`` holds SIFT ``scales``/``oris`` at the net resolution."""
+        xy_net = xy.float()
+        net = {
+            "keypoints": xy_net,
+            "image_size": torch.tensor([net_hw[1], net_hw[0]], dtype=torch.float32, device=self.device),
+            **extra,
+        }
+        return ViewFeatures(
+            keypoints_px=to_original_px(xy_net.cpu().numpy(), s_xy),
+            scores=scores.float().cpu().numpy(),
+            descriptors=desc.float().contiguous(),
+            image_hw=(int(image.shape[0]), int(image.shape[1])),
+            net=net,
+            scales_px=None if "scales" not in extra else extra["scales"].cpu().numpy() / np.sqrt(s_xy[0] * s_xy[1]),
+            oris_rad=None if "oris" not in extra else extra["oris"].cpu().numpy(),
+        )
+
+    def _extract_sift(self, image: np.ndarray, small: np.ndarray, s_xy: tuple[float, float]) -> ViewFeatures:
+        gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+        xy, resp, desc, sigma, ori = detect_sift(gray, self.config.max_keypoints, 1.0, self.config.contrast_threshold)
+        dev = self.device
+        return self._features(
+            image,
+            s_xy,
+            (int(small.shape[0]), int(small.shape[1])),
+            torch.from_numpy(xy).to(dev),
+            torch.from_numpy(resp),
+            torch.from_numpy(desc).to(dev),
+            {"scales": torch.from_numpy(sigma).to(dev), "oris": torch.from_numpy(ori).to(dev)},
+        )
+
+    # ------------------------------------------------------------------ matching
+    def match_features(
+        self, features: Sequence[ViewFeatures], pairs: Sequence[tuple[int, int]]
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        groups: dict[tuple[int, int], list[int]] = {}
+        for p, (i, j) in enumerate(pairs):
+            groups.setdefault((features[i].num_keypoints, features[j].num_keypoints), []).append(p)
+        results: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        bs = self.config.batch_size
+        for ids in groups.values():
+            for start in range(0, len(ids), bs):
+                chunk = ids[start : start + bs]
+                data = {
+                    "image0": self._stack([features[pairs[p][0]] for p in chunk]),
+                    "image1": self._stack([features[pairs[p][1]] for p in chunk]),
+                }
+                with torch.inference_mode():
+                    pred = self.lightglue(data)
+                for p, m, s in zip(chunk, pred["matches"], pred["scores"], strict=True):
+                    m = m.cpu().numpy().astype(np.int32)
+                    results[p] = (m[:, 0].copy(), m[:, 1].copy(), s.float().cpu().numpy())
+        return [results[p] for p in range(len(pairs))]
+
+    @staticmethod
+    def _stack(views: Sequence[ViewFeatures]) -> dict[str, torch.Tensor]:
+        out = {key: torch.stack([v.net[key] for v in views]) for key in views[0].net}
+        out["descriptors"] = torch.stack([v.descriptors for v in views])
+        return out
