@@ -41,6 +41,8 @@ class EvalPreset(StageConfig):
     fusion_hw: tuple[int, int] | None = None
     crop_margin_m: float | None = None
     sample_seed: int = 42
+    max_tsdf_blocks: int | None = 100_000
+    """Refuse fusions needing more Open3D voxel blocks (80 KiB each; 100k ≈ 8 GiB); None: no limit."""
 
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "7scenes": {

@@ -40,12 +40,14 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from selfgeom.errors import ShapeError
+from selfgeom.errors import GeometryError, ShapeError
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "TriangleMesh",
+    "FusionTooLargeError",
+    "estimate_tsdf_blocks",
     "require_open3d",
     "resize_depth",
     "prepare_depth",
@@ -164,6 +166,42 @@ def require_open3d() -> ModuleType:
     return o3d
 
 
+_BLOCK_RES = 16
+"""Open3D's ScalableTSDFVolume block edge in voxels (``volume_unit_resolution``)."""
+_BLOCK_BYTES = _BLOCK_RES**3 * 20
+"""Bytes per block: float TSDF + float weight + 3 float colour per voxel."""
+_DEPTH_STRIDE = 4
+"""Open3D allocates blocks from every 4th pixel (``depth_sampling_stride``)."""
+
+
+class FusionTooLargeError(GeometryError):
+    """The fused volume would need more memory than the preset allows."""
+
+
+def estimate_tsdf_blocks(
+    depth_m: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, *, voxel_length_m: float, depth_trunc_m: float
+) -> int:
+    """How many voxel blocks Open3D's ScalableTSDFVolume would touch for these depth maps.
+
+    Counts the distinct ``16 * voxel_length_m`` cells hit by the back-projected points of every
+    4th pixel (Open3D's sampling stride), ignoring the truncation band (a lower bound).
+    """
+    cells = set()
+    size = _BLOCK_RES * float(voxel_length_m)
+    for i in range(len(depth_m)):
+        d = depth_m[i, ::_DEPTH_STRIDE, ::_DEPTH_STRIDE].astype(np.float64)
+        v, u = np.nonzero((d > 0) & (d < depth_trunc_m) & np.isfinite(d))
+        if len(u) == 0:
+            continue
+        z = d[v, u]
+        x = ((u * _DEPTH_STRIDE) - K[i, 0, 2]) / K[i, 0, 0] * z
+        y = ((v * _DEPTH_STRIDE) - K[i, 1, 2]) / K[i, 1, 1] * z
+        R, t = cam_from_world[i, :3, :3], cam_from_world[i, :3, 3]
+        world = (np.stack([x, y, z], axis=1) - t) @ R  # R^T (p - t)
+        cells.update(map(tuple, np.floor(world / size).astype(np.int64)))
+    return len(cells)
+
+
 def tsdf_fuse(
     depth_m: np.ndarray,
     K: np.ndarray,
@@ -173,6 +211,7 @@ def tsdf_fuse(
     sdf_trunc_m: float,
     depth_trunc_m: float,
     images: np.ndarray | None = None,
+    max_blocks: int | None = None,
 ) -> TriangleMesh:
     """Fuse z-depth maps into Open3D's ``ScalableTSDFVolume`` (RGB8) and extract the mesh.
 
@@ -185,6 +224,8 @@ def tsdf_fuse(
         K: ``(N, 3, 3)`` pixels at ``(H, W)``.
         cam_from_world: ``(N, 4, 4)`` or ``(N, 3, 4)``.
         images: optional ``(N, H, W, 3)`` uint8 RGB.
+        max_blocks: refuse (:class:`FusionTooLargeError`) inputs that would allocate more voxel
+            blocks than this (see :func:`estimate_tsdf_blocks`); DA3 has no such guard.
     """
     o3d = require_open3d()
     depth_m = np.asarray(depth_m, dtype=np.float32)
@@ -203,6 +244,14 @@ def tsdf_fuse(
     n, h, w = depth_m.shape
     if images is not None and np.asarray(images).shape != (n, h, w, 3):
         raise ShapeError(f"images must be (N, H, W, 3) = {(n, h, w, 3)}, got {np.asarray(images).shape}")
+    if max_blocks is not None:
+        blocks = estimate_tsdf_blocks(depth_m, K, poses, voxel_length_m=voxel_length_m, depth_trunc_m=depth_trunc_m)
+        if blocks > max_blocks:
+            raise FusionTooLargeError(
+                f"the depth maps would allocate about {blocks} TSDF blocks of {_BLOCK_RES}^3 voxels "
+                f"(limit {max_blocks}, ~{_BLOCK_BYTES * blocks / 2**30:.1f} GiB): the surfaces are scattered "
+                "far beyond a coherent scene (e.g. wildly wrong depth or scale)"
+            )
     integration = o3d.pipelines.integration
     volume = integration.ScalableTSDFVolume(
         voxel_length=float(voxel_length_m),

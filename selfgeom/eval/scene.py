@@ -34,6 +34,7 @@ from selfgeom.eval.depth import depth_metrics, median_scaled_depth_metrics
 from selfgeom.eval.pose import PosePairErrors, evaluate_poses
 from selfgeom.eval.presets import EvalPreset, get_preset
 from selfgeom.eval.recon import (
+    FusionTooLargeError,
     TriangleMesh,
     prepare_depth,
     reconstruction_metrics,
@@ -155,15 +156,21 @@ def _fuse_and_score(
     images: np.ndarray | None,
     notes: list[str],
 ) -> tuple[dict[str, float], np.ndarray]:
-    mesh = tsdf_fuse(
-        depth_m,
-        K,
-        cam_from_world,
-        voxel_length_m=preset.tsdf_voxel_length_m,
-        sdf_trunc_m=preset.tsdf_sdf_trunc_m,
-        depth_trunc_m=preset.tsdf_depth_trunc_m,
-        images=images,
-    )
+    try:
+        mesh = tsdf_fuse(
+            depth_m,
+            K,
+            cam_from_world,
+            voxel_length_m=preset.tsdf_voxel_length_m,
+            sdf_trunc_m=preset.tsdf_sdf_trunc_m,
+            depth_trunc_m=preset.tsdf_depth_trunc_m,
+            images=images,
+            max_blocks=preset.max_tsdf_blocks,
+        )
+    except FusionTooLargeError as exc:
+        logger.warning("%s: %s; scoring it as an empty cloud", mode, exc)
+        notes.append(f"{mode}: fusion refused, scored as empty: {exc}")
+        mesh = TriangleMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
     empty = mesh.is_empty
     if empty:
         logger.warning("%s: the fused TSDF mesh is empty; scoring it as an empty cloud", mode)

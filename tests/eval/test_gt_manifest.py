@@ -78,3 +78,18 @@ def test_manifest_without_gt_is_rejected() -> None:
     bare = dataclasses.replace(m, views=tuple(dataclasses.replace(v, gt=None) for v in m.views))
     with pytest.raises(BadInputError, match="GT poses"):
         ground_truth_from_manifest(bare)
+
+
+def test_scattered_depth_is_refused_instead_of_exhausting_memory(gt) -> None:
+    from selfgeom.eval.recon import estimate_tsdf_blocks
+
+    coherent = estimate_tsdf_blocks(gt.depth, gt.K, gt.cam_from_world, voxel_length_m=0.02, depth_trunc_m=1e4)
+    rng = np.random.default_rng(0)
+    scattered_depth = rng.uniform(0.1, 500.0, size=gt.depth.shape).astype(np.float32)
+    scattered = estimate_tsdf_blocks(scattered_depth, gt.K, gt.cam_from_world, voxel_length_m=0.02, depth_trunc_m=1e4)
+    assert 4 * coherent < scattered, (coherent, scattered)
+    preset = get_preset("synthetic", max_tsdf_blocks=2 * coherent)
+    pred = PredictedScene(cam_from_world=gt.cam_from_world, K=gt.K, depth=scattered_depth)
+    result = evaluate_scene(pred, gt, preset, modes=("recon_posed",))
+    assert result.metrics["recon_posed"]["fscore"] == 0.0
+    assert any("fusion refused" in n for n in result.notes)

@@ -1,0 +1,108 @@
+"""Baseline stage: the frozen VFM's predictions for every view of a scene.
+
+Output: ``<scene>/baseline/predictions.zarr`` (schema ``view_predictions``): z-depth, confidence,
+``K`` (pixels of the model input) and ``cam_from_world`` (OpenCV) per view, at the model's input
+resolution. The key covers the model name, the weights file's fingerprint and the ingested manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from selfgeom.datasets.images import read_image_rgb
+from selfgeom.models.base import VFMOutput
+from selfgeom.pipeline.layout import RunLayout
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.schemas.artifacts import PREDICTIONS, create_view_arrays, open_view_arrays, write_view
+from selfgeom.schemas.config import StageConfig
+from selfgeom.stages.ingest import read_manifest
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["CODE_VERSION", "BaselineConfig", "run_baseline", "read_predictions", "Predictions"]
+
+CODE_VERSION = "baseline-1"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BaselineConfig(StageConfig):
+    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
+    weights: str | None = dataclasses.field(
+        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
+    )
+    device: str = dataclasses.field(default="cpu", metadata={"help": "torch device"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "torch seed for the forward pass"})
+
+
+@dataclasses.dataclass(frozen=True)
+class Predictions:
+    """One prediction set read back: ``cam_from_world (N,4,4)``, ``K (N,3,3)``, ``depth``/``conf (N,h,w)``."""
+
+    image_names: tuple[str, ...]
+    cam_from_world: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray
+    conf: np.ndarray
+
+
+def _weights_path(config: BaselineConfig) -> Path | None:
+    if config.weights is not None:
+        return Path(config.weights)
+    if config.model == "sg-tiny":
+        from selfgeom.models.sg_tiny.adapter import default_weights_path
+
+        return default_weights_path()
+    return None
+
+
+def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> StageResult:
+    """Run the frozen model on all views of the ingested ``scene`` and store its predictions."""
+    from selfgeom.models.registry import get_adapter
+
+    manifest = read_manifest(layout, scene)
+    weights = _weights_path(config)
+    key = make_stage_key(
+        "baseline", CODE_VERSION, config, upstream_keys=[upstream_key(layout, scene, "ingest")],
+        raw_inputs=[] if weights is None else [weights],
+    )
+
+    def write(out: Path) -> dict[str, float]:
+        torch.manual_seed(config.seed)
+        adapter = get_adapter(config.model, weights=weights, device=config.device)
+        images = [read_image_rgb(manifest.resolve(v.image_path), scene=scene) for v in manifest.views]
+        inputs = adapter.preprocess(images)
+        with torch.no_grad():
+            pred: VFMOutput = adapter(inputs)
+        h, w = inputs.input_hw
+        group = create_view_arrays(
+            layout.predictions(scene, "baseline", within=out), PREDICTIONS, len(images), h, w,
+            image_names=manifest.view_names, stage_key=key.digest,
+            extra_attrs={"model": config.model, "input_hw": [h, w]},
+        )
+        for i, name in enumerate(manifest.view_names):
+            write_view(
+                group, i, depth=pred.depth[i].cpu().numpy(), conf=pred.depth_conf[i].cpu().numpy(),
+                K=pred.K[i].double().cpu().numpy(), cam_from_world=pred.cam_from_world[i].double().cpu().numpy(),
+            )
+            logger.debug("scene %s: stored baseline view %s", scene, name)
+        return {}
+
+    return run_stage(layout, scene, "baseline", key, write)
+
+
+def read_predictions(layout: RunLayout, scene: str, stage: str = "baseline") -> Predictions:
+    """A complete prediction set of ``scene`` (``baseline`` or ``predict``)."""
+    group = open_view_arrays(layout.predictions(scene, stage), require_complete=True, spec=PREDICTIONS)
+    views = [group.read_view(i) for i in range(len(group.image_names))]
+    return Predictions(
+        image_names=tuple(group.image_names),
+        cam_from_world=np.stack([v["cam_from_world"] for v in views]),
+        K=np.stack([v["K"] for v in views]),
+        depth=np.stack([v["depth"] for v in views]),
+        conf=np.stack([v["conf"] for v in views]),
+    )
