@@ -1,0 +1,69 @@
+"""The demo's stages on a small synthetic scene: cached, keyed, resumable by deleting an output."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
+from selfgeom.demo import DemoConfig, run_demo_stages
+from selfgeom.eval.tables import read_metrics
+from selfgeom.matching.base import MatcherConfig
+from selfgeom.models.registry import get_adapter
+from selfgeom.models.sg_tiny.adapter import save_weights
+from selfgeom.pipeline.layout import RunLayout
+from selfgeom.stages.baseline import BaselineConfig, read_predictions
+from selfgeom.stages.evaluate import EvaluateConfig
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory) -> Path:
+    cfg = SyntheticSceneConfig.preset("demo", trajectory="walk", n_views=4, width=160, height=120, gt_points=20_000)
+    manifest = load_or_generate(cfg, tmp_path_factory.mktemp("cache"))
+    return Path(manifest.root)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("w") / "sg_tiny_random.safetensors"
+    save_weights(get_adapter("sg-tiny", random_init=True).module, path)
+    return path
+
+
+def _config(work: Path, scene_dir: Path, weights: Path) -> DemoConfig:
+    return DemoConfig(
+        work_dir=str(work),
+        scene_dir=str(scene_dir),
+        baseline=BaselineConfig(weights=str(weights)),
+        matcher=MatcherConfig(max_keypoints=512),
+        evaluate=EvaluateConfig(modes=("pose", "sim3", "depth")),
+    )
+
+
+def test_stages_run_then_skip_then_resume(tmp_path, scene_dir, weights) -> None:
+    cfg = _config(tmp_path / "run", scene_dir, weights)
+    scene, first = run_demo_stages(cfg)
+    assert [name for name, _, _ in first] == ["ingest", "baseline", "match", "evaluate"]
+    assert not any(skipped for _, skipped, _ in first)
+    layout = RunLayout(tmp_path / "run")
+    pred = read_predictions(layout, scene)
+    assert pred.depth.shape[0] == 4 and pred.cam_from_world.shape == (4, 4, 4)
+    rows = read_metrics(layout.metrics(scene))
+    assert {r["mode"] for r in rows} == {"pose", "sim3", "depth"}
+
+    _, second = run_demo_stages(cfg)
+    assert all(skipped for _, skipped, _ in second)
+
+    shutil.rmtree(layout.stage_dir(scene, "match"))
+    _, third = run_demo_stages(cfg)
+    assert [(n, s) for n, s, _ in third] == [("ingest", True), ("baseline", True), ("match", False), ("evaluate", True)]
+
+
+def test_changed_config_recomputes_downstream_only(tmp_path, scene_dir, weights) -> None:
+    cfg = _config(tmp_path / "run", scene_dir, weights)
+    run_demo_stages(cfg)
+    changed = cfg.replace(evaluate=EvaluateConfig(modes=("pose",)))
+    _, log = run_demo_stages(changed)
+    assert [(n, s) for n, s, _ in log] == [("ingest", True), ("baseline", True), ("match", True), ("evaluate", False)]
