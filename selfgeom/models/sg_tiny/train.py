@@ -1,0 +1,792 @@
+"""Train sg-tiny on synthetic clips; deterministic, resumable, and finished by a model card.
+
+``train_tiny(TrainTinyConfig.preset("full"))`` is what ``selfgeom train-tiny --preset full`` runs.
+
+Determinism: one thread (``threads``), the network initialised under ``torch.manual_seed(seed)``,
+every batch drawn from one ``torch.Generator`` seeded with ``seed``; the training pool grows on a
+fixed schedule (``pool_initial`` scenes, then one more every ``pool_growth_every`` steps), so the
+data of step ``s`` depends on ``s`` only, never on how fast a background process rendered it.
+
+Resume: ``run_dir/checkpoint.safetensors`` holds the weights, the AdamW moments and step counts,
+the data generator and torch RNG states, and (in its metadata) the config, the loss history and
+the best validation result. A run restarted with the same trajectory-defining config continues
+bit for bit; another config in the same ``run_dir`` is refused. Only safetensors is used.
+
+Losses (``B`` clips of ``N`` views, targets in the model convention of
+:mod:`selfgeom.models.sg_tiny.model`):
+
+- depth: on valid pixels, the log-depth residual ``r = log d - log d*``; the scale-invariant part
+  ``e = r - mean_clip(r)`` enters VGGT's aleatoric form ``c |e| - alpha log c`` (``c`` the
+  predicted confidence), and ``|mean_clip(r)|`` pins the scene scale (view 0 median depth 1);
+- pose: over all pairs ``i < j`` of the clip, the geodesic angle between predicted and true
+  relative rotations (radians), the L1 error of the relative translation (normalised units) and
+  ``1 - cos`` of its direction;
+- field of view: ``|log(fx/W) - log(fx*/W)|``;
+- correspondence: cross-entropy of each view's patch-to-reference match logits against the GT
+  match of the patch centre (:func:`~selfgeom.models.sg_tiny.data.ref_patch_labels`).
+
+Validation (checkpoint selection) uses ``VAL_SEEDS``; the model card's held-out numbers use
+``TEST_SEEDS`` and the real scenes, evaluated once at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import multiprocessing
+import os
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, safe_open, save_file
+
+from selfgeom.errors import ArtifactError, BadInputError, ConfigError
+from selfgeom.eval.pose import evaluate_poses, mean_over_scenes
+from selfgeom.eval.scene import GroundTruthScene, PredictedScene, evaluate_scene
+from selfgeom.geometry.camera import invert_pose
+from selfgeom.models.base import resolve_target_modules
+from selfgeom.models.sg_tiny.adapter import SGTinyAdapter, save_weights
+from selfgeom.models.sg_tiny.data import (
+    FOV_RANGE_DEG,
+    TEST_SEEDS,
+    TRAIN_SEEDS,
+    VAL_SEEDS,
+    Clip,
+    PoolScene,
+    load_pool,
+    load_pool_scene,
+    make_batch,
+    make_clip,
+    scene_config,
+)
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, SGTinyPrediction, intrinsics_from_focal
+from selfgeom.schemas.config import StageConfig
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "CHECKPOINT_FILE",
+    "TrainTinyConfig",
+    "evaluate_heldout",
+    "evaluate_real_scenes",
+    "sg_tiny_losses",
+    "train_tiny",
+]
+
+CHECKPOINT_FILE = "checkpoint.safetensors"
+BEST_FILE = "best.safetensors"
+REAL_SCENES: tuple[tuple[str, str], ...] = (("strecha", "fountain-P11"), ("middlebury", "templeSparseRing"))
+"""(loader kind, directory under ``real_data_dir``) of the real scenes the model card reports."""
+
+_NOT_TRAJECTORY = (
+    "device",
+    "run_dir",
+    "out_dir",
+    "real_data_dir",
+    "stop_at_step",
+    "max_wall_minutes",
+    "cache_warmer",
+    "pool_dir",
+)
+"""Fields that do not change the training trajectory (a resumed run may change them)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainTinyConfig(StageConfig):
+    """Training of sg-tiny. ``full`` made the shipped weights; ``smoke`` is a seconds-long check."""
+
+    PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
+        "full": {},
+        "smoke": {
+            "model": {
+                "dim": 32,
+                "depth": 1,
+                "heads": 2,
+                "n_registers": 1,
+                "stem_channels": (8, 16, 16),
+                "decoder_out": 8,
+            },
+            "run_dir": "runs/train-tiny-smoke",
+            "out_dir": "runs/train-tiny-smoke/export",
+            "real_data_dir": "",
+            "n_train_scenes": 2,
+            "pool_initial": 2,
+            "scene_views": 8,
+            "n_val_scenes": 1,
+            "n_test_scenes": 1,
+            "eval_views": 4,
+            "steps": 8,
+            "warmup_steps": 2,
+            "batch_views": 8,
+            "n_views_choices": (3, 4),
+            "val_every": 4,
+            "checkpoint_every": 4,
+            "cache_warmer": False,
+            "lr": 2e-3,
+        },
+    }
+
+    model: SGTinyConfig = dataclasses.field(default_factory=SGTinyConfig)
+    seed: int = 0
+    threads: int = 1
+    device: str = "cpu"
+    """Where the network trains (``cuda`` on a GPU machine; batches are drawn on the CPU). Results
+    are deterministic per device, but CPU and GPU runs differ numerically."""
+    run_dir: str = "runs/train-tiny"
+    """Checkpoints, best weights and logs (resumable)."""
+    pool_dir: str = "runs/sg-tiny-pool"
+    """Cache of rendered scenes (shared between runs; keyed by scene config)."""
+    out_dir: str = "data/sg_tiny"
+    """Where the best weights and the model card are exported when training ends."""
+    real_data_dir: str = "../shared/data/real"
+    """Real scenes for the model card (skipped when absent; empty string: skip)."""
+    n_train_scenes: int = 320
+    """Training scenes: generator seeds ``TRAIN_SEEDS[:n_train_scenes]``."""
+    pool_initial: int = 64
+    pool_growth_every: int = 3
+    cache_warmer: bool = True
+    """Render upcoming pool scenes in a background process (changes speed only, never results)."""
+    scene_views: int = 24
+    n_val_scenes: int = 16
+    n_test_scenes: int = 32
+    eval_views: int = 8
+    """Held-out clips: the first ``eval_views`` views of each scene's trajectory, in order."""
+    steps: int = 900
+    batch_views: int = 24
+    """Views per step; a step with clips of ``N`` views has ``batch_views // N`` clips."""
+    n_views_choices: tuple[int, ...] = (3, 4, 5, 6)
+    max_stride: int = 2
+    photometric: float = 0.1
+    lr: float = 8e-4
+    weight_decay: float = 0.05
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0
+    w_depth: float = 1.0
+    w_scale: float = 0.5
+    w_rot: float = 1.0
+    w_trans: float = 1.0
+    w_dir: float = 0.5
+    w_fov: float = 1.0
+    w_match: float = 0.2
+    conf_alpha: float = 0.1
+    val_every: int = 100
+    checkpoint_every: int = 100
+    target_val_auc30: float | None = None
+    """Stop early (deterministically) once the validation AUC@30 reaches this."""
+    stop_at_step: int | None = None
+    """Checkpoint and return after this step of this invocation (for chunked runs); no export."""
+    max_wall_minutes: float | None = None
+    """Checkpoint and return once this much wall time has passed in this invocation; no export."""
+
+    def validate(self) -> None:
+        def need(ok: bool, message: str) -> None:
+            if not ok:
+                raise ConfigError(f"TrainTinyConfig: {message}")
+
+        need(1 <= self.n_train_scenes <= len(TRAIN_SEEDS), f"n_train_scenes must be in [1, {len(TRAIN_SEEDS)}]")
+        need(1 <= self.pool_initial <= self.n_train_scenes, "pool_initial must be in [1, n_train_scenes]")
+        need(
+            self.pool_growth_every >= 1 and self.steps >= 1 and self.threads >= 1,
+            "steps, threads, pool_growth_every >= 1",
+        )
+        need(1 <= self.n_val_scenes <= len(VAL_SEEDS), f"n_val_scenes must be in [1, {len(VAL_SEEDS)}]")
+        need(1 <= self.n_test_scenes <= len(TEST_SEEDS), "n_test_scenes out of range")
+        need(bool(self.n_views_choices) and min(self.n_views_choices) >= 2, "n_views_choices must be >= 2")
+        need(max(self.n_views_choices) <= self.batch_views, "batch_views must hold at least one clip")
+        need(
+            max(self.n_views_choices) <= self.scene_views and 2 <= self.eval_views <= self.scene_views,
+            "clips must fit in scene_views",
+        )
+        need(self.max_stride >= 1 and 0 <= self.warmup_steps < self.steps, "max_stride >= 1, warmup_steps < steps")
+        need(self.lr > 0 and 0 < self.min_lr_ratio <= 1 and self.grad_clip > 0, "lr, min_lr_ratio, grad_clip")
+        need(self.val_every >= 1 and self.checkpoint_every >= 1, "val_every and checkpoint_every >= 1")
+
+    def trajectory_key(self) -> str:
+        """Canonical JSON of the fields that determine the trained weights."""
+        data = {k: v for k, v in self.to_dict().items() if k not in _NOT_TRAJECTORY}
+        return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+    def pool_size(self, step: int) -> int:
+        """Training scenes in the pool at ``step`` (0-based)."""
+        return min(self.n_train_scenes, self.pool_initial + step // self.pool_growth_every)
+
+    def lr_at(self, step: int) -> float:
+        """Linear warm-up, then cosine decay to ``min_lr_ratio * lr``."""
+        if step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        progress = (step - self.warmup_steps) / max(1, self.steps - self.warmup_steps)
+        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+# ----------------------------------------------------------------------------------------- losses
+
+
+def _pair_indices(n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    i, j = torch.triu_indices(n, n, offset=1, device=device)
+    return i, j
+
+
+def _relative(T: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+    """``cam_j_from_cam_i = T_j T_i^-1`` for pairs ``(i, j)``: ``(B, P, 4, 4)``."""
+    return T[:, j] @ invert_pose(T[:, i])
+
+
+def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) -> dict[str, torch.Tensor]:
+    """Loss terms and their weighted ``total`` (see the module docstring)."""
+    valid = batch.valid
+    count = valid.sum(dim=(1, 2, 3)).clamp_min(1)
+    r = torch.where(valid, torch.log(pred.depth) - torch.log(batch.depth.clamp_min(1e-6)), torch.zeros_like(pred.depth))
+    shift = r.sum(dim=(1, 2, 3)) / count
+    e = (r - shift[:, None, None, None]).abs()
+    conf = pred.depth_conf
+    aleatoric = torch.where(valid, conf * e - cfg.conf_alpha * torch.log(conf), torch.zeros_like(e))
+    depth = (aleatoric.sum(dim=(1, 2, 3)) / count).mean()
+    scale = shift.abs().mean()
+
+    n = batch.cam_from_world.shape[1]
+    i, j = _pair_indices(n, batch.cam_from_world.device)
+    rel_p = _relative(pred.cam_from_world, i, j)
+    rel_g = _relative(batch.cam_from_world, i, j)
+    chord = torch.sqrt(((rel_p[..., :3, :3] - rel_g[..., :3, :3]) ** 2).sum(dim=(-1, -2)) + 1e-8)
+    rot = (2 * torch.asin((chord / (2 * math.sqrt(2))).clamp(max=1 - 1e-6))).mean()
+    t_p, t_g = rel_p[..., :3, 3], rel_g[..., :3, 3]
+    trans = (t_p - t_g).abs().sum(-1).mean()
+    cos = (t_p * t_g).sum(-1) / (t_p.norm(dim=-1) * t_g.norm(dim=-1) + 1e-6)
+    direction = (1 - cos).mean()
+    fov = (torch.log(pred.focal_over_width) - torch.log(batch.focal_over_width)).abs().mean()
+    labels = batch.ref_patch[:, 1:]
+    logits = pred.match_logits[:, 1:]
+    match = (
+        torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=-1)
+        if bool((labels >= 0).any())
+        else logits.sum() * 0.0
+    )
+    total = (
+        cfg.w_depth * depth
+        + cfg.w_scale * scale
+        + cfg.w_rot * rot
+        + cfg.w_trans * trans
+        + cfg.w_dir * direction
+        + cfg.w_fov * fov
+        + cfg.w_match * match
+    )
+    return {
+        "total": total,
+        "depth": depth,
+        "scale": scale,
+        "rot": rot,
+        "trans": trans,
+        "dir": direction,
+        "fov": fov,
+        "match": match,
+    }
+
+
+# ------------------------------------------------------------------------------------- evaluation
+
+
+def heldout_clips(scenes: Sequence[PoolScene], n_views: int, patch_size: int) -> list[Clip]:
+    """One clip per scene: its first ``n_views`` trajectory views, in order."""
+    return [make_clip(s, torch.arange(n_views), patch_size) for s in scenes]
+
+
+@torch.no_grad()
+def evaluate_heldout(model: SGTiny, clips: Sequence[Clip]) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """DA3-protocol pose AUC and Sim(3)-scaled depth AbsRel per clip, and their unweighted mean.
+
+    Per-scene keys: ``auc01 .. auc30``, ``abs_rel``, ``delta_1_25``, ``abs_rel_median_scaled``,
+    ``focal_rel_err`` (|fx - fx*| / fx*). A degenerate Sim(3) leaves the depth keys out.
+    """
+    was_training = model.training
+    model.eval()
+    per_scene = []
+    for clip in clips:
+        device = next(model.parameters()).device
+        out = model(clip.images.to(device))
+        pred = SGTinyPrediction(**{f.name: getattr(out, f.name).detach().cpu() for f in dataclasses.fields(out)})
+        h, w = clip.images.shape[-2:]
+        K_pred = intrinsics_from_focal(pred.focal_over_width[0], h, w).double().numpy()
+        K_gt = intrinsics_from_focal(clip.focal_over_width[0].double(), h, w).numpy()
+        result = evaluate_scene(
+            PredictedScene(
+                cam_from_world=pred.cam_from_world[0].double().numpy(), K=K_pred, depth=pred.depth[0].double().numpy()
+            ),
+            GroundTruthScene(
+                cam_from_world=clip.cam_from_world[0].double().numpy(),
+                K=K_gt,
+                image_hw=(h, w),
+                depth=clip.depth[0].double().numpy(),
+                valid=clip.valid[0].numpy(),
+            ),
+            "synthetic",
+            modes=("pose", "depth"),
+        )
+        m = dict(result.metrics["pose"])
+        if "depth" in result.metrics:
+            d = result.metrics["depth"]
+            m.update(abs_rel=d["abs_rel"], delta_1_25=d["delta_1_25"], abs_rel_median_scaled=d["abs_rel_median_scaled"])
+        m["focal_rel_err"] = float(
+            ((pred.focal_over_width[0] - clip.focal_over_width[0]).abs() / clip.focal_over_width[0]).mean()
+        )
+        per_scene.append(m)
+    model.train(was_training)
+    return mean_over_scenes(per_scene), per_scene
+
+
+@torch.no_grad()
+def evaluate_real_scenes(adapter: SGTinyAdapter, real_data_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """Pose AUC (DA3 protocol) and focal error on each of :data:`REAL_SCENES` present under ``real_data_dir``.
+
+    The real scenes ship no GT depth, so no depth metric is computed. Missing scenes are
+    reported as ``{"skipped": reason}``.
+    """
+    from selfgeom.datasets.images import read_image_rgb
+    from selfgeom.datasets.registry import load_scene
+
+    out: dict[str, dict[str, Any]] = {}
+    for kind, name in REAL_SCENES:
+        root = Path(real_data_dir) / name if real_data_dir else None
+        if root is None or not root.is_dir():
+            out[name] = {"skipped": f"{root} not found"}
+            continue
+        manifest = load_scene(kind, root, max_frames=None)
+        images, gt_poses, gt_focal = [], [], []
+        for v in manifest.views:
+            images.append(read_image_rgb(manifest.resolve(v.image_path), scene=manifest.scene_id))
+            if v.gt is None or v.gt.cam_from_world is None or v.gt.K is None:
+                raise BadInputError(f"view {v.name} has no GT camera", scene=manifest.scene_id)
+            gt_poses.append(np.array(v.gt.cam_from_world, dtype=np.float64))
+            gt_focal.append(v.gt.K[0][0] / v.width)
+        inputs = adapter.preprocess(images)
+        pred = adapter(inputs)
+        pose = evaluate_poses(pred.cam_from_world.double(), np.stack(gt_poses))
+        f_pred = pred.K[:, 0, 0].double() / inputs.input_hw[1]
+        f_gt = torch.tensor(gt_focal, dtype=torch.float64)
+        out[name] = {
+            **pose.auc,
+            "n_views": len(images),
+            "input_hw": list(inputs.input_hw),
+            "focal_rel_err": float(((f_pred - f_gt).abs() / f_gt).mean()),
+        }
+    return out
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+
+
+def _save_checkpoint(
+    path: Path, model: SGTiny, opt: torch.optim.AdamW, gen: torch.Generator, meta: dict[str, Any]
+) -> None:
+    tensors: dict[str, torch.Tensor] = {
+        f"model.{k}": v.detach().cpu().clone().contiguous() for k, v in model.state_dict().items()
+    }
+    params = list(model.parameters())
+    for idx, p in enumerate(params):
+        state = opt.state.get(p, {})
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            if key in state:
+                tensors[f"optim.{idx}.{key}"] = state[key].detach().cpu().clone().contiguous()
+    tensors["rng.data"] = gen.get_state()
+    tensors["rng.torch"] = torch.get_rng_state()
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex}-{path.name}")
+    save_file(tensors, str(tmp), metadata={"meta": json.dumps(meta, sort_keys=True)})
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, model: SGTiny, opt: torch.optim.AdamW, gen: torch.Generator) -> dict[str, Any]:
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads((f.metadata() or {})["meta"])
+    t = load_file(str(path))
+    model.load_state_dict({k[len("model.") :]: v for k, v in t.items() if k.startswith("model.")}, strict=True)
+    for idx, p in enumerate(model.parameters()):
+        # AdamW keeps its moments beside the parameter and its step count on the CPU
+        state = {
+            key: t[f"optim.{idx}.{key}"].to(p.device if key != "step" else "cpu")
+            for key in ("exp_avg", "exp_avg_sq", "step")
+            if f"optim.{idx}.{key}" in t
+        }
+        if state:
+            opt.state[p] = state
+    gen.set_state(t["rng.data"])
+    torch.set_rng_state(t["rng.torch"])
+    return meta
+
+
+def _warm_pool(seeds: list[int], pool_dir: str, width: int, height: int, n_views: int) -> None:
+    """Background renderer (a separate, niced process): fills the cache ahead of the trainer."""
+    os.nice(10)
+    torch.set_num_threads(1)
+    for seed in seeds:
+        load_pool_scene(seed, pool_dir, width=width, height=height, n_views=n_views)
+
+
+# --------------------------------------------------------------------------------------- training
+
+
+def _param_count(model: torch.nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def train_tiny(config: TrainTinyConfig) -> Path:
+    """Train (or resume) sg-tiny, export the best weights and write the model card.
+
+    Returns:
+        ``out_dir/sg_tiny.safetensors`` when training finished; the checkpoint path when it
+        stopped early because of ``stop_at_step`` or ``max_wall_minutes`` (rerun to continue).
+
+    Raises:
+        ArtifactError: ``run_dir`` holds a checkpoint of another trajectory-defining config.
+    """
+    cfg = config
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    t_start = time.monotonic()
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mc = cfg.model
+    shape = {"width": mc.image_width, "height": mc.image_height, "n_views": cfg.scene_views}
+    train_seeds = list(TRAIN_SEEDS[: cfg.n_train_scenes])
+
+    warmer = None
+    if cfg.cache_warmer and cfg.n_train_scenes > cfg.pool_initial:
+        ctx = multiprocessing.get_context("spawn")
+        later = train_seeds[cfg.pool_initial :] + list(TEST_SEEDS[: cfg.n_test_scenes])
+        warmer = ctx.Process(
+            target=_warm_pool, args=(later, cfg.pool_dir, mc.image_width, mc.image_height, cfg.scene_views), daemon=True
+        )
+        warmer.start()
+    try:
+        return _train(cfg, run_dir, shape, train_seeds, t_start)
+    finally:
+        torch.set_num_threads(threads_before)
+        if warmer is not None and warmer.is_alive():
+            warmer.terminate()
+            warmer.join(timeout=10)
+
+
+def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_seeds: list[int], t_start: float) -> Path:
+    val_clips = heldout_clips(
+        load_pool(list(VAL_SEEDS[: cfg.n_val_scenes]), cfg.pool_dir, **shape), cfg.eval_views, cfg.model.patch_size
+    )
+    pool = load_pool(train_seeds[: cfg.pool_initial], cfg.pool_dir, **shape)
+
+    torch.manual_seed(cfg.seed)
+    model = SGTiny(cfg.model).to(torch.device(cfg.device))
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    ckpt = run_dir / CHECKPOINT_FILE
+    meta: dict[str, Any] = {
+        "trajectory_key": cfg.trajectory_key(),
+        "step": 0,
+        "wall_s": 0.0,
+        "history": [],
+        "val": [],
+        "best": None,
+        "done": False,
+    }
+    if ckpt.is_file():
+        old = _load_checkpoint(ckpt, model, opt, gen)
+        if old.get("trajectory_key") != cfg.trajectory_key():
+            raise ArtifactError(f"{ckpt} was written by another training config; use another run_dir or delete it")
+        meta = old
+        logger.info("resuming sg-tiny training at step %d", meta["step"])
+    step_origin_wall = float(meta["wall_s"])
+    t_invocation = time.monotonic()
+
+    def wall() -> float:
+        return step_origin_wall + time.monotonic() - t_invocation
+
+    def validate(step: int) -> None:
+        mean, _ = evaluate_heldout(model, val_clips)
+        entry = {"step": step, **{k: mean[k] for k in ("auc03", "auc30", "abs_rel", "focal_rel_err") if k in mean}}
+        meta["val"].append(entry)
+        logger.info("step %d validation %s", step, entry)
+        if meta["best"] is None or entry["auc30"] > meta["best"]["auc30"]:
+            meta["best"] = entry
+            save_weights(model, run_dir / BEST_FILE, extra_metadata={"step": str(step)})
+        if cfg.target_val_auc30 is not None and entry["auc30"] >= cfg.target_val_auc30:
+            meta["done"] = True
+
+    step = int(meta["step"])
+    stopped = False
+    while step < cfg.steps and not meta["done"]:
+        while len(pool) < cfg.pool_size(step):
+            pool.append(load_pool_scene(train_seeds[len(pool)], cfg.pool_dir, **shape))
+        n_views = cfg.n_views_choices[int(torch.randint(len(cfg.n_views_choices), (1,), generator=gen))]
+        batch = make_batch(
+            pool,
+            gen,
+            batch_size=cfg.batch_views // n_views,
+            n_views=n_views,
+            max_stride=cfg.max_stride,
+            photometric=cfg.photometric,
+            patch_size=cfg.model.patch_size,
+        )
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr_at(step)
+        if cfg.device != "cpu":
+            batch = Clip(**{f.name: getattr(batch, f.name).to(cfg.device) for f in dataclasses.fields(Clip)})
+        losses = sg_tiny_losses(model(batch.images), batch, cfg)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        meta["history"].append(
+            {"step": step, **{k: float(v.detach()) for k, v in losses.items()}, "grad_norm": float(grad_norm)}
+        )
+        if step % 10 == 0:
+            logger.info(
+                "step %d/%d %s (%.0f s)",
+                step,
+                cfg.steps,
+                " ".join(f"{k}={float(v.detach()):.4f}" for k, v in losses.items()),
+                wall(),
+            )
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            validate(step)
+        meta["step"] = step
+        invocation_over = (cfg.stop_at_step is not None and step >= cfg.stop_at_step) or (
+            cfg.max_wall_minutes is not None and time.monotonic() - t_invocation > 60 * cfg.max_wall_minutes
+        )
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps or meta["done"] or invocation_over:
+            meta["wall_s"] = wall()
+            _save_checkpoint(run_dir / CHECKPOINT_FILE, model, opt, gen, meta)
+        if invocation_over and step < cfg.steps and not meta["done"]:
+            stopped = True
+            break
+    if stopped:
+        logger.info("sg-tiny training paused at step %d; rerun to continue", step)
+        return run_dir / CHECKPOINT_FILE
+    if meta["best"] is None:
+        validate(step)
+    return write_model_card(
+        cfg,
+        meta,
+        run_dir / BEST_FILE,
+        n_params=_param_count(model),
+        train_seeds=train_seeds,
+        elapsed_s=time.monotonic() - t_start,
+    )
+
+
+# ------------------------------------------------------------------------------------- model card
+
+_CARD_METRICS = ("auc03", "auc30", "abs_rel", "abs_rel_median_scaled", "delta_1_25", "focal_rel_err")
+
+
+def _smooth(values: np.ndarray, window: int) -> np.ndarray:
+    if len(values) < window:
+        return values
+    kernel = np.ones(window) / window
+    return np.convolve(values, kernel, mode="valid")
+
+
+def _plot_curves(meta: dict[str, Any], path: Path) -> None:
+    """Training loss terms (moving average) and validation metrics against the step."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4))
+    FigureCanvasAgg(fig)
+    ax_loss, ax_val = fig.subplots(1, 2)
+    hist = meta["history"]
+    steps = np.array([h["step"] for h in hist])
+    window = max(1, min(25, len(hist) // 10))
+    for key in ("total", "depth", "rot", "trans", "dir", "fov", "match"):
+        values = _smooth(np.array([h[key] for h in hist]), window)
+        ax_loss.plot(steps[len(steps) - len(values) :], values, label=key)
+    ax_loss.set_yscale("log")
+    ax_loss.set_xlabel("step")
+    ax_loss.set_title(f"training losses (moving average of {window})")
+    ax_loss.legend(fontsize=8)
+    val = meta["val"]
+    vsteps = [v["step"] for v in val]
+    for key in ("auc30", "auc03"):
+        ax_val.plot(vsteps, [v.get(key, float("nan")) for v in val], marker="o", label=key)
+    ax_val.set_xlabel("step")
+    ax_val.set_ylabel("pose AUC")
+    ax_val.set_title("validation (VAL_SEEDS)")
+    ax_val.legend(fontsize=8, loc="upper left")
+    ax_depth = ax_val.twinx()
+    ax_depth.plot(
+        vsteps, [v.get("abs_rel", float("nan")) for v in val], marker="s", color="tab:green", label="abs_rel (Sim(3))"
+    )
+    ax_depth.set_yscale("log")
+    ax_depth.set_ylabel("depth AbsRel")
+    ax_depth.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(str(path), dpi=90)
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def _markdown(card: dict[str, Any]) -> str:
+    tr, syn, base = card["training"], card["heldout_synthetic"], card["heldout_synthetic_random_init"]
+    lines = [
+        "# sg-tiny model card",
+        "",
+        "selfgeom's own small multi-view geometry model (VGGT-style: camera token per view, alternating",
+        "frame / global attention with fused `qkv` linears, depth + confidence head, camera head).",
+        "Trained only on procedural synthetic scenes; a real but imperfect model meant as the CPU default",
+        "and as the starting point for test-time adaptation.",
+        "",
+        "## Architecture",
+        "",
+        f"- parameters: {card['n_params']:,}; weights `sg_tiny.safetensors` (float32, {card['weights_bytes']:,} bytes)",
+        f"- config: `{json.dumps(card['architecture'], sort_keys=True)}`",
+        f"- input rule: {card['input_rule']}",
+        f"- LoRA targets: `{card['qkv_target_regex']}` ({card['n_qkv']} modules)",
+        f"- conventions: {card['conventions']}",
+        "",
+        "## Training",
+        "",
+        f"- command: `{tr['command']}`",
+        f"- steps: {tr['steps_done']} of {tr['steps']} (best validation checkpoint: step {tr['best_step']})",
+        (
+            f"- wall time: {tr['wall_s'] / 60:.1f} min of training on {tr['threads']} CPU thread(s)"
+            f" (+{tr['card_s']:.0f} s model card)"
+        ),
+        f"- data: {tr['data']}",
+        f"- losses: {tr['losses']}",
+        "- curves: `curves.png`",
+        "",
+        "## Held-out synthetic scenes",
+        "",
+        f"{syn['description']}",
+        "",
+        "| model | " + " | ".join(_CARD_METRICS) + " |",
+        "|---|" + "---|" * len(_CARD_METRICS),
+        "| sg-tiny | " + " | ".join(_fmt(syn["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
+        "| random init | " + " | ".join(_fmt(base["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
+        "",
+        "`abs_rel` is scaled by the Sim(3) of the pose alignment (DA3 protocol); `abs_rel_median_scaled`",
+        "uses one median scale per view. Per-scene values are in `model_card.json`.",
+        "",
+        "## Real scenes",
+        "",
+        "Pose AUC (DA3 protocol) over all views of each scene; these scenes ship no GT depth.",
+        "",
+        "| scene | views | input | auc03 | auc30 | focal_rel_err |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, m in card["real"].items():
+        if "skipped" in m:
+            lines.append(f"| {name} | skipped: {m['skipped']} | | | | |")
+        else:
+            lines.append(
+                f"| {name} | {m['n_views']} | {m['input_hw'][1]}x{m['input_hw'][0]} | {_fmt(m['auc03'])} "
+                f"| {_fmt(m['auc30'])} | {_fmt(m['focal_rel_err'])} |"
+            )
+    lines += ["", "## Limits", "", *[f"- {x}" for x in card["limits"]], ""]
+    return "\n".join(lines)
+
+
+def write_model_card(
+    cfg: TrainTinyConfig,
+    meta: dict[str, Any],
+    best_path: Path,
+    *,
+    n_params: int,
+    train_seeds: list[int],
+    elapsed_s: float,
+) -> Path:
+    """Export the best weights to ``out_dir`` and write ``model_card.{json,md}`` and ``curves.png``.
+
+    Held-out metrics: ``TEST_SEEDS[:n_test_scenes]`` (first ``eval_views`` views each) for the
+    trained and a randomly initialised network, plus the real scenes found under ``real_data_dir``.
+    """
+    t0 = time.monotonic()
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    adapter = SGTinyAdapter(weights=best_path)
+    shape = {"width": cfg.model.image_width, "height": cfg.model.image_height, "n_views": cfg.scene_views}
+    test_seeds = list(TEST_SEEDS[: cfg.n_test_scenes])
+    test_clips = heldout_clips(load_pool(test_seeds, cfg.pool_dir, **shape), cfg.eval_views, cfg.model.patch_size)
+    mean, per_scene = evaluate_heldout(adapter.model, test_clips)
+    base_mean, _ = evaluate_heldout(SGTinyAdapter(cfg.model, random_init=True, seed=cfg.seed + 1).model, test_clips)
+    real = evaluate_real_scenes(adapter, cfg.real_data_dir)
+
+    weights = out_dir / "sg_tiny.safetensors"
+    save_weights(
+        adapter.model, weights, extra_metadata={"train_step": str(meta["best"]["step"]), "train_config": cfg.to_json()}
+    )
+    _plot_curves(meta, out_dir / "curves.png")
+    kinds = {}
+    for seed in test_seeds:
+        c = scene_config(seed, **shape)
+        kinds[f"{c.kind}-{c.trajectory}"] = kinds.get(f"{c.kind}-{c.trajectory}", 0) + 1
+    card = {
+        "model": "sg-tiny",
+        "n_params": n_params,
+        "weights_bytes": weights.stat().st_size,
+        "architecture": cfg.model.to_dict(),
+        "input_rule": dataclasses.asdict(adapter.input_rule),
+        "qkv_target_regex": adapter.qkv_target_regex,
+        "n_qkv": len(resolve_target_modules(adapter.module, adapter.qkv_target_regex)),
+        "conventions": (
+            "cam_from_world OpenCV, world = view 0 (identity); lengths in units of view 0's median "
+            "depth; K from the predicted fx/W with square pixels of the original image and the principal "
+            "point at ((w-1)/2, (h-1)/2) (centre-origin pixels); depth = z-depth; confidence = 1 + exp(.)"
+        ),
+        "training": {
+            "command": "selfgeom train-tiny --preset full"
+            if cfg == TrainTinyConfig.preset("full")
+            else "train_tiny(config)",
+            "config": cfg.to_dict(),
+            "steps": cfg.steps,
+            "steps_done": meta["step"],
+            "best_step": meta["best"]["step"],
+            "best_val": meta["best"],
+            "wall_s": meta["wall_s"],
+            "threads": cfg.threads,
+            "card_s": 0.0,
+            "data": (
+                f"{len(train_seeds)} synthetic scenes, generator seeds {train_seeds[0]}..{train_seeds[-1]} "
+                f"(TRAIN_SEEDS), {cfg.scene_views} views at {cfg.model.image_width}x{cfg.model.image_height}, "
+                f"indoor/outdoor x walk/orbit, FoV {FOV_RANGE_DEG[0]:g}-{FOV_RANGE_DEG[1]:g} deg; clips of "
+                f"{list(cfg.n_views_choices)} views, stride <= {cfg.max_stride}, random view order; validation "
+                f"seeds {VAL_SEEDS.start}..{VAL_SEEDS.start + cfg.n_val_scenes - 1}"
+            ),
+            "losses": (
+                "confidence-weighted scale-invariant log-depth L1 + scene-scale term, pairwise relative "
+                "rotation geodesic + translation L1 + direction (1-cos), log focal L1; AdamW with warm-up "
+                "and cosine decay"
+            ),
+            "val_curve": meta["val"],
+        },
+        "heldout_synthetic": {
+            "description": (
+                f"{len(test_seeds)} held-out scenes (TEST_SEEDS {test_seeds[0]}..{test_seeds[-1]}, "
+                f"never used in training or checkpoint selection; {dict(sorted(kinds.items()))}), "
+                f"first {cfg.eval_views} trajectory views of each, in order; metrics averaged over scenes."
+            ),
+            "mean": mean,
+            "per_scene": [{"seed": s, **m} for s, m in zip(test_seeds, per_scene, strict=True)],
+        },
+        "heldout_synthetic_random_init": {"mean": base_mean},
+        "real": real,
+        "limits": [
+            "trained on synthetic rooms and streets only; real-image accuracy is far lower (see the real-scene table)",
+            f"focal lengths outside a {FOV_RANGE_DEG[0]:g}-{FOV_RANGE_DEG[1]:g} degree horizontal FoV were never seen",
+            "look-around (pure rotation) trajectories were not trained on",
+            "input 128 px long side: fine structure below ~2 px at that scale is not resolved",
+        ],
+    }
+    card["training"]["card_s"] = time.monotonic() - t0
+    card["training"]["elapsed_s_this_invocation"] = elapsed_s + card["training"]["card_s"]
+    (out_dir / "model_card.json").write_text(json.dumps(card, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    (out_dir / "model_card.md").write_text(_markdown(card), encoding="utf-8")
+    logger.info("sg-tiny exported to %s (held-out auc30 %.3f)", weights, mean.get("auc30", float("nan")))
+    return weights

@@ -1,0 +1,369 @@
+"""sg-tiny: forward conventions, LoRA targets, determinism, strict loading, shipped quality, training."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, safe_open, save_file
+
+from selfgeom.datasets.gt_depth import read_gt_depth
+from selfgeom.datasets.images import read_image_rgb
+from selfgeom.datasets.registry import load_scene
+from selfgeom.errors import ArtifactError, BadInputError, ConfigError
+from selfgeom.eval.scene import GroundTruthScene, PredictedScene, evaluate_scene
+from selfgeom.geometry.epipolar import reproject_pixels
+from selfgeom.models.base import ModelInput, VFMAdapter, resolve_target_modules
+from selfgeom.models.sg_tiny.adapter import SGTinyAdapter, default_weights_path, save_weights
+from selfgeom.models.sg_tiny.data import (
+    HELDOUT_SEEDS,
+    TEST_SEEDS,
+    TRAIN_SEEDS,
+    VAL_SEEDS,
+    load_pool_scene,
+    make_batch,
+    make_clip,
+    scene_config,
+)
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig
+from selfgeom.models.sg_tiny.train import CHECKPOINT_FILE, TrainTinyConfig, sg_tiny_losses, train_tiny
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE_SCENE = REPO / "data" / "sample_scene"
+SHIPPED = default_weights_path()
+MICRO = SGTinyConfig.preset("micro")
+
+
+def _images(n: int, h: int, w: int, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randint(0, 256, (h, w, 3), generator=g, dtype=torch.uint8) for _ in range(n)]
+
+
+def _micro_adapter(seed: int = 0) -> SGTinyAdapter:
+    return SGTinyAdapter(MICRO, random_init=True, seed=seed)
+
+
+# ------------------------------------------------------------------------------ forward contract
+
+
+def test_forward_shapes_and_conventions() -> None:
+    adapter = _micro_adapter()
+    assert isinstance(adapter, VFMAdapter) and adapter.name == "sg-tiny" and adapter.reference_view_is_first
+    inputs = adapter.preprocess(_images(3, 120, 160))
+    assert inputs.input_hw == (96, 128) and tuple(inputs.images.shape) == (1, 3, 3, 96, 128)
+    assert 0.0 <= float(inputs.images.min()) and float(inputs.images.max()) <= 1.0
+    out = adapter(inputs)
+    assert tuple(out.cam_from_world.shape) == (3, 4, 4) and tuple(out.K.shape) == (3, 3, 3)
+    assert tuple(out.depth.shape) == (3, 96, 128) and tuple(out.depth_conf.shape) == (3, 96, 128)
+    assert torch.equal(out.cam_from_world[0], torch.eye(4))
+    R = out.cam_from_world[:, :3, :3]
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand(3, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(3), atol=1e-5)
+    assert torch.equal(out.cam_from_world[:, 3], torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(3, 4))
+    assert bool((out.K[:, 0, 0] > 0).all()) and torch.allclose(out.K[:, 1, 1], out.K[:, 0, 0])
+    assert torch.allclose(out.K[:, 0, 2], torch.full((3,), 63.5)) and torch.allclose(
+        out.K[:, 1, 2], torch.full((3,), 47.5)
+    )
+    assert bool((out.depth > 0).all()) and bool((out.depth_conf > 0).all())
+
+
+def test_input_rule_and_anisotropic_resize_focal() -> None:
+    adapter = _micro_adapter()
+    assert adapter.preprocess(_images(1, 2048 // 16, 3072 // 16)).input_hw == (80, 128)  # 85.3 -> 80
+    assert adapter.preprocess(_images(1, 160, 120)).input_hw == (128, 96)
+    inputs = adapter.preprocess(_images(2, 2048 // 16, 3072 // 16))
+    out = adapter(inputs)
+    # square pixels in the original image: fy / fx = (80 / 128) / (128 / 192)
+    ratio = (80 / 128) / (128 / 192)
+    assert torch.allclose(out.K[:, 1, 1] / out.K[:, 0, 0], torch.full((2,), ratio), rtol=1e-6)
+    assert torch.allclose(out.K[:, 0, 2], torch.full((2,), 63.5)) and torch.allclose(
+        out.K[:, 1, 2], torch.full((2,), 39.5)
+    )
+
+
+def test_qkv_targets_and_gradients_reach_them() -> None:
+    adapter = _micro_adapter()
+    names = resolve_target_modules(adapter.module, adapter.qkv_target_regex)
+    depth = MICRO.depth
+    assert sorted(names) == sorted(
+        [f"frame_blocks.{i}.attn.qkv" for i in range(depth)] + [f"global_blocks.{i}.attn.qkv" for i in range(depth)]
+    )
+    for name in names:
+        m = adapter.module.get_submodule(name)
+        assert isinstance(m, torch.nn.Linear) and m.out_features == 3 * m.in_features
+    out = adapter(adapter.preprocess(_images(3, 96, 128)))
+    (out.depth.log().mean() + out.cam_from_world[1:, :3, 3].sum() + out.K[:, 0, 0].mean()).backward()
+    for name in names:
+        g = adapter.module.get_submodule(name).weight.grad
+        assert g is not None and torch.isfinite(g).all() and float(g.abs().sum()) > 0
+
+
+def test_peft_lora_injects_only_qkv() -> None:
+    peft = pytest.importorskip("peft")
+    model = SGTiny(MICRO)
+    rank = 4
+    peft.inject_adapter_in_model(
+        peft.LoraConfig(r=rank, lora_alpha=rank, target_modules=SGTinyAdapter.qkv_target_regex), model
+    )
+    lora = {n: p.numel() for n, p in model.named_parameters() if "lora_" in n}
+    assert sum(lora.values()) == 2 * MICRO.depth * 4 * rank * MICRO.dim
+    assert all(".attn.qkv." in n for n in lora)
+
+
+def test_determinism_same_seed_same_outputs() -> None:
+    images = _images(4, 96, 128, seed=3)
+    outs = []
+    for _ in range(2):
+        adapter = _micro_adapter(seed=11)
+        outs.append(adapter(adapter.preprocess(images)))
+    for name in ("cam_from_world", "K", "depth", "depth_conf"):
+        assert torch.equal(getattr(outs[0], name), getattr(outs[1], name)), name
+    other = _micro_adapter(seed=12)
+    assert not torch.equal(other(other.preprocess(images)).depth, outs[0].depth)
+    before = torch.get_rng_state()
+    _micro_adapter(seed=13)
+    assert torch.equal(before, torch.get_rng_state())  # seeding the network leaves the global RNG alone
+
+
+# ------------------------------------------------------------------------------------- bad input
+
+
+def test_bad_images_are_refused() -> None:
+    adapter = _micro_adapter()
+    with pytest.raises(BadInputError, match="grayscale"):
+        adapter.preprocess([torch.zeros(96, 128, dtype=torch.uint8)])
+    with pytest.raises(BadInputError, match="RGBA"):
+        adapter.preprocess([torch.zeros(96, 128, 4, dtype=torch.uint8)])
+    with pytest.raises(BadInputError, match="uint8"):
+        adapter.preprocess([torch.zeros(96, 128, 3)])
+    with pytest.raises(BadInputError, match="different model input sizes"):
+        adapter.preprocess(_images(1, 96, 128) + _images(1, 120, 200))
+    odd = ModelInput(images=torch.rand(1, 2, 3, 90, 128), original_hw=((90, 128), (90, 128)), input_hw=(90, 128))
+    with pytest.raises(BadInputError, match="multiples of 16"):
+        adapter(odd)
+
+
+def test_non_finite_outputs_are_reported() -> None:
+    adapter = _micro_adapter()
+    with torch.no_grad():
+        adapter.model.depth_out[-2].bias.fill_(float("nan"))
+    with pytest.raises(BadInputError, match="depth"):
+        adapter(adapter.preprocess(_images(2, 96, 128)))
+
+
+def test_strict_loading_errors(tmp_path: Path) -> None:
+    model = SGTiny(MICRO)
+    good = tmp_path / "good.safetensors"
+    save_weights(model, good)
+    adapter = SGTinyAdapter(weights=good)
+    assert adapter.model.config == MICRO
+    for k, v in adapter.model.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k])
+
+    state = load_file(str(good))
+    meta = {"model": "sg-tiny", "config": MICRO.to_json()}
+    missing = dict(state)
+    missing.pop("norm.weight")
+    save_file(missing, str(tmp_path / "missing.safetensors"), metadata=meta)
+    with pytest.raises(BadInputError, match=r"missing 1: norm\.weight"):
+        SGTinyAdapter(weights=tmp_path / "missing.safetensors")
+    extra = {**state, "bogus.weight": torch.zeros(2)}
+    save_file(extra, str(tmp_path / "extra.safetensors"), metadata=meta)
+    with pytest.raises(BadInputError, match=r"unexpected 1: bogus\.weight"):
+        _micro_adapter().load_weights(tmp_path / "extra.safetensors")
+    save_file(state, str(tmp_path / "vggt.safetensors"), metadata={**meta, "model": "vggt"})
+    with pytest.raises(BadInputError, match="for model 'vggt'"):
+        _micro_adapter().load_weights(tmp_path / "vggt.safetensors")
+    with pytest.raises(BadInputError, match="another sg-tiny architecture"):
+        SGTinyAdapter(SGTinyConfig.preset("micro", dim=48, heads=2), random_init=True).load_weights(good)
+    torch.save(model.state_dict(), tmp_path / "model.pt")
+    with pytest.raises(BadInputError, match="safetensors"):
+        SGTinyAdapter(weights=tmp_path / "model.pt")
+    with pytest.raises(BadInputError, match="not found"):
+        _micro_adapter().load_weights(tmp_path / "absent.safetensors")
+    with pytest.raises(ConfigError, match="not both"):
+        SGTinyAdapter(weights=good, random_init=True)
+    meta_adapter = SGTinyAdapter(device="meta", random_init=True)
+    assert sum(p.numel() for p in meta_adapter.module.parameters()) == sum(
+        p.numel() for p in SGTiny(SGTinyConfig()).parameters()
+    )
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+def test_seed_ranges_are_disjoint_and_configs_deterministic() -> None:
+    assert set(TRAIN_SEEDS).isdisjoint(HELDOUT_SEEDS)
+    assert set(VAL_SEEDS).isdisjoint(TEST_SEEDS) and set(VAL_SEEDS) | set(TEST_SEEDS) <= set(HELDOUT_SEEDS)
+    full = TrainTinyConfig.preset("full")
+    assert full.n_train_scenes <= len(TRAIN_SEEDS)
+    a = scene_config(5, width=128, height=96, n_views=8)
+    assert a == scene_config(5, width=128, height=96, n_views=8) and a != scene_config(
+        6, width=128, height=96, n_views=8
+    )
+
+
+@pytest.fixture(scope="module")
+def pool_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("sg_tiny_pool")
+
+
+def test_clip_targets_are_geometrically_consistent(pool_dir: Path) -> None:
+    scene = load_pool_scene(3, pool_dir, width=128, height=96, n_views=8)
+    clip = make_clip(scene, torch.tensor([2, 5, 3]), 16)
+    assert torch.allclose(clip.cam_from_world[0, 0], torch.eye(4), atol=1e-6)
+    assert math.isclose(float(clip.depth[0, 0][clip.valid[0, 0]].median()), 1.0, rel_tol=1e-6)
+    # unproject view 0 with the normalised depth, reproject into view 2 (the next trajectory view):
+    # its normalised depth agrees
+    K = scene.K.to(torch.float32)
+    v, u = torch.meshgrid(torch.arange(2, 96, 4), torch.arange(2, 128, 4), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(-1, 2).to(torch.float32)
+    z0 = clip.depth[0, 0][v.reshape(-1), u.reshape(-1)]
+    keep = z0 > 0
+    uv_t, z_t = reproject_pixels(uv[keep], z0[keep], K, clip.cam_from_world[0, 0], K, clip.cam_from_world[0, 2])
+    col, row = uv_t[:, 0].round().long(), uv_t[:, 1].round().long()
+    inside = (col >= 0) & (col < 128) & (row >= 0) & (row < 96) & (z_t > 0)
+    assert int(inside.sum()) > 100
+    d_t = clip.depth[0, 2][row[inside], col[inside]]
+    rel = ((d_t - z_t[inside]).abs() / z_t[inside])[d_t > 0]
+    assert float(rel.median()) < 0.02  # occlusions and pixel rounding aside, depths agree
+
+
+def test_reference_patch_labels(pool_dir: Path) -> None:
+    scene = load_pool_scene(3, pool_dir, width=128, height=96, n_views=8)
+    same = make_clip(scene, torch.tensor([4, 4, 5]), 16)
+    own = torch.arange(48)
+    for view in (0, 1):  # a view identical to the reference matches every patch to itself
+        labels = same.ref_patch[0, view]
+        valid = same.depth[0, 0][8::16, 8::16].reshape(-1) > 0
+        assert torch.equal(labels[valid], own[valid]) and bool((labels[~valid] == -1).all())
+    moved = same.ref_patch[0, 2]
+    assert 0 < int((moved >= 0).sum()) < 48 and int(moved.max()) < 48
+    assert not torch.equal(moved[moved >= 0], own[moved >= 0])
+
+
+# ----------------------------------------------------------------------------------- shipped model
+
+
+def _sample_scene_eval(adapter: SGTinyAdapter) -> dict[str, float]:
+    manifest = load_scene("synthetic", SAMPLE_SCENE, max_frames=None)
+    images = [read_image_rgb(manifest.resolve(v.image_path)) for v in manifest.views]
+    gt_depth, gt_valid = zip(*(read_gt_depth(manifest, v) for v in manifest.views), strict=True)
+    with torch.no_grad():
+        out = adapter(adapter.preprocess(images))  # the call raises on non-finite outputs
+    v0 = manifest.views[0]
+    result = evaluate_scene(
+        PredictedScene(
+            cam_from_world=out.cam_from_world.double().numpy(),
+            K=out.K.double().numpy(),
+            depth=out.depth.double().numpy(),
+        ),
+        GroundTruthScene(
+            cam_from_world=np.stack([np.array(v.gt.cam_from_world) for v in manifest.views]),
+            K=np.stack([np.array(v.gt.K) for v in manifest.views]),
+            image_hw=(v0.height, v0.width),
+            depth=np.stack(gt_depth),
+            valid=np.stack(gt_valid),
+        ),
+        "synthetic",
+        modes=("pose", "depth"),
+    )
+    errors = result.pose_errors
+    return {
+        "auc30": result.metrics["pose"]["auc30"],
+        "rot_deg": float(np.mean(errors.rotation_deg)),
+        "max_deg": float(np.mean(errors.max_deg)),
+        "abs_rel": result.metrics["depth"]["abs_rel_median_scaled"],
+    }
+
+
+def test_shipped_weights_load_and_beat_random_init() -> None:
+    assert SHIPPED.is_file(), f"shipped weights missing: {SHIPPED}"
+    assert SHIPPED.stat().st_size <= 20 * 2**20
+    if not (SAMPLE_SCENE / "manifest.json").is_file():
+        pytest.skip("data/sample_scene is not generated yet")
+    trained = SGTinyAdapter(weights=SHIPPED)
+    assert trained.model.config == SGTinyConfig()
+    random_init = SGTinyAdapter(random_init=True, seed=0)
+    ours, base = _sample_scene_eval(trained), _sample_scene_eval(random_init)
+    assert ours["abs_rel"] < 0.8 * base["abs_rel"], (ours, base)
+    assert ours["rot_deg"] < base["rot_deg"] and ours["max_deg"] < base["max_deg"], (ours, base)
+    assert ours["auc30"] > base["auc30"], (ours, base)
+
+
+def test_shipped_model_card_matches_weights() -> None:
+    card_path = SHIPPED.parent / "model_card.json"
+    card = json.loads(card_path.read_text(encoding="utf-8"))
+    assert card["model"] == "sg-tiny" and card["weights_bytes"] == SHIPPED.stat().st_size
+    assert card["n_params"] == sum(p.numel() for p in SGTiny(SGTinyConfig()).parameters())
+    assert SGTinyConfig.from_dict(card["architecture"]) == SGTinyConfig()
+    assert TrainTinyConfig.from_dict(card["training"]["config"]) == TrainTinyConfig.preset("full")
+    assert (SHIPPED.parent / "curves.png").stat().st_size > 0 and (SHIPPED.parent / "model_card.md").is_file()
+    seeds = [s["seed"] for s in card["heldout_synthetic"]["per_scene"]]
+    assert set(seeds) <= set(TEST_SEEDS) and set(seeds).isdisjoint(TRAIN_SEEDS)
+
+
+# -------------------------------------------------------------------------------------- training
+
+
+def _smoke(tmp: Path, pool_dir: Path, **overrides: object) -> TrainTinyConfig:
+    return TrainTinyConfig.preset(
+        "smoke", run_dir=str(tmp / "run"), out_dir=str(tmp / "out"), pool_dir=str(pool_dir), **overrides
+    )
+
+
+def test_smoke_training_lowers_the_loss_and_writes_a_card(tmp_path: Path, pool_dir: Path) -> None:
+    cfg = _smoke(tmp_path, pool_dir)
+    weights = train_tiny(cfg)
+    assert weights == tmp_path / "out" / "sg_tiny.safetensors"
+    card = json.loads((tmp_path / "out" / "model_card.json").read_text(encoding="utf-8"))
+    assert card["training"]["steps_done"] == cfg.steps and "auc30" in card["heldout_synthetic"]["mean"]
+    assert (tmp_path / "out" / "curves.png").is_file() and SGTinyAdapter(weights=weights).model.config == cfg.model
+    # the trained network (last checkpoint) fits a fixed batch better than its initialisation
+    torch.manual_seed(cfg.seed)
+    initial = SGTiny(cfg.model)
+    trained = SGTiny(cfg.model)
+    ckpt = load_file(str(tmp_path / "run" / CHECKPOINT_FILE))
+    trained.load_state_dict({k[6:]: v for k, v in ckpt.items() if k.startswith("model.")})
+    pool = [
+        load_pool_scene(s, pool_dir, width=128, height=96, n_views=cfg.scene_views) for s in range(cfg.n_train_scenes)
+    ]
+    batch = make_batch(
+        pool,
+        torch.Generator().manual_seed(99),
+        batch_size=4,
+        n_views=3,
+        max_stride=2,
+        photometric=0.0,
+        patch_size=cfg.model.patch_size,
+    )
+    with torch.no_grad():
+        before = sg_tiny_losses(initial(batch.images), batch, cfg)["total"]
+        after = sg_tiny_losses(trained(batch.images), batch, cfg)["total"]
+    assert float(after) < float(before)
+
+
+def _checkpoint_meta(path: Path) -> dict:
+    with safe_open(str(path), framework="pt") as f:
+        return json.loads(f.metadata()["meta"])
+
+
+def test_resume_is_bit_identical(tmp_path: Path, pool_dir: Path) -> None:
+    straight = _smoke(tmp_path / "a", pool_dir, stop_at_step=6)
+    assert train_tiny(straight) == tmp_path / "a" / "run" / CHECKPOINT_FILE
+    train_tiny(_smoke(tmp_path / "b", pool_dir, stop_at_step=3))
+    train_tiny(_smoke(tmp_path / "b", pool_dir, stop_at_step=6))
+    a = load_file(str(tmp_path / "a" / "run" / CHECKPOINT_FILE))
+    b = load_file(str(tmp_path / "b" / "run" / CHECKPOINT_FILE))
+    assert a.keys() == b.keys() and any(k.startswith("optim.") for k in a)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    hist_a, hist_b = (_checkpoint_meta(tmp_path / x / "run" / CHECKPOINT_FILE) for x in ("a", "b"))
+    assert hist_a["step"] == hist_b["step"] == 6
+    assert hist_a["history"] == hist_b["history"] and hist_a["val"] == hist_b["val"]
+    with pytest.raises(ArtifactError, match="another training config"):
+        train_tiny(_smoke(tmp_path / "b", pool_dir, stop_at_step=7, lr=1e-3))
