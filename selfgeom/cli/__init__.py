@@ -31,7 +31,22 @@ def _commands() -> dict[str, Command]:
         "demo": Command("run the main job on the embedded default data", demo.DemoConfig, demo.run_demo),
         "env": Command("print the environment report", demo.EnvConfig, demo.run_env),
         "selfcheck": Command("run the geometry self-check", demo.SelfCheckConfig, demo.run_selfcheck_command),
+        "train-tiny": Command("train (or resume) the sg-tiny model", _train_config(), _run_train_tiny),
     }
+
+
+def _train_config() -> type[StageConfig]:
+    from selfgeom.models.sg_tiny.train import TrainTinyConfig
+
+    return TrainTinyConfig
+
+
+def _run_train_tiny(config: StageConfig) -> int:
+    from selfgeom.models.sg_tiny.train import train_tiny
+
+    path = train_tiny(config)  # type: ignore[arg-type]
+    print(f"sg-tiny weights: {path}")
+    return 0
 
 
 

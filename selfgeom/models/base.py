@@ -45,8 +45,8 @@ Normalisation = Literal["imagenet", "unit"]
 class InputRule:
     """How images are resized for the model: long side to ``long_side``, sides rounded to ``multiple``.
 
-    ``normalisation``: ``"imagenet"`` (the preprocessing applies ImageNet mean/std, DA3 and
-    sg-tiny) or ``"unit"`` (RGB in [0, 1]; VGGT and π3 normalise inside their forward).
+    ``normalisation``: ``"imagenet"`` (the preprocessing applies ImageNet mean/std: DA3) or
+    ``"unit"`` (RGB in [0, 1]; sg-tiny, VGGT and π3 normalise inside their forward).
     """
 
     long_side: int

@@ -46,7 +46,9 @@ WEIGHTS_FILE = "sg_tiny.safetensors"
 
 def default_weights_path() -> Path:
     """The shipped weights, ``data/sg_tiny/sg_tiny.safetensors`` in the source tree."""
-    return Path(__file__).resolve().parents[3] / "data" / "sg_tiny" / WEIGHTS_FILE
+    from selfgeom.resources import data_dir
+
+    return data_dir() / "sg_tiny" / WEIGHTS_FILE
 
 
 def save_weights(model: SGTiny, path: str | Path, *, extra_metadata: dict[str, str] | None = None) -> None:
