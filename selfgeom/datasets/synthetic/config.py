@@ -12,7 +12,7 @@ from selfgeom.schemas.config import StageConfig
 
 __all__ = ["GENERATOR_VERSION", "SyntheticSceneConfig"]
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 """Bumped whenever the same config would render different bytes (part of every cache key)."""
 
 
