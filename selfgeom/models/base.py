@@ -17,7 +17,7 @@ import abc
 import dataclasses
 import logging
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -30,6 +30,7 @@ from selfgeom.errors import BadInputError, ConfigError, ShapeError
 __all__ = [
     "InputRule",
     "ModelInput",
+    "NetworkAdapter",
     "VFMAdapter",
     "VFMOutput",
     "match_module_names",
@@ -168,6 +169,34 @@ class VFMAdapter(abc.ABC):
         out = self.forward(inputs, **kwargs)
         out.check_finite(self.name)
         return out
+
+
+class NetworkAdapter(VFMAdapter):
+    """An adapter around one network: the weights choice checked, built seeded, loaded strictly, in eval mode."""
+
+    def _setup_network(
+        self,
+        build: Callable[[], nn.Module],
+        *,
+        weights: str | Path | None,
+        device: str | torch.device,
+        random_init: bool,
+        seed: int,
+        where: str,
+    ) -> None:
+        """Build ``self.module`` with ``build``; ``where`` tells the user what weights to provide."""
+        from selfgeom.models.loading import build_network, check_weights_choice
+
+        self.device = torch.device(device)
+        check_weights_choice(self.name, weights=weights, random_init=random_init, device=self.device, where=where)
+        self._net = build_network(build, device=self.device, seed=seed)
+        if weights is not None:
+            self.load_weights(weights)
+        self._net.to(self.device).eval()
+
+    @property
+    def module(self) -> nn.Module:
+        return self._net
 
 
 def _compile_anchored(pattern: str) -> re.Pattern[str]:

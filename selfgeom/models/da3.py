@@ -36,10 +36,8 @@ from torch import nn
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import camera_centers, invert_pose, to_homogeneous_pose
 from selfgeom.geometry.conventions import da3_extrinsics_to_cam_from_world
-from selfgeom.models.base import InputRule, ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
 from selfgeom.models.loading import (
-    build_network,
-    check_weights_choice,
     load_state_dict_strict,
     read_checkpoint,
 )
@@ -119,7 +117,7 @@ def normalise_da3_input_cameras(cam_from_world: torch.Tensor) -> torch.Tensor:
     return to_homogeneous_pose(top)
 
 
-class DA3Adapter(VFMAdapter):
+class DA3Adapter(NetworkAdapter):
     """DA3 small/base/large/giant. ``device="meta"`` builds an empty model for counting only.
 
     The module starts in eval mode; switch it to train mode for LoRA dropout during TTA.
@@ -142,19 +140,10 @@ class DA3Adapter(VFMAdapter):
             raise ConfigError(f"unknown DA3 variant {variant!r}; choose one of {list(DA3_VARIANTS)}")
         self.name = variant
         self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="imagenet")
-        self.device = torch.device(device)
-        check_weights_choice(
-            self.name, weights=weights, random_init=random_init, device=self.device,
+        self._setup_network(
+            lambda: build_da3_network(variant), weights=weights, device=device, random_init=random_init, seed=seed,
             where=f"a local copy of {_HUB_IDS[variant]}: config.json + model.safetensors",
         )
-        self._net = build_network(lambda: build_da3_network(variant), device=self.device, seed=seed)
-        if weights is not None:
-            self.load_weights(weights)
-        self._net.to(self.device).eval()
-
-    @property
-    def module(self) -> nn.Module:
-        return self._net
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load of a DA3 checkpoint (``model.``-prefixed keys, as the hub files store them)."""

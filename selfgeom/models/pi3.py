@@ -35,10 +35,8 @@ from torch import nn
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import relative_pose
 from selfgeom.geometry.conventions import intrinsics_from_local_points, pi3_camera_poses_to_cam_from_world
-from selfgeom.models.base import InputRule, ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
 from selfgeom.models.loading import (
-    build_network,
-    check_weights_choice,
     load_state_dict_strict,
     read_checkpoint,
 )
@@ -119,7 +117,7 @@ def pi3_predictions_to_output(predictions: Mapping[str, torch.Tensor]) -> VFMOut
     )
 
 
-class Pi3Adapter(VFMAdapter):
+class Pi3Adapter(NetworkAdapter):
     """Pi3 or Pi3X. ``device="meta"`` builds an empty model for counting only; starts in eval mode."""
 
     reference_view_is_first = False
@@ -139,19 +137,10 @@ class Pi3Adapter(VFMAdapter):
             raise ConfigError(f"unknown π3 variant {variant!r}; choose one of {list(PI3_VARIANTS)}")
         self.name = variant
         self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="unit")
-        self.device = torch.device(device)
-        check_weights_choice(
-            self.name, weights=weights, random_init=random_init, device=self.device,
+        self._setup_network(
+            lambda: build_pi3_network(variant), weights=weights, device=device, random_init=random_init, seed=seed,
             where=f"a local copy of {_HUB_IDS[variant]}: model.safetensors",
         )
-        self._net = build_network(lambda: build_pi3_network(variant), device=self.device, seed=seed)
-        if weights is not None:
-            self.load_weights(weights)
-        self._net.to(self.device).eval()
-
-    @property
-    def module(self) -> nn.Module:
-        return self._net
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load; for Pi3X the multimodal-branch keys are dropped by name."""

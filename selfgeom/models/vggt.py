@@ -31,10 +31,8 @@ from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.conventions import vggt_pose_encoding_to_cam_from_world
-from selfgeom.models.base import InputRule, ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
 from selfgeom.models.loading import (
-    build_network,
-    check_weights_choice,
     load_state_dict_strict,
     read_checkpoint,
 )
@@ -102,7 +100,7 @@ def vggt_predictions_to_output(predictions: Mapping[str, torch.Tensor], input_hw
     return VFMOutput(cam_from_world=cam_from_world, K=K, depth=depth[0, ..., 0], depth_conf=conf[0])
 
 
-class VGGTAdapter(VFMAdapter):
+class VGGTAdapter(NetworkAdapter):
     """VGGT-1B. ``device="meta"`` builds an empty model for counting only; starts in eval mode."""
 
     name = "vggt"
@@ -119,19 +117,10 @@ class VGGTAdapter(VFMAdapter):
         seed: int = 0,
     ) -> None:
         self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="unit")
-        self.device = torch.device(device)
-        check_weights_choice(
-            self.name, weights=weights, random_init=random_init, device=self.device,
+        self._setup_network(
+            build_vggt_network, weights=weights, device=device, random_init=random_init, seed=seed,
             where="a local copy of facebook/VGGT-1B: model.safetensors, or model.pt",
         )
-        self._net = build_network(build_vggt_network, device=self.device, seed=seed)
-        if weights is not None:
-            self.load_weights(weights)
-        self._net.to(self.device).eval()
-
-    @property
-    def module(self) -> nn.Module:
-        return self._net
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load; the point/track head keys of the full checkpoint are dropped by name."""
