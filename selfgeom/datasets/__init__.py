@@ -21,7 +21,18 @@ _EXPORTS = {
     "gt_correspondences": "selfgeom.datasets.synthetic",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "DatasetConfig",
+    "SyntheticSceneConfig",
+    "generate_sample",
+    "generate_scene",
+    "gt_correspondences",
+    "list_scenes",
+    "load_from_config",
+    "load_or_generate",
+    "load_scene",
+    "scene_names",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -28,6 +28,7 @@ __all__ = [
     "build_manifest",
     "cam_from_world_tuple",
     "check_K",
+    "gt_geometry",
     "intrinsics_tuple",
     "relpath",
 ]
@@ -121,6 +122,14 @@ def check_K(K: Any, *, scene: str | None, path: str | Path | None) -> tuple[tupl
             fix="check the calibration file",
         )
     return tuple(tuple(float(x) for x in row) for row in m)
+
+
+def gt_geometry(path: Path, root: Path, *, kind: Literal["mesh", "points"], eval_preset: str, scene: str) -> SceneGT:
+    """The scene GT with its geometry file, or without one (logged: no reconstruction metrics)."""
+    if not path.is_file():
+        logger.warning("scene %s: GT %s %s is missing; reconstruction metrics unavailable", scene, kind, path)
+        return SceneGT(eval_preset=eval_preset)
+    return SceneGT(geometry_path=relpath(path, root), geometry_kind=kind, eval_preset=eval_preset)
 
 
 def build_manifest(

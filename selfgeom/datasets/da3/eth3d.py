@@ -29,6 +29,7 @@ from selfgeom.datasets._scene import (
     ViewCandidate,
     build_manifest,
     cam_from_world_tuple,
+    gt_geometry,
     intrinsics_tuple,
     relpath,
 )
@@ -36,7 +37,7 @@ from selfgeom.datasets.colmap import COLMAP_PIXEL_OFFSET
 from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
 from selfgeom.geometry.so3 import quat_wxyz_to_rotmat
-from selfgeom.schemas.manifest import SceneGT, SceneManifest, ViewGT
+from selfgeom.schemas.manifest import SceneManifest, ViewGT
 
 __all__ = [
     "CALIB_DIR",
@@ -206,18 +207,12 @@ def load_eth3d(
         sid, len(candidates), len(entries), filtered, missing,
     )  # fmt: skip
     mesh = sdir / "combined_mesh.ply"
-    if not mesh.is_file():
-        logger.warning("scene %s: GT mesh %s is missing; reconstruction metrics unavailable", sid, mesh)
     return build_manifest(
         scene_id=sid,
         root=r,
         dataset="eth3d",
         candidates=candidates,
-        scene_gt=SceneGT(
-            geometry_path=relpath(mesh, r) if mesh.is_file() else None,
-            geometry_kind="mesh" if mesh.is_file() else None,
-            eval_preset=EVAL_PRESET,
-        ),
+        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
         provenance={
             "loader": "eth3d",
             "scene": scene,

@@ -23,10 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, check_K, relpath
+from selfgeom.datasets._scene import (
+    ImageCheck,
+    ViewCandidate,
+    build_manifest,
+    cam_from_world_tuple,
+    check_K,
+    gt_geometry,
+    relpath,
+)
 from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
-from selfgeom.schemas.manifest import SceneGT, SceneManifest, ViewGT
+from selfgeom.schemas.manifest import SceneManifest, ViewGT
 
 __all__ = ["DEPTH_SCALE_M", "EVAL_PRESET", "SCENE_LIST", "gt_point_cloud_path", "list_scenes", "load_hiroom"]
 
@@ -105,18 +113,12 @@ def load_hiroom(
     if no_pose:
         logger.info("scene %s: %d images without a pose file skipped", sid, no_pose)
     pcd = gt_point_cloud_path(r, scene)
-    if not pcd.is_file():
-        logger.warning("scene %s: GT point cloud %s is missing; reconstruction metrics unavailable", sid, pcd)
     return build_manifest(
         scene_id=sid,
         root=r,
         dataset="hiroom",
         candidates=candidates,
-        scene_gt=SceneGT(
-            geometry_path=relpath(pcd, r) if pcd.is_file() else None,
-            geometry_kind="points" if pcd.is_file() else None,
-            eval_preset=EVAL_PRESET,
-        ),
+        scene_gt=gt_geometry(pcd, r, kind="points", eval_preset=EVAL_PRESET, scene=sid),
         provenance={"loader": "hiroom", "scene": scene, "da3_principal_point_offset_px": 0.0},
         max_frames=max_frames,
         seed=seed,

@@ -28,11 +28,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, relpath
+from selfgeom.datasets._scene import (
+    ImageCheck,
+    ViewCandidate,
+    build_manifest,
+    cam_from_world_tuple,
+    gt_geometry,
+    relpath,
+)
 from selfgeom.datasets.colmap import camera_K, camera_record, read_colmap_model
 from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
-from selfgeom.schemas.manifest import SceneGT, SceneManifest, ViewGT, ViewRecord
+from selfgeom.schemas.manifest import SceneManifest, ViewGT, ViewRecord
 
 __all__ = [
     "DEPTH_SCALE_M",
@@ -148,18 +155,12 @@ def load_scannetpp(
     if missing:
         logger.info("scene %s: %d iPhone images missing on disk or unregistered", sid, missing)
     mesh = r / scene / "scans" / "mesh_aligned_0.05.ply"
-    if not mesh.is_file():
-        logger.warning("scene %s: GT mesh %s is missing; reconstruction metrics unavailable", sid, mesh)
     return build_manifest(
         scene_id=sid,
         root=r,
         dataset="scannetpp",
         candidates=candidates,
-        scene_gt=SceneGT(
-            geometry_path=relpath(mesh, r) if mesh.is_file() else None,
-            geometry_kind="mesh" if mesh.is_file() else None,
-            eval_preset=EVAL_PRESET,
-        ),
+        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
         provenance={
             "loader": "scannetpp",
             "scene": scene,

@@ -25,10 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, relpath
+from selfgeom.datasets._scene import (
+    ImageCheck,
+    ViewCandidate,
+    build_manifest,
+    cam_from_world_tuple,
+    gt_geometry,
+    relpath,
+)
 from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
-from selfgeom.schemas.manifest import SceneGT, SceneManifest, ViewGT
+from selfgeom.schemas.manifest import SceneManifest, ViewGT
 
 __all__ = [
     "CX",
@@ -131,18 +138,12 @@ def load_sevenscenes(
     if no_depth:
         logger.warning("scene %s: %d frames have no depth file (no GT mask for them)", sid, no_depth)
     mesh = _data(r) / "meshes" / f"{scene}.ply"
-    if not mesh.is_file():
-        logger.warning("scene %s: GT mesh %s is missing; reconstruction metrics unavailable", sid, mesh)
     return build_manifest(
         scene_id=sid,
         root=r,
         dataset="7scenes",
         candidates=candidates,
-        scene_gt=SceneGT(
-            geometry_path=relpath(mesh, r) if mesh.is_file() else None,
-            geometry_kind="mesh" if mesh.is_file() else None,
-            eval_preset=EVAL_PRESET,
-        ),
+        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
         provenance={"loader": "7scenes", "scene": scene, "sequence": seq, "da3_principal_point_offset_px": 0.0},
         max_frames=max_frames,
         seed=seed,
