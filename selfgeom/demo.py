@@ -21,7 +21,7 @@ from selfgeom.stages.baseline import BaselineConfig
 from selfgeom.stages.evaluate import EvaluateConfig
 from selfgeom.stages.ingest import IngestConfig
 
-__all__ = ["EnvConfig", "SelfCheckConfig", "DemoConfig", "run_env", "run_selfcheck_command", "run_demo", "run_demo_stages"]
+__all__ = ["DemoConfig", "EnvConfig", "SelfCheckConfig", "run_demo", "run_demo_stages", "run_env", "run_selfcheck_command"]
 
 logger = logging.getLogger(__name__)
 

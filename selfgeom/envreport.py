@@ -8,7 +8,7 @@ import platform
 import sys
 from importlib import metadata
 
-__all__ = ["EnvReport", "collect_env", "KEY_PACKAGES"]
+__all__ = ["KEY_PACKAGES", "EnvReport", "collect_env"]
 
 KEY_PACKAGES = (
     "selfgeom",

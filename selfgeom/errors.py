@@ -9,14 +9,14 @@ from __future__ import annotations
 from pathlib import Path
 
 __all__ = [
-    "SelfGeomError",
+    "ArtifactError",
     "BadInputError",
     "ConfigError",
-    "SchemaError",
     "GeometryError",
-    "ShapeError",
-    "ArtifactError",
     "LockedError",
+    "SchemaError",
+    "SelfGeomError",
+    "ShapeError",
 ]
 
 

@@ -12,7 +12,7 @@ from selfgeom.cli.configargs import add_config_arguments, config_from_args
 from selfgeom.errors import SelfGeomError
 from selfgeom.schemas.config import StageConfig
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 logger = logging.getLogger(__name__)
 

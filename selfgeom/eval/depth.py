@@ -24,7 +24,7 @@ from selfgeom.errors import BadInputError, ShapeError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["valid_depth_mask", "depth_metrics", "median_scaled_depth_metrics"]
+__all__ = ["depth_metrics", "median_scaled_depth_metrics", "valid_depth_mask"]
 
 
 def valid_depth_mask(gt_depth: np.ndarray, gt_valid: np.ndarray | None) -> np.ndarray:

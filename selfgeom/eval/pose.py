@@ -32,16 +32,16 @@ from selfgeom.errors import BadInputError, ShapeError
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "PROTOCOL_AUC_THRESHOLDS_DEG",
-    "EXTENSION_AUC_THRESHOLDS_DEG",
     "DEFAULT_AUC_THRESHOLDS_DEG",
-    "PosePairErrors",
+    "EXTENSION_AUC_THRESHOLDS_DEG",
+    "PROTOCOL_AUC_THRESHOLDS_DEG",
     "PoseMetrics",
+    "PosePairErrors",
     "auc_key",
-    "relative_pose_errors_da3",
-    "pose_auc_da3",
     "evaluate_poses",
     "mean_over_scenes",
+    "pose_auc_da3",
+    "relative_pose_errors_da3",
 ]
 
 PROTOCOL_AUC_THRESHOLDS_DEG: tuple[int, ...] = (30, 15, 5, 3)

@@ -24,7 +24,7 @@ from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EvalPreset", "DATASETS", "get_preset"]
+__all__ = ["DATASETS", "EvalPreset", "get_preset"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

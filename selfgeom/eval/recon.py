@@ -45,20 +45,20 @@ from selfgeom.errors import GeometryError, ShapeError
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "TriangleMesh",
+    "RECON_METRICS",
     "FusionTooLargeError",
+    "TriangleMesh",
+    "crop_to_aabb",
     "estimate_tsdf_blocks",
+    "nearest_distances",
+    "prepare_depth",
+    "reconstruction_metrics",
     "require_open3d",
     "resize_depth",
-    "prepare_depth",
+    "sample_mesh_points",
     "scale_intrinsics_rows",
     "tsdf_fuse",
-    "sample_mesh_points",
     "voxel_down_sample",
-    "crop_to_aabb",
-    "nearest_distances",
-    "reconstruction_metrics",
-    "RECON_METRICS",
 ]
 
 RECON_METRICS: tuple[str, ...] = ("acc", "comp", "overall", "precision", "recall", "fscore")

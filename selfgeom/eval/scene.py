@@ -48,7 +48,7 @@ from selfgeom.geometry.sim3 import align_poses_umeyama
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PredictedScene", "GroundTruthScene", "SceneEvaluation", "MODES", "evaluate_scene"]
+__all__ = ["MODES", "GroundTruthScene", "PredictedScene", "SceneEvaluation", "evaluate_scene"]
 
 MODES: tuple[str, ...] = ("pose", "sim3", "recon_unposed", "recon_posed", "depth")
 

@@ -27,18 +27,18 @@ from selfgeom.schemas.artifacts import METRICS_SCHEMA, read_table, write_table
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "MetricRow",
-    "SUMMARY_COLUMNS",
-    "DATASET_ORDER",
     "DATASET_LABELS",
+    "DATASET_ORDER",
+    "SUMMARY_COLUMNS",
+    "MetricRow",
+    "aggregate",
     "metric_rows",
+    "print_summary",
+    "read_metrics",
     "rows_to_table",
+    "summary_tables",
     "table_to_rows",
     "write_metrics",
-    "read_metrics",
-    "aggregate",
-    "summary_tables",
-    "print_summary",
 ]
 
 MetricRow = dict[str, object]

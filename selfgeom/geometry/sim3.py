@@ -27,11 +27,11 @@ from selfgeom.geometry.checks import check_pose, check_tensor
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "umeyama_sim3",
-    "ransac_umeyama_da3",
     "align_poses_umeyama",
     "apply_sim3_to_cam_from_world",
     "apply_sim3_to_points",
+    "ransac_umeyama_da3",
+    "umeyama_sim3",
 ]
 
 

@@ -24,7 +24,7 @@ from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "BaselineConfig", "run_baseline", "read_predictions", "Predictions"]
+__all__ = ["CODE_VERSION", "BaselineConfig", "Predictions", "read_predictions", "run_baseline"]
 
 CODE_VERSION = "baseline-1"
 
