@@ -102,8 +102,10 @@ def write_scene_matches(
         }
     )
 
-    m_cols: dict[str, list[np.ndarray]] = {k: [] for k in ("image0", "image1", "idx0", "idx1", "score", "inlier")}
-    for p in matches.pairs:
+    m_cols: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("pair", "image0", "image1", "idx0", "idx1", "score", "inlier")
+    }
+    for pair_index, p in enumerate(matches.pairs):
         a, b, ia, ib = p.i, p.j, p.idx_i, p.idx_j
         if pair_key(names[a], names[b]) != (names[a], names[b]):
             a, b, ia, ib = b, a, ib, ia
@@ -113,6 +115,7 @@ def write_scene_matches(
         )
         if inl.shape != (m,):
             raise SchemaError(f"inliers of pair ({p.i}, {p.j}) must have shape ({m},), got {inl.shape}")
+        m_cols["pair"].append(np.full(m, pair_index, np.int32))
         m_cols["image0"].append(np.full(m, a, np.int32))
         m_cols["image1"].append(np.full(m, b, np.int32))
         m_cols["idx0"].append(ia.astype(np.int32))
@@ -126,6 +129,7 @@ def write_scene_matches(
     m_table = pa.table(
         {
             "scene": _dict_column([matches.scene], np.zeros(n_m, np.int16), pa.int16()),
+            "pair": pa.array(mc["pair"].astype(np.int32)),
             "image0": _dict_column(names, mc["image0"].astype(np.int32), pa.int32()),
             "image1": _dict_column(names, mc["image1"].astype(np.int32), pa.int32()),
             "idx0": pa.array(mc["idx0"].astype(np.int32)),

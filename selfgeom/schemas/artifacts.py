@@ -150,6 +150,7 @@ def _f(name: str, typ: pa.DataType) -> pa.Field:
 MATCHES_SCHEMA = pa.schema(
     [
         _f("scene", _SCENE),
+        _f("pair", pa.int32()),
         _f("image0", _IMAGE),
         _f("image1", _IMAGE),
         _f("idx0", pa.int32()),
@@ -162,7 +163,8 @@ MATCHES_SCHEMA = pa.schema(
         _f("inlier", pa.bool_()),
     ]
 )
-"""One row per tentative match. ``idx*`` index the keypoints of ``image*``; ``x*``/``y*`` are
+"""One row per tentative match. ``pair`` numbers the scene's view pairs (i<j in view order, as
+matched); ``idx*`` index the keypoints of ``image*``; ``x*``/``y*`` are
 centre-origin pixels of the original image; ``inlier`` is True until the filter stage decides."""
 
 KEYPOINTS_SCHEMA = pa.schema(
@@ -218,7 +220,7 @@ class TableSpec:
 
 
 TABLES: Mapping[TableKind, TableSpec] = {
-    "matches": TableSpec("matches", 1, MATCHES_SCHEMA, PIXEL_CONVENTION),
+    "matches": TableSpec("matches", 2, MATCHES_SCHEMA, PIXEL_CONVENTION),
     "keypoints": TableSpec("keypoints", 1, KEYPOINTS_SCHEMA, PIXEL_CONVENTION),
     "metrics": TableSpec("metrics", 1, METRICS_SCHEMA, None),
     "pair_summary": TableSpec("pair_summary", 1, PAIR_SUMMARY_SCHEMA, None),

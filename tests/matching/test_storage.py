@@ -98,3 +98,20 @@ def test_errors(scene, tmp_path):
         read_scene_matches(tmp_path)
     with pytest.raises(SchemaError):
         write_scene_matches(tmp_path / "x", scene, stage_key="a", inliers={(0, 1): np.ones(3, bool)})
+
+
+def test_pair_index_column_numbers_the_matched_pairs(scene, tmp_path):
+    from selfgeom.schemas.artifacts import read_table
+
+    write_scene_matches(tmp_path, scene, stage_key="k")
+    table = read_table(tmp_path / "matches.parquet", "matches")
+    pair = table["pair"].to_numpy()
+    names = scene.view_names
+    for k, p in enumerate(scene.pairs):
+        rows = pair == k
+        assert int(rows.sum()) == p.num_matches
+        if p.num_matches:
+            got = {table["image0"][int(i)].as_py() for i in rows.nonzero()[0][:5]} | {
+                table["image1"][int(i)].as_py() for i in rows.nonzero()[0][:5]
+            }
+            assert got == {names[p.i], names[p.j]}

@@ -67,6 +67,7 @@ def matches(seed: int) -> pa.Table:
     return pa.table(
         {
             "scene": [SCENE] * n,
+            "pair": i0 * len(NAMES) + i1,
             "image0": [NAMES[i] for i in i0],
             "image1": [NAMES[i] for i in i1],
             "idx0": rng.integers(0, 1000, n),

@@ -26,6 +26,7 @@ def make_matches(
     for p, (i0, i1) in enumerate(pairs):
         m = n + 17 * p
         cols["scene"] += ["s1"] * m
+        cols["pair"] += [p] * m
         cols["image0"] += [i0] * m
         cols["image1"] += [i1] * m
         cols["idx0"] += list(rng.permutation(m))
@@ -46,7 +47,7 @@ def test_write_read_round_trip_and_metadata(tmp_path: Path) -> None:
     np.testing.assert_array_equal(table["x0"].to_numpy(), np.asarray(raw["x0"].to_numpy(), dtype=np.float32))
     assert table["image1"].to_pylist() == raw["image1"].to_pylist()
     meta = A.read_table_meta(path, "matches")
-    assert (meta.kind, meta.schema_version, meta.stage_key, meta.num_rows) == ("matches", 1, KEY, raw.num_rows)
+    assert (meta.kind, meta.schema_version, meta.stage_key, meta.num_rows) == ("matches", 2, KEY, raw.num_rows)
     assert meta.pixel_convention == A.PIXEL_CONVENTION
     assert meta.config_json == '{"matcher":"lightglue","max_keypoints":2048}'  # canonicalised
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.parquet"]  # no temporary leftovers
@@ -138,7 +139,7 @@ def test_old_or_wrong_schema_is_refused_with_a_clear_message(tmp_path: Path) -> 
     good = A.conform_table(make_matches(), "matches")
     base = {
         "kind": "matches",
-        "schema_version": "1",
+        "schema_version": "2",
         "stage_key": KEY,
         "config": "{}",
         "pixel_convention": A.PIXEL_CONVENTION,
@@ -148,7 +149,7 @@ def test_old_or_wrong_schema_is_refused_with_a_clear_message(tmp_path: Path) -> 
     with pytest.raises(SchemaError) as exc:
         A.read_table(old, "matches")
     msg = str(exc.value)
-    assert str(old) in msg and "schema_version 0" in msg and "version 1" in msg and "re-run the stage" in msg
+    assert str(old) in msg and "schema_version 0" in msg and "version 2" in msg and "re-run the stage" in msg
 
     retyped = good.set_column(good.schema.get_field_index("score"), "score", pc_cast(good["score"], pa.float16()))
     wrong = _write_raw(tmp_path / "wrong.parquet", retyped, **base)
