@@ -24,12 +24,13 @@ one scene-wide threshold, or a flat list with a ``group`` id per match for per-p
 - ``fixed_px``: ``t = fixed_px``.
 
 Use one scene-wide threshold (a flat list without ``group``) unless an ablation says otherwise.
-Measured on a synthetic 20-view indoor orbit (SIFT on all 190 pairs, 22k matches, raw precision
-0.62 at 2 px against GT), EC+MVC with ``mad`` k = 3 gives precision / recall 0.995 / 0.993 with
-exact cameras, 0.946 / 0.996 with 0.5 deg / 1 cm / 2 % depth noise and 0.919 / 0.998 with
-1 deg / 3 cm / 5 %. Per-pair MAD thresholds reach only 0.78 / 0.99 there (pairs that barely
-overlap are mostly outliers, beyond MAD's 50 % breakdown point), and fixed 4 / 8 px thresholds keep
-a recall of 0.45 and 0.17 once the cameras are off.
+The defaults (``mad`` with k = 4 for both filters, floors 1 px EC / 2 px MVC) come from
+``benchmarks/bench_filtering.py`` (6 held-out synthetic scenes, 20.7k SIFT matches, raw precision
+0.845 at 2 px): k = 4 maximises the mean EC+MVC F1 over two camera-noise levels (0.987 at
+0.5 deg / 1 % / 2 % depth, 0.976 at 1 deg / 3 % / 5 %; exact cameras 0.996). With the weak sg-tiny
+baseline the thresholds grow to its error scale and filtering neither helps nor hurts (F1 0.916).
+Per-pair MAD thresholds break on pairs that are mostly outliers (beyond MAD's 50 % breakdown point),
+and fixed pixel thresholds lose most correct matches once the cameras are off.
 
 Adaptive thresholds are clamped to ``[min_px, max_px]`` (``min_px`` stops a near-perfect set from
 cutting its own noise; ``max_px`` bounds a set dominated by outliers). A match is kept when
@@ -80,7 +81,7 @@ class ThresholdRule(StageConfig):
     """Robust residual threshold in pixels (rules in the module docstring)."""
 
     rule: Literal["mad", "fixed_px", "percentile"] = "mad"
-    k: float = 3.0
+    k: float = 4.0
     """``mad``: multiple of the MAD scale above the median."""
     percentile: float = 90.0
     """``percentile``: share of residuals below the threshold, in percent."""
@@ -113,6 +114,11 @@ class FilterConfig(StageConfig):
     """Apply the EC (Sampson) filter."""
     use_mvc: bool = True
     """Apply the MVC (reprojection) filter, after EC."""
+    # MAD multiple k = 4 for both filters: benchmarks/bench_filtering.py (6 held-out synthetic
+    # scenes, SIFT on all pairs, 20.7k matches, raw precision 0.845) picks the k maximising the
+    # mean EC+MVC F1 under GT cameras/depth with 0.5 deg/1 %/2 % and 1 deg/3 %/5 % noise:
+    # k = 1, 2, 3, 4, 5, 6, 8 gives 0.830, 0.957, 0.979, 0.982, 0.981, 0.980, 0.976 (k = 4: precision /
+    # recall 0.977 / 0.997 and 0.965 / 0.988; exact GT 0.996-0.997 / 0.994 for every k: the px floors decide).
     ec: ThresholdRule = dataclasses.field(default_factory=ThresholdRule)
     """Threshold on ``sqrt(Sampson)``, px."""
     mvc: ThresholdRule = dataclasses.field(default_factory=lambda: ThresholdRule(min_px=2.0))
@@ -342,6 +348,8 @@ def sample_depth(
     check_tensor("uv_px", uv_px, (None, 2))
     H, W = depth.shape[-2:]
     batch = torch.broadcast_shapes(depth.shape[:-2], uv_px.shape[:-2])
+    if uv_px.shape[-2] == 0 or batch.numel() == 0:
+        return depth.new_zeros((*batch, uv_px.shape[-2]))
     d = depth.expand(*batch, H, W).reshape(-1, 1, H, W)
     uv = uv_px.expand(*batch, *uv_px.shape[-2:]).reshape(-1, 1, uv_px.shape[-2], 2)
     grid = torch.stack([2.0 * uv[..., 0] / max(W - 1, 1) - 1.0, 2.0 * uv[..., 1] / max(H - 1, 1) - 1.0], dim=-1)

@@ -228,3 +228,13 @@ def test_group_thresholds_equal_per_row_thresholds():
     assert not torch.allclose(pooled.ec.threshold_px, res.ec.threshold_px[0])
     with pytest.raises(ShapeError):
         robust_threshold(torch.zeros(2, 3), torch.ones(2, 3, dtype=torch.bool), ThresholdRule(), torch.zeros(3).long())
+
+
+def test_sample_depth_with_no_pixels_returns_an_empty_result() -> None:
+    import torch
+
+    from selfgeom.matching.filtering import sample_depth
+
+    depth = torch.ones(2, 4, 5)
+    out = sample_depth(depth, torch.zeros(2, 0, 2))
+    assert out.shape == (2, 0)
