@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,6 +30,7 @@ __all__ = [
     "check_K",
     "gt_geometry",
     "intrinsics_tuple",
+    "present_scenes",
     "relpath",
 ]
 
@@ -122,6 +123,15 @@ def check_K(K: Any, *, scene: str | None, path: str | Path | None) -> tuple[tupl
             fix="check the calibration file",
         )
     return tuple(tuple(float(x) for x in row) for row in m)
+
+
+def present_scenes(scenes: Sequence[str], marker: Callable[[str], Path], *, dataset: str, root: Path) -> list[str]:
+    """The protocol ``scenes`` whose ``marker(scene)`` folder exists under ``root`` (missing ones logged)."""
+    present = [s for s in scenes if marker(s).is_dir()]
+    missing = sorted(set(scenes) - set(present))
+    if missing:
+        logger.warning("%s root %s lacks scenes %s", dataset, root, missing)
+    return present
 
 
 def gt_geometry(path: Path, root: Path, *, kind: Literal["mesh", "points"], eval_preset: str, scene: str) -> SceneGT:

@@ -31,6 +31,7 @@ from selfgeom.datasets._scene import (
     cam_from_world_tuple,
     gt_geometry,
     intrinsics_tuple,
+    present_scenes,
     relpath,
 )
 from selfgeom.datasets.colmap import COLMAP_PIXEL_OFFSET
@@ -145,11 +146,7 @@ def is_filtered(scene: str, image_name: str) -> bool:
 def list_scenes(root: str | Path) -> list[str]:
     """Protocol scenes present under ``root`` (missing ones are logged)."""
     r = Path(root)
-    present = [s for s in SCENES if (r / s / CALIB_DIR).is_dir()]
-    missing = sorted(set(SCENES) - set(present))
-    if missing:
-        logger.warning("ETH3D root %s lacks scenes %s", r, missing)
-    return present
+    return present_scenes(SCENES, lambda s: r / s / CALIB_DIR, dataset="ETH3D", root=r)
 
 
 def load_eth3d(

@@ -34,6 +34,7 @@ from selfgeom.datasets._scene import (
     build_manifest,
     cam_from_world_tuple,
     gt_geometry,
+    present_scenes,
     relpath,
 )
 from selfgeom.datasets.colmap import camera_K, camera_record, read_colmap_model
@@ -90,11 +91,7 @@ _PINHOLE_FIRST = {"PINHOLE", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV"}
 def list_scenes(root: str | Path) -> list[str]:
     """Protocol scenes present under ``root`` (missing ones are logged)."""
     r = Path(root)
-    present = [s for s in SCENES if (r / s / MODEL_SUBDIR).is_dir()]
-    missing = sorted(set(SCENES) - set(present))
-    if missing:
-        logger.warning("ScanNet++ root %s lacks scenes %s", r, missing)
-    return present
+    return present_scenes(SCENES, lambda s: r / s / MODEL_SUBDIR, dataset="ScanNet++", root=r)
 
 
 def load_scannetpp(

@@ -31,6 +31,7 @@ from selfgeom.datasets._scene import (
     build_manifest,
     cam_from_world_tuple,
     gt_geometry,
+    present_scenes,
     relpath,
 )
 from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
@@ -74,11 +75,7 @@ def _data(root: Path) -> Path:
 def list_scenes(root: str | Path) -> list[str]:
     """Protocol scenes present under ``root`` (missing ones are logged)."""
     r = Path(root)
-    present = [s for s in SCENES if (_data(r) / s / sequence_of(s)[0]).is_dir()]
-    missing = sorted(set(SCENES) - set(present))
-    if missing:
-        logger.warning("7Scenes root %s lacks scenes %s", r, missing)
-    return present
+    return present_scenes(SCENES, lambda s: _data(r) / s / sequence_of(s)[0], dataset="7Scenes", root=r)
 
 
 def _read_pose(path: Path, scene_id: str) -> np.ndarray:
