@@ -120,7 +120,7 @@ def _load_scene(preset: str, trajectory: str, seed: int, views: int, hw: tuple[i
     from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
     from selfgeom.matching import MatcherConfig, create_matcher
     from selfgeom.matching.base import load_image_rgb
-    from selfgeom.matching.quality import gt_reprojection, pair_match_quality
+    from selfgeom.matching.quality import label_scene_matches
 
     cfg = SyntheticSceneConfig.preset(
         preset, width=hw[1], height=hw[0], n_views=views, gt_points=0, seed=seed, trajectory=trajectory
@@ -134,25 +134,10 @@ def _load_scene(preset: str, trajectory: str, seed: int, views: int, hw: tuple[i
     t = time.perf_counter()
     sm = create_matcher(MatcherConfig(device="cpu")).match_manifest(manifest)
     match_s = time.perf_counter() - t
-    cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("vi", "vj", "uv_i", "uv_j", "correct", "known", "usable")}
-    for p in sm.pairs:
-        if p.num_matches == 0:
-            continue
-        kp_i = torch.from_numpy(sm.keypoints_px[p.i]).double()
-        kp_j = torch.from_numpy(sm.keypoints_px[p.j]).double()
-        a, b = torch.from_numpy(p.idx_i.astype(np.int64)), torch.from_numpy(p.idx_j.astype(np.int64))
-        uv, visible, known = gt_reprojection(
-            kp_i, D[p.i], K[p.i], T[p.i], K[p.j], T[p.j], hw, depth_j=D[p.j], occlusion_rel_tol=OCCLUSION_REL_TOL
-        )
-        _, correct, evaluable = pair_match_quality(kp_i, kp_j, a, b, uv, visible, THRESHOLD_PX, gt_known=known)
-        cols["vi"].append(torch.full((a.numel(),), p.i))
-        cols["vj"].append(torch.full((a.numel(),), p.j))
-        cols["uv_i"].append(kp_i[a])
-        cols["uv_j"].append(kp_j[b])
-        cols["correct"].append(correct)
-        cols["known"].append(evaluable)
-        cols["usable"].append(torch.full((a.numel(),), p.status == "ok"))
-    cat = {k: torch.cat(v) for k, v in cols.items()}
+    labels = label_scene_matches(
+        sm, K, T, D, hw, threshold_px=THRESHOLD_PX, occlusion_rel_tol=OCCLUSION_REL_TOL
+    )
+    cat = dataclasses.asdict(labels)
     summary = sm.summary()
     matching = {
         "match_s": match_s,

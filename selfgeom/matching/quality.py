@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 
@@ -38,14 +38,19 @@ from selfgeom.geometry.epipolar import (
 )
 from selfgeom.matching.filtering import sample_depth
 
+if TYPE_CHECKING:
+    from selfgeom.matching.base import SceneMatches
+
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "LabelledMatches",
     "MatchQuality",
     "epipolar_errors",
     "error_summary",
     "filter_quality",
     "gt_reprojection",
+    "label_scene_matches",
     "pair_match_quality",
 ]
 
@@ -228,3 +233,57 @@ def error_summary(error_px: torch.Tensor) -> dict[str, float]:
         "below_2px": float((e <= 2).double().mean()),
         "below_4px": float((e <= 4).double().mean()),
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelledMatches:
+    """All matches of a scene as one flat list ``(M,)``, labelled against GT (module definitions).
+
+    ``vi``/``vj`` view indices, ``uv_i``/``uv_j`` ``(M, 2)`` pixels, ``correct``/``known`` bool,
+    ``usable`` whether the match's pair has status ``ok`` (enough matches).
+    """
+
+    vi: torch.Tensor
+    vj: torch.Tensor
+    uv_i: torch.Tensor
+    uv_j: torch.Tensor
+    correct: torch.Tensor
+    known: torch.Tensor
+    usable: torch.Tensor
+
+
+def label_scene_matches(
+    matches: SceneMatches,
+    K: torch.Tensor,
+    cam_from_world: torch.Tensor,
+    depth: torch.Tensor,
+    image_hw: tuple[int, int],
+    *,
+    threshold_px: float,
+    occlusion_rel_tol: float = 0.03,
+) -> LabelledMatches:
+    """Label every match of ``matches`` with GT ``K (V,3,3)``, ``cam_from_world (V,4,4)`` and
+    z-depth ``(V,H,W)`` (NaN or ``<= 0`` invalid) at the image resolution ``image_hw``."""
+    cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("vi", "vj", "uv_i", "uv_j", "correct", "known", "usable")}
+    for p in matches.pairs:
+        if p.num_matches == 0:
+            continue
+        kp_i = torch.from_numpy(matches.keypoints_px[p.i]).to(depth.dtype)
+        kp_j = torch.from_numpy(matches.keypoints_px[p.j]).to(depth.dtype)
+        a, b = torch.from_numpy(p.idx_i.astype("int64")), torch.from_numpy(p.idx_j.astype("int64"))
+        uv, visible, known = gt_reprojection(
+            kp_i, depth[p.i], K[p.i], cam_from_world[p.i], K[p.j], cam_from_world[p.j], image_hw,
+            depth_j=depth[p.j], occlusion_rel_tol=occlusion_rel_tol,
+        )  # fmt: skip
+        _, correct, evaluable = pair_match_quality(kp_i, kp_j, a, b, uv, visible, threshold_px, gt_known=known)
+        n = a.numel()
+        cols["vi"].append(torch.full((n,), p.i))
+        cols["vj"].append(torch.full((n,), p.j))
+        cols["uv_i"].append(kp_i[a])
+        cols["uv_j"].append(kp_j[b])
+        cols["correct"].append(correct)
+        cols["known"].append(evaluable)
+        cols["usable"].append(torch.full((n,), p.status == "ok"))
+    if not cols["vi"]:
+        raise ShapeError(f"scene {matches.scene!r} has no matches to label")
+    return LabelledMatches(**{k: torch.cat(v) for k, v in cols.items()})

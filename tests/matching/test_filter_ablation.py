@@ -20,7 +20,7 @@ from selfgeom.geometry.epipolar import epipolar_lines, fundamental_from_poses
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.matching import MatcherConfig, create_matcher
 from selfgeom.matching.filtering import FilterConfig, filter_matches, sample_depth
-from selfgeom.matching.quality import filter_quality, gt_reprojection, pair_match_quality
+from selfgeom.matching.quality import filter_quality, label_scene_matches
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "bench_filtering.json"
 THRESHOLD_PX = 2.0
@@ -53,22 +53,9 @@ def matches() -> Matches:
     K, T = scene.K, scene.cam_from_world
     D = torch.stack([v.depth_m.double() for v in scene.views])
     D = torch.where(D > 0, D, torch.full_like(D, float("nan")))
-    cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("vi", "vj", "uv_i", "uv_j", "correct", "known")}
-    for p in sm.pairs:
-        if p.num_matches == 0:
-            continue
-        kp_i = torch.from_numpy(sm.keypoints_px[p.i]).double()
-        kp_j = torch.from_numpy(sm.keypoints_px[p.j]).double()
-        a, b = torch.from_numpy(p.idx_i.astype(np.int64)), torch.from_numpy(p.idx_j.astype(np.int64))
-        uv, visible, known = gt_reprojection(kp_i, D[p.i], K, T[p.i], K, T[p.j], hw, depth_j=D[p.j])
-        _, correct, evaluable = pair_match_quality(kp_i, kp_j, a, b, uv, visible, THRESHOLD_PX, gt_known=known)
-        cols["vi"].append(torch.full((a.numel(),), p.i))
-        cols["vj"].append(torch.full((a.numel(),), p.j))
-        cols["uv_i"].append(kp_i[a])
-        cols["uv_j"].append(kp_j[b])
-        cols["correct"].append(correct)
-        cols["known"].append(evaluable)
-    m = Matches(hw, K, T, D, **{k: torch.cat(v) for k, v in cols.items()})
+    labels = label_scene_matches(sm, K.expand(len(T), 3, 3), T, D, hw, threshold_px=THRESHOLD_PX)
+    fields = ("vi", "vj", "uv_i", "uv_j", "correct", "known")
+    m = Matches(hw, K, T, D, **{k: getattr(labels, k) for k in fields})
     assert m.correct.sum() >= 200 and (m.known & ~m.correct).sum() >= 30  # enough of both to measure
     return m
 
