@@ -100,10 +100,8 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 def config_from_args(args: argparse.Namespace, cls: type[StageConfig]) -> StageConfig:
     """Build the config: defaults, then preset, then ``--config`` file, then explicit options."""
-    data: dict[str, Any] = {}
     preset = getattr(args, "preset", None)
-    if preset:
-        data = cls.preset(preset).to_dict()
+    data = cls.preset(preset).to_dict() if preset else cls().to_dict()
     if args.config is not None:
         try:
             data = _merge(data, json.loads(Path(args.config).read_text(encoding="utf-8")))
@@ -114,5 +112,4 @@ def config_from_args(args: argparse.Namespace, cls: type[StageConfig]) -> StageC
         if value is _UNSET or dest in ("preset", "config", "command", "func"):
             continue
         _set_nested(overrides, dest, value)
-    base = cls().to_dict() if not data else data
-    return cls.from_dict(_merge(base, overrides))
+    return cls.from_dict(_merge(data, overrides))

@@ -186,8 +186,8 @@ def estimate_tsdf_blocks(
     Counts the distinct ``16 * voxel_length_m`` cells hit by the back-projected points of every
     4th pixel (Open3D's sampling stride), ignoring the truncation band (a lower bound).
     """
-    cells = set()
     size = _BLOCK_RES * float(voxel_length_m)
+    per_view = []
     for i in range(len(depth_m)):
         d = depth_m[i, ::_DEPTH_STRIDE, ::_DEPTH_STRIDE].astype(np.float64)
         v, u = np.nonzero((d > 0) & (d < depth_trunc_m) & np.isfinite(d))
@@ -198,8 +198,8 @@ def estimate_tsdf_blocks(
         y = ((v * _DEPTH_STRIDE) - K[i, 1, 2]) / K[i, 1, 1] * z
         R, t = cam_from_world[i, :3, :3], cam_from_world[i, :3, 3]
         world = (np.stack([x, y, z], axis=1) - t) @ R  # R^T (p - t)
-        cells.update(map(tuple, np.floor(world / size).astype(np.int64)))
-    return len(cells)
+        per_view.append(np.unique(np.floor(world / size).astype(np.int64), axis=0))
+    return len(np.unique(np.concatenate(per_view), axis=0)) if per_view else 0
 
 
 def tsdf_fuse(

@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 
 from selfgeom.matching import create_matcher
-from selfgeom.matching.base import MatcherConfig
+from selfgeom.matching.base import MatcherConfig, SceneMatches
 from selfgeom.matching.storage import read_scene_matches, write_scene_matches
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
@@ -42,6 +42,6 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
     return run_stage(layout, scene, "match", key, write)
 
 
-def read_matches(layout: RunLayout, scene: str):
+def read_matches(layout: RunLayout, scene: str) -> SceneMatches:
     """The :class:`~selfgeom.matching.base.SceneMatches` the match stage stored."""
     return read_scene_matches(layout.stage_dir(scene, "match"))
