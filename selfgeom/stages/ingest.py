@@ -1,8 +1,8 @@
 """Ingest stage: validate a scene's images and GT files and freeze its manifest in the run.
 
-Output: ``<scene>/ingest/manifest.json`` with an absolute ``root``. The key covers the config and
-a fingerprint (path, size, mtime) of every image and GT file, so an edited input re-ingests and
-everything downstream recomputes.
+Output: ``<scene>/ingest/manifest.json`` with an absolute ``root``. The key covers the config, the
+manifest's content and a fingerprint (path, size, mtime) of every image and GT file, so an edited
+input or manifest re-ingests and everything downstream recomputes.
 """
 
 from __future__ import annotations
@@ -63,7 +63,9 @@ def ingest(config: IngestConfig, layout: RunLayout, manifest: SceneManifest) -> 
             fix="add views or lower min_views",
         )
     files = _input_files(manifest)
-    key = make_stage_key("ingest", CODE_VERSION, config, raw_inputs=files)
+    key = make_stage_key(
+        "ingest", CODE_VERSION, {"ingest": config.to_dict(), "manifest": manifest.to_dict()}, raw_inputs=files
+    )
 
     def write(out: Path) -> dict[str, float]:
         check = validate_image if config.check_images == "decode" else image_size

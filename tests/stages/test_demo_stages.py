@@ -67,3 +67,23 @@ def test_changed_config_recomputes_downstream_only(tmp_path, scene_dir, weights)
     changed = cfg.replace(evaluate=EvaluateConfig(modes=("pose",)))
     _, log = run_demo_stages(changed)
     assert [(n, s) for n, s, _ in log] == [("ingest", True), ("baseline", True), ("match", True), ("evaluate", False)]
+
+
+def test_edited_manifest_reingests(tmp_path, scene_dir) -> None:
+    import dataclasses
+
+    from selfgeom.datasets.registry import load_synthetic
+    from selfgeom.stages.ingest import IngestConfig, ingest, read_manifest
+
+    layout = RunLayout(tmp_path / "run")
+    manifest = load_synthetic(scene_dir)
+    assert not ingest(IngestConfig(), layout, manifest).skipped
+    assert ingest(IngestConfig(), layout, manifest).skipped
+    v0 = manifest.views[0]
+    K = list(map(list, v0.gt.K))
+    K[0][0] *= 1.01
+    edited = dataclasses.replace(
+        manifest, views=(dataclasses.replace(v0, gt=dataclasses.replace(v0.gt, K=K)), *manifest.views[1:])
+    )
+    assert not ingest(IngestConfig(), layout, edited).skipped
+    assert read_manifest(layout, manifest.scene_id).views[0].gt.K[0][0] == pytest.approx(K[0][0])
