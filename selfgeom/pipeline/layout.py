@@ -5,6 +5,8 @@ Tree of a run root::
     <root>/_cache/                        generated inputs shared by runs (synthetic scenes)
     <root>/<scene>/.lock                  per-scene lock file (see selfgeom.pipeline.lock)
     <root>/<scene>/_logs/                 per-scene logs
+    <root>/<scene>/_report/               the scene's HTML report (selfgeom.report)
+    <root>/_report/                       the batch HTML report over all scenes
     <root>/<scene>/<stage>/_SUCCESS.json  completion marker, written last
     <root>/<scene>/.<stage>.tmp-<id>/     a stage being written (removed if stale)
     <root>/<scene>/.<stage>.old-<id>/     a replaced stage being deleted
@@ -86,6 +88,10 @@ class RunLayout:
         """Generated inputs shared across scenes and runs (e.g. synthetic scenes)."""
         return self.root / "_cache"
 
+    def batch_report_dir(self) -> Path:
+        """Default directory of the batch HTML report (``index.html``, one folder per scene)."""
+        return self.root / "_report"
+
     def scene_ids(self) -> list[str]:
         """Scene ids that have a directory under ``root``, sorted."""
         if not self.root.is_dir():
@@ -108,6 +114,10 @@ class RunLayout:
     def logs(self, scene: str) -> Path:
         """Directory for the scene's log files."""
         return self.scene_dir(scene) / "_logs"
+
+    def report_dir(self, scene: str) -> Path:
+        """Default directory of the scene's HTML report (``index.html`` and ``figures/``)."""
+        return self.scene_dir(scene) / "_report"
 
     # ---- stage directories ------------------------------------------------------------------
 
@@ -166,11 +176,11 @@ class RunLayout:
         return self._in(scene, "match", within) / "matches.parquet"
 
     def filtered_matches(self, scene: str, *, within: Path | None = None) -> Path:
-        """Parquet ``matches`` table with ``inlier`` decided, written by ``filter``."""
+        """Parquet ``filtered_matches`` table (keep flags, baseline residuals), written by ``filter``."""
         return self._in(scene, "filter", within) / "matches.parquet"
 
     def pair_summary(self, scene: str, *, within: Path | None = None) -> Path:
-        """Parquet ``pair_summary`` table of the filtered matches, written by ``filter``."""
+        """Parquet ``filter_pairs`` table (per-pair counts, thresholds, usability), written by ``filter``."""
         return self._in(scene, "filter", within) / "pairs.parquet"
 
     def selected_views(self, scene: str, *, within: Path | None = None) -> Path:

@@ -1,6 +1,7 @@
 """Every on-disk artifact schema of selfgeom, versioned, with validating readers and atomic writers.
 
-Tables (Parquet, zstd): ``matches``, ``keypoints``, ``metrics``, ``pair_summary``. Each file's schema
+Tables (Parquet, zstd): ``matches``, ``keypoints``, ``metrics``, ``pair_summary``, ``filtered_matches``,
+``filter_pairs``. Each file's schema
 metadata carries ``kind``, ``schema_version``, ``pixel_convention``, ``stage_key`` and ``config``
 (the canonical JSON of the config that produced it). :func:`read_table` refuses a file whose
 columns, types or version differ from the current :data:`TABLES` entry.
@@ -40,6 +41,8 @@ __all__ = [
     "CAM_FROM_WORLD",
     "CONF",
     "DEPTH",
+    "FILTERED_MATCHES_SCHEMA",
+    "FILTER_PAIRS_SCHEMA",
     "IMAGE",
     "IMAGES",
     "INTRINSICS",
@@ -137,7 +140,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 # Parquet tables
 # --------------------------------------------------------------------------------------------
 
-TableKind = Literal["matches", "keypoints", "metrics", "pair_summary"]
+TableKind = Literal["matches", "keypoints", "metrics", "pair_summary", "filtered_matches", "filter_pairs"]
 
 _SCENE = pa.dictionary(pa.int16(), pa.string())
 _IMAGE = pa.dictionary(pa.int32(), pa.string())
@@ -208,6 +211,54 @@ PAIR_SUMMARY_SCHEMA = pa.schema(
 )
 """One row per image pair of a matches table (see :func:`pair_summary`), sorted by pair."""
 
+FILTERED_MATCHES_SCHEMA = pa.schema(
+    [
+        _f("scene", _SCENE),
+        _f("pair", pa.int32()),
+        _f("i", pa.int32()),
+        _f("j", pa.int32()),
+        _f("idx_i", pa.int32()),
+        _f("idx_j", pa.int32()),
+        _f("uv_i_x", pa.float32()),
+        _f("uv_i_y", pa.float32()),
+        _f("uv_j_x", pa.float32()),
+        _f("uv_j_y", pa.float32()),
+        _f("score", pa.float32()),
+        _f("ec_px", pa.float32()),
+        _f("mvc_px", pa.float32()),
+        _f("after_ec", pa.bool_()),
+        _f("after_mvc", pa.bool_()),
+        _f("keep", pa.bool_()),
+    ]
+)
+"""The filter stage's verdict on every match of the pairs the match stage found usable. ``pair``
+is the matches table's pair index; ``i < j`` are view indices (scene order, as matched; not the
+canonical name order of ``matches``), ``idx_*`` keypoint indices, ``uv_*`` centre-origin pixels of
+the original image; ``ec_px`` (``sqrt`` Sampson) and ``mvc_px`` (``j`` reprojected into ``i``) are
+residuals under the baseline (``inf`` where undefined); ``after_ec`` passed the EC filter,
+``after_mvc`` passed both, ``keep`` passed both and belongs to a usable pair."""
+
+FILTER_PAIRS_SCHEMA = pa.schema(
+    [
+        _f("scene", _SCENE),
+        _f("pair", pa.int32()),
+        _f("i", pa.int32()),
+        _f("j", pa.int32()),
+        _f("image_i", _IMAGE),
+        _f("image_j", _IMAGE),
+        _f("n_raw", pa.int32()),
+        _f("n_after_ec", pa.int32()),
+        _f("n_after_mvc", pa.int32()),
+        _f("ec_threshold_px", pa.float32()),
+        _f("mvc_threshold_px", pa.float32()),
+        _f("usable", pa.bool_()),
+        _f("reason", pa.string()),
+    ]
+)
+"""One row per pair of a ``filtered_matches`` table: match counts before and after each filter,
+the thresholds used (NaN for a filter that is off), whether the pair is usable for TTA and why
+not (``reason`` empty when usable)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class TableSpec:
@@ -224,6 +275,8 @@ TABLES: Mapping[TableKind, TableSpec] = {
     "keypoints": TableSpec("keypoints", 1, KEYPOINTS_SCHEMA, PIXEL_CONVENTION),
     "metrics": TableSpec("metrics", 1, METRICS_SCHEMA, None),
     "pair_summary": TableSpec("pair_summary", 1, PAIR_SUMMARY_SCHEMA, None),
+    "filtered_matches": TableSpec("filtered_matches", 1, FILTERED_MATCHES_SCHEMA, PIXEL_CONVENTION),
+    "filter_pairs": TableSpec("filter_pairs", 1, FILTER_PAIRS_SCHEMA, None),
 }
 
 
@@ -302,6 +355,12 @@ def conform_table(table: pa.Table, kind: TableKind) -> pa.Table:
         for col in ("idx0", "idx1"):
             if len(out) and pc.min(out[col]).as_py() < 0:
                 raise SchemaError(f"matches table: column {col} has negative indices")
+    if kind in ("filtered_matches", "filter_pairs") and len(out) and not pc.all(pc.less(out["i"], out["j"])).as_py():
+        raise SchemaError(f"{kind} table: every row needs view indices i < j")
+    if kind == "filtered_matches":
+        for col in ("uv_i_x", "uv_i_y", "uv_j_x", "uv_j_y"):
+            if len(out) and not pc.all(pc.is_finite(out[col])).as_py():
+                raise SchemaError(f"filtered_matches table: column {col} has non-finite values")
     if kind == "keypoints" and len(out) and pc.min(out["idx"]).as_py() < 0:
         raise SchemaError("keypoints table: column idx has negative indices")
     return out

@@ -68,6 +68,8 @@ def test_every_public_artifact_method_is_covered() -> None:
         "stale_siblings",
         "stage_file",
         "predictions",
+        "report_dir",
+        "batch_report_dir",
     }
     assert public == infra | set(artifact_methods())
 
