@@ -1,33 +1,66 @@
-"""Evaluate stage: DA3-protocol metrics of a prediction set against the scene's ground truth.
+"""Evaluate stage: DA3-protocol metrics of the scene's prediction sets against a reference.
 
-Output: ``<scene>/evaluate/metrics.parquet`` (schema ``metrics``, long format) plus the notes of
-how numbers were made (``notes.json``). The preset comes from the manifest (``SceneGT.eval_preset``)
-unless the config names one.
+Sources (``EvaluateConfig.sources``) and their method names in the metric table: ``baseline``
+(frozen model), ``predict`` (``self-geometry``, the adapted model) and ``colmap_reference``
+(``colmap``, classical SfM). References: ``gt`` (the manifest's GT), ``colmap`` (the
+colmap_reference stage's poses, for scenes without GT) or ``auto`` (GT when the manifest has GT
+poses, else COLMAP).
+
+Pose-only cases (a COLMAP prediction has no depth; a COLMAP reference has no depth or geometry)
+compute ``pose`` and ``sim3`` only, on the views that have poses (the DA3 protocol has no rule for
+unposed views, see :mod:`selfgeom.eval.reference`), and add the share of views used:
+``registration`` (``num_views``, ``num_registered``, ``ratio``) for a COLMAP prediction,
+``reference_coverage`` (``num_views``, ``num_reference_views``, ``ratio``) under a COLMAP
+reference. Against a COLMAP reference the ``colmap`` source is left out (it is the reference).
+
+Output: ``<scene>/evaluate/metrics.parquet`` (schema ``metrics``, long format) and ``notes.json``
+(how numbers were made; notes of one method only are prefixed ``[method]``). The preset comes
+from the manifest (``SceneGT.eval_preset``) unless the config names one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
+import torch
+
+from selfgeom.errors import ConfigError, GeometryError
 from selfgeom.eval.gt import ground_truth_from_manifest
-from selfgeom.eval.presets import get_preset
-from selfgeom.eval.scene import MODES, PredictedScene, evaluate_scene
+from selfgeom.eval.pose import evaluate_poses
+from selfgeom.eval.presets import EvalPreset, get_preset
+from selfgeom.eval.reference import ground_truth_from_reconstruction, predictions_from_reconstruction
+from selfgeom.eval.scene import MODES, GroundTruthScene, PredictedScene, evaluate_scene
 from selfgeom.eval.tables import MetricRow, metric_rows, read_metrics, write_metrics
+from selfgeom.geometry.camera import camera_centers
+from selfgeom.geometry.sim3 import align_poses_umeyama
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.schemas.config import StageConfig
+from selfgeom.schemas.manifest import SceneManifest
 from selfgeom.stages.baseline import read_predictions
+from selfgeom.stages.colmap_reference import read_colmap_reference
 from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "EvaluateConfig", "evaluate", "read_scene_metrics"]
+__all__ = ["CODE_VERSION", "METHOD_NAMES", "EvaluateConfig", "evaluate", "read_scene_metrics", "resolve_reference"]
 
-CODE_VERSION = "evaluate-1"
+CODE_VERSION = "evaluate-2"
+
+EvalSource = Literal["baseline", "predict", "colmap_reference"]
+METHOD_NAMES: dict[str, str] = {"baseline": "baseline", "predict": "self-geometry", "colmap_reference": "colmap"}
+"""Method name in the metric table of each source stage."""
+
+_POSE_ONLY_MODES = ("pose", "sim3")
+AUC01_NOTE = "auc01 (AUC@1) is an extension: DA3 reports auc03/05/15/30; same formula, = P(e <= 1 deg)"
+"""The note :func:`~selfgeom.eval.scene.evaluate_scene` adds to its pose metrics, added to pose-only ones too."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -39,34 +72,144 @@ class EvaluateConfig(StageConfig):
         default=None, metadata={"help": "points sampled from fused/GT meshes (protocol: 1,000,000)"}
     )
     modes: tuple[str, ...] = dataclasses.field(default=MODES, metadata={"help": "metric groups to compute"})
-    prediction_stage: Literal["baseline", "predict"] = dataclasses.field(
-        default="baseline", metadata={"help": "which prediction set to score"}
+    sources: tuple[EvalSource, ...] = dataclasses.field(
+        default=("baseline", "predict", "colmap_reference"),
+        metadata={"help": "prediction sets to score (each must have run; the pipeline drops failed ones)"},
     )
-    method: str = dataclasses.field(default="baseline", metadata={"help": "method name in the metric table"})
+    reference: Literal["gt", "colmap", "auto"] = dataclasses.field(
+        default="auto", metadata={"help": "score against GT, the COLMAP reference, or GT when the scene has it"}
+    )
+
+    def validate(self) -> None:
+        if not self.sources or len(set(self.sources)) != len(self.sources):
+            raise ConfigError(f"EvaluateConfig.sources must be non-empty and distinct, got {list(self.sources)}")
+        unknown = set(self.modes) - set(MODES)
+        if unknown:
+            raise ConfigError(f"EvaluateConfig.modes: unknown {sorted(unknown)}; choose from {list(MODES)}")
+
+
+def resolve_reference(config: EvaluateConfig, manifest: SceneManifest) -> Literal["gt", "colmap"]:
+    """``gt`` or ``colmap``: ``auto`` is GT when every view has GT pose and intrinsics."""
+    if config.reference != "auto":
+        return config.reference
+    has_gt = manifest.has_gt_poses and all(v.gt is not None and v.gt.K is not None for v in manifest.views)
+    return "gt" if has_gt else "colmap"
+
+
+def _scored_sources(config: EvaluateConfig, reference: str) -> tuple[str, ...]:
+    sources = tuple(s for s in config.sources if not (reference == "colmap" and s == "colmap_reference"))
+    if not sources:
+        raise ConfigError("EvaluateConfig: against the COLMAP reference, 'colmap_reference' cannot be scored")
+    return sources
+
+
+def _pose_only_metrics(
+    pred_cam_from_world: np.ndarray, gt_cam_from_world: np.ndarray, modes: tuple[str, ...], notes: list[str]
+) -> dict[str, dict[str, float]]:
+    """``pose`` and (if asked) ``sim3`` exactly as :func:`evaluate_scene` computes them."""
+    if len(gt_cam_from_world) < 2:
+        notes.append(f"only {len(gt_cam_from_world)} posed view(s): pose metrics need 2")
+        return {}
+    metrics: dict[str, dict[str, float]] = {"pose": dict(evaluate_poses(pred_cam_from_world, gt_cam_from_world).auc)}
+    notes.append(AUC01_NOTE)
+    if "sim3" in modes:
+        gt_w2c = torch.as_tensor(np.asarray(gt_cam_from_world, dtype=np.float64))
+        try:
+            aligned, s, _, _ = align_poses_umeyama(
+                gt_w2c, torch.as_tensor(np.asarray(pred_cam_from_world, dtype=np.float64)), ransac=True, random_state=42
+            )
+        except GeometryError as exc:
+            notes.append(f"Sim(3) alignment failed ({exc}); sim3 not computed")
+        else:
+            residual = camera_centers(aligned) - camera_centers(gt_w2c)
+            metrics["sim3"] = {"scale": float(s), "centre_rmse_m": float(torch.sqrt((residual**2).sum(-1).mean()))}
+    skipped = [m for m in modes if m not in _POSE_ONLY_MODES]
+    if skipped:
+        notes.append(f"modes {skipped} not computed: poses only (no depth or no GT geometry)")
+    return metrics
+
+
+def _score(
+    config: EvaluateConfig,
+    layout: RunLayout,
+    scene: str,
+    manifest: SceneManifest,
+    source: str,
+    reference: str,
+    preset: EvalPreset,
+    manifest_gt: Callable[[], GroundTruthScene],
+) -> tuple[dict[str, dict[str, float]], list[str]]:
+    """Metrics and notes of one source; ``manifest_gt()`` gives the manifest's full GT (read once)."""
+    notes: list[str] = []
+    n = len(manifest.views)
+    modes = tuple(config.modes)
+    if reference == "colmap":
+        gt_ref, idx = ground_truth_from_reconstruction(
+            read_colmap_reference(layout, scene).reconstruction, manifest.view_names
+        )
+        pred = read_predictions(layout, scene, source)
+        metrics = _pose_only_metrics(pred.cam_from_world[idx], gt_ref.cam_from_world, modes, notes)
+        metrics["reference_coverage"] = {"num_views": n, "num_reference_views": len(idx), "ratio": len(idx) / n}
+        notes.append(f"reference: COLMAP poses; scored on the {len(idx)} of {n} views the reference registered")
+        return metrics, notes
+    if source == "colmap_reference":
+        poses = predictions_from_reconstruction(
+            read_colmap_reference(layout, scene).reconstruction, manifest.view_names
+        )
+        metrics = _pose_only_metrics(poses.cam_from_world, manifest_gt().cam_from_world[poses.indices], modes, notes)
+        metrics["registration"] = {
+            "num_views": n,
+            "num_registered": poses.num_registered,
+            "ratio": poses.registration_ratio,
+        }
+        notes.append(
+            f"scored on the {poses.num_registered} of {n} views COLMAP registered (DA3 has no rule for unposed views)"
+        )
+        return metrics, notes
+    pred = read_predictions(layout, scene, source)
+    result = evaluate_scene(
+        PredictedScene(cam_from_world=pred.cam_from_world, K=pred.K, depth=pred.depth), manifest_gt(), preset,
+        modes=modes,
+    )  # fmt: skip
+    return result.metrics, list(result.notes)
+
+
+def _merge_notes(per_method: dict[str, list[str]]) -> list[str]:
+    """Notes every method has, once; the rest prefixed ``[method]``."""
+    lists = list(per_method.values())
+    common = [note for note in dict.fromkeys(lists[0]) if all(note in other for other in lists[1:])] if lists else []
+    out = list(common)
+    for method, notes in per_method.items():
+        out += [f"[{method}] {note}" for note in dict.fromkeys(notes) if note not in common]
+    return out
 
 
 def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResult:
-    """Score the ``prediction_stage`` predictions of ``scene`` and write its metric table."""
+    """Score every source of ``config.sources`` of ``scene`` and write one metric table."""
     manifest = read_manifest(layout, scene)
+    reference = resolve_reference(config, manifest)
+    sources = _scored_sources(config, reference)
+    upstream = ["ingest", *sources, *(["colmap_reference"] if reference == "colmap" else [])]
     key = make_stage_key(
-        "evaluate", CODE_VERSION, config,
-        upstream_keys=[upstream_key(layout, scene, "ingest"), upstream_key(layout, scene, config.prediction_stage)],
-    )
+        "evaluate", CODE_VERSION, {"evaluate": config.to_dict(), "reference": reference},
+        upstream_keys=[upstream_key(layout, scene, s) for s in dict.fromkeys(upstream)],  # type: ignore[arg-type]
+    )  # fmt: skip
 
     def write(out: Path) -> dict[str, float]:
         name = config.preset or (manifest.gt.eval_preset if manifest.gt else None) or "synthetic"
         overrides = {} if config.num_sample_points is None else {"num_sample_points": config.num_sample_points}
         preset = get_preset(name, **overrides)
-        pred = read_predictions(layout, scene, config.prediction_stage)
-        gt = ground_truth_from_manifest(manifest)
-        result = evaluate_scene(
-            PredictedScene(cam_from_world=pred.cam_from_world, K=pred.K, depth=pred.depth), gt, preset,
-            modes=config.modes,
-        )
-        rows = metric_rows(preset.dataset, scene, config.method, result)
+        recon = any(m.startswith("recon") for m in config.modes)
+        manifest_gt = functools.cache(lambda: ground_truth_from_manifest(manifest, with_geometry=recon))
+        rows: list[MetricRow] = []
+        notes: dict[str, list[str]] = {}
+        for source in sources:
+            method = METHOD_NAMES[source]
+            metrics, notes[method] = _score(config, layout, scene, manifest, source, reference, preset, manifest_gt)
+            rows += metric_rows(preset.dataset, scene, method, metrics)
         write_metrics(layout.metrics(scene, within=out), rows, stage_key=key.digest, config_json=key.config_json)
         layout.stage_file(scene, "evaluate", "notes.json", within=out).write_text(
-            json.dumps(list(result.notes), indent=1), encoding="utf-8"
+            json.dumps(_merge_notes(notes), indent=1), encoding="utf-8"
         )
         return {}
 

@@ -1,0 +1,123 @@
+"""Predict stage: the adapted model's predictions for every view, or the baseline's if the guard rejects.
+
+The model and weights are the adapt stage's (its ``result.json``); its best LoRA is loaded from
+``adapt/lora`` and :func:`selfgeom.tta.loop.predict_all_views` runs all views (chunks of
+``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
+compares baseline and adapted predictions on the adapt stage's held-out pairs (all their matches
+in model px); when it rejects, the baseline predictions are written instead. With the guard off in
+this config, or no held-out pairs (a scene with too few usable pairs), the adapted predictions are
+written and ``guard.json`` says why nothing was checked.
+
+Output (``<scene>/predict/``): ``predictions.zarr`` (the baseline's ``view_predictions`` schema,
+at the model's input resolution, attribute ``source`` = ``adapted`` or ``baseline``) and
+``guard.json`` (decision, held-out medians, reason).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+from selfgeom.errors import ConfigError
+from selfgeom.models.base import VFMOutput
+from selfgeom.pipeline.layout import RunLayout
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.schemas.artifacts import PREDICTIONS, atomic_write_bytes, create_view_arrays, write_view
+from selfgeom.schemas.config import StageConfig, canonical_json
+from selfgeom.stages.adapt import baseline_output, load_scene_inputs, match_pairs, read_adapt_result
+from selfgeom.stages.baseline import read_predictions
+from selfgeom.stages.filter import read_filtered
+from selfgeom.tta.guard import guard_decision
+from selfgeom.tta.loop import predict_all_views
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["CODE_VERSION", "GUARD_FILE", "PredictConfig", "run_predict"]
+
+CODE_VERSION = "predict-1"
+GUARD_FILE = "guard.json"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PredictConfig(StageConfig):
+    """The adapted all-view forward and the no-regression guard."""
+
+    chunk_size: int = dataclasses.field(
+        default=64, metadata={"help": "views per forward (each chunk includes view 0); more views are chunked"}
+    )
+    guard: bool = dataclasses.field(
+        default=True, metadata={"help": "keep the baseline if held-out residuals get worse"}
+    )
+    device: str = dataclasses.field(default="cpu", metadata={"help": "torch device"})
+
+    def validate(self) -> None:
+        if self.chunk_size < 2:
+            raise ConfigError(f"PredictConfig.chunk_size must be >= 2, got {self.chunk_size}")
+
+
+def _write(group: Any, pred: VFMOutput) -> None:
+    for i in range(pred.n_views):
+        write_view(
+            group, i, depth=pred.depth[i].cpu().numpy(), conf=pred.depth_conf[i].cpu().numpy(),
+            K=pred.K[i].double().cpu().numpy(), cam_from_world=pred.cam_from_world[i].double().cpu().numpy(),
+        )  # fmt: skip
+
+
+def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageResult:
+    """Write the adapted (or, rejected by the guard, the baseline) predictions of ``scene``."""
+    from selfgeom.models.lora import load_lora
+    from selfgeom.models.registry import get_adapter
+
+    key = make_stage_key(
+        "predict", CODE_VERSION, config,
+        upstream_keys=[upstream_key(layout, scene, s) for s in ("adapt", "baseline", "filter")],
+    )  # fmt: skip
+
+    def write(out: Path) -> dict[str, float]:
+        record = read_adapt_result(layout, scene)
+        adapter = get_adapter(record.model, weights=record.weights, device=config.device)
+        load_lora(adapter.module, layout.lora_dir(scene))
+        inputs, _, names = load_scene_inputs(layout, scene, adapter)
+        adapted = predict_all_views(adapter, inputs, chunk_size=config.chunk_size)
+        base_pred = read_predictions(layout, scene, "baseline")
+        baseline = baseline_output(base_pred, config.device)
+        hold_ids = {tuple(p) for p in record.holdout_pairs}
+        pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
+        holdout = [p for p in pairs if (p.i, p.j) in hold_ids]
+        info: dict[str, Any]
+        if not config.guard:
+            use, info = adapted, {"checked": False, "accepted": True, "reason": "guard disabled by config"}
+        elif not holdout:
+            use, info = (
+                adapted,
+                {"checked": False, "accepted": True, "reason": f"no held-out pairs ({record.guard_note})"},
+            )
+        else:
+            decision = guard_decision(holdout, baseline, adapted)
+            use = adapted if decision.accepted else baseline
+            info = {"checked": True, **decision.to_dict()}
+        source = "adapted" if use is adapted else "baseline"
+        info.update(source=source, holdout_pairs=[list(p) for p in sorted(hold_ids)], stage_key=key.digest)
+        h, w = inputs.input_hw
+        group = create_view_arrays(
+            layout.predictions(scene, "predict", within=out), PREDICTIONS, len(names), h, w,
+            image_names=names, stage_key=key.digest,
+            extra_attrs={"model": record.model, "input_hw": [h, w], "source": source},
+        )  # fmt: skip
+        _write(group, use)
+        atomic_write_bytes(
+            layout.stage_file(scene, "predict", GUARD_FILE, within=out),
+            canonical_json(_json_ready(info)).encode("utf-8"),
+        )
+        logger.info("scene %s: predictions from the %s model (%s)", scene, source, info.get("reason"))
+        return {}
+
+    return run_stage(layout, scene, "predict", key, write)
+
+
+def _json_ready(info: dict[str, Any]) -> dict[str, Any]:
+    """NaN medians (no matches) become None: canonical JSON has no NaN."""
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in info.items()}

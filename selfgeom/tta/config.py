@@ -1,0 +1,191 @@
+"""Configuration of the TTA loop (paper Supp. hyper-parameter table) and its presets.
+
+``TTAConfig`` nests the LoRA, loss, DWA, FAN, optimiser, re-filter and guard settings. Presets:
+
+- ``paper``: the paper's values exactly (T = 50, AdamW lr 5e-5, wd 0.05, cosine with 5 % warm-up
+  to 1e-8, clip 5, LoRA r = alpha = 64, dropout 0.1, all five losses with lambda 1, Huber, DWA
+  T = 1 clamped to [0.5, 2], EC-preserving GD, FAN 15 deg GRV sequential, EC+MVC re-filter).
+- ``sg-tiny``: what works for the small CPU model; deviations are listed on the preset.
+- ``smoke``: ``sg-tiny`` with 4 iterations, for tests.
+- ablations (on top of ``paper``): ``no-mvc``, ``no-ec``, ``gd-none``, ``gd-mvc-preserving``,
+  ``gd-bidirectional``, ``fixed-target``, ``dynamic-target``, ``bin30``, ``bin45``, ``order-asc``,
+  ``order-desc``, ``no-refilter``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any, ClassVar, Literal
+
+from selfgeom.errors import ConfigError
+from selfgeom.matching.filtering import FilterConfig
+from selfgeom.models.lora import LoRAConfig
+from selfgeom.schemas.config import StageConfig
+from selfgeom.tta.fan import FANConfig
+from selfgeom.tta.gd import GDMode
+
+__all__ = ["DWAConfig", "GuardConfig", "LossConfig", "ObjectiveName", "OptimConfig", "TTAConfig"]
+
+ObjectiveName = Literal["self-geometry"]
+"""Objectives the loop can run (see :mod:`selfgeom.tta.objectives`)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LossConfig(StageConfig):
+    """Which Self-Geometry losses are on, their static weights ``lambda_k`` and robustification."""
+
+    use_mvc: bool = True
+    use_ec: bool = True
+    use_pc: bool = True
+    use_eds: bool = True
+    use_bdc: bool = True
+    lambda_mvc: float = 1.0
+    lambda_ec: float = 1.0
+    lambda_pc: float = 1.0
+    lambda_eds: float = 1.0
+    lambda_bdc: float = 1.0
+    huber: bool = True
+    """Huber-robustify MVC, EC, PC and BDC (EDS is always plain)."""
+    huber_drop_top: float = 0.1
+    """Share of the largest baseline residuals ignored when the MVC/EC deltas are fixed."""
+    bdc_q: float = 0.5
+    """BDC uses the top-``q`` share of the baseline's confidence."""
+    pc_alpha: float = 0.85
+    """SSIM weight of the photometric loss."""
+    min_matches: int = 16
+    """An iteration whose target-source matches (after re-filtering) are fewer is skipped."""
+
+    def validate(self) -> None:
+        if not (self.use_mvc or self.use_ec or self.use_pc or self.use_eds or self.use_bdc):
+            raise ConfigError("LossConfig: at least one loss must be on")
+        for name in ("mvc", "ec", "pc", "eds", "bdc"):
+            if getattr(self, f"lambda_{name}") < 0:
+                raise ConfigError(f"LossConfig.lambda_{name} must be >= 0")
+        if not 0.0 <= self.huber_drop_top < 1.0 or not 0.0 < self.bdc_q <= 1.0 or not 0.0 <= self.pc_alpha <= 1.0:
+            raise ConfigError("LossConfig: need 0 <= huber_drop_top < 1, 0 < bdc_q <= 1, 0 <= pc_alpha <= 1")
+        if self.min_matches < 1:
+            raise ConfigError(f"LossConfig.min_matches must be >= 1, got {self.min_matches}")
+
+    def enabled(self) -> tuple[str, ...]:
+        """Names of the losses that are on, in the fixed order mvc, ec, pc, eds, bdc."""
+        return tuple(n for n in ("mvc", "ec", "pc", "eds", "bdc") if getattr(self, f"use_{n}"))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DWAConfig(StageConfig):
+    """Dynamic Weight Averaging (paper Eq. dwa)."""
+
+    enabled: bool = True
+    temperature: float = 1.0
+    ratio_clamp: tuple[float, float] = (0.5, 2.0)
+
+    def validate(self) -> None:
+        lo, hi = self.ratio_clamp
+        if self.temperature <= 0 or not 0 < lo <= hi:
+            raise ConfigError("DWAConfig: need temperature > 0 and 0 < ratio_clamp[0] <= ratio_clamp[1]")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OptimConfig(StageConfig):
+    """AdamW with a linear warm-up then cosine decay (see :mod:`selfgeom.tta.schedule`)."""
+
+    iterations: int = 50
+    lr: float = 5e-5
+    weight_decay: float = 0.05
+    warmup: float = 0.05
+    """Share of the iterations spent in linear warm-up (rounded up to whole iterations)."""
+    final_lr: float = 1e-8
+    clip: float = 5.0
+    """Global L2 norm the combined gradient is clipped to (0: no clipping)."""
+
+    def validate(self) -> None:
+        if self.iterations < 1 or self.lr <= 0 or self.weight_decay < 0 or self.final_lr < 0 or self.clip < 0:
+            raise ConfigError("OptimConfig: need iterations >= 1, lr > 0, weight_decay >= 0, final_lr >= 0, clip >= 0")
+        if not 0.0 <= self.warmup < 1.0:
+            raise ConfigError(f"OptimConfig.warmup must be in [0, 1), got {self.warmup}")
+        if self.final_lr > self.lr:
+            raise ConfigError(f"OptimConfig.final_lr {self.final_lr} exceeds lr {self.lr}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GuardConfig(StageConfig):
+    """No-regression guard (beyond the paper; :mod:`selfgeom.tta.guard`)."""
+
+    enabled: bool = True
+    holdout_fraction: float = 0.2
+    """Share of the usable pairs held out of training (whole pairs, at least one)."""
+    min_usable_pairs: int = 3
+    """Below this many usable pairs nothing is held out and the guard is off (reason recorded)."""
+
+    def validate(self) -> None:
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ConfigError(f"GuardConfig.holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+        if self.min_usable_pairs < 2:
+            raise ConfigError("GuardConfig.min_usable_pairs must be >= 2 (one pair must stay for training)")
+
+
+_SG_TINY: dict[str, Any] = {
+    # Deviations from the paper for sg-tiny: LoRA rank 16 (alpha 16) and a 60x larger learning rate.
+    # Measured on held-out synthetic scenes 200000..200002 (the first 8 views of 24-view indoor
+    # orbits at 256x192, SIFT, 50 iterations, guard off): the paper's lr 5e-5 barely moves the
+    # 4.7M-parameter model (pose AUC@30 changes by <= 0.0012, AbsRel by <= 0.026, held-out
+    # medians by < 0.05 px); with r 16 / lr 3e-3 the training EC residual of the sampled matches
+    # falls 14-60 % and the model does change: mean AUC@30 0.047 -> 0.063 and mean AbsRel (Sim(3)
+    # scale) 1.46 -> 1.12, but the per-view median-scaled AbsRel rises 0.345 -> 0.395 and the
+    # no-regression guard rejects all three scenes. No setting we tried (lr 1e-3..1e-2, r 16/64,
+    # views_per_bin 1/4, bins 5/15 deg, no MVC) improved every GT metric on these scenes.
+    "lora": {"r": 16, "alpha": 16.0},
+    "optim": {"lr": 3e-3},
+}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TTAConfig(StageConfig):
+    """Everything :func:`selfgeom.tta.loop.run_tta` needs besides the model and the scene."""
+
+    PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
+        "paper": {},
+        "sg-tiny": _SG_TINY,
+        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2},
+        "no-mvc": {"losses": {"use_mvc": False}},
+        "no-ec": {"losses": {"use_ec": False}},
+        "gd-none": {"gd": "none"},
+        "gd-mvc-preserving": {"gd": "mvc_preserving"},
+        "gd-bidirectional": {"gd": "bidirectional"},
+        "fixed-target": {"fan": {"target": "fixed0"}},
+        "dynamic-target": {"fan": {"target": "dynamic"}},
+        "bin30": {"fan": {"bin_width_deg": 30.0}},
+        "bin45": {"fan": {"bin_width_deg": 45.0}},
+        "order-asc": {"fan": {"order": "asc_matches"}},
+        "order-desc": {"fan": {"order": "desc_matches"}},
+        "no-refilter": {"refilter": False},
+    }
+
+    objective: ObjectiveName = "self-geometry"
+    lora: LoRAConfig = dataclasses.field(default_factory=LoRAConfig)
+    losses: LossConfig = dataclasses.field(default_factory=LossConfig)
+    dwa: DWAConfig = dataclasses.field(default_factory=DWAConfig)
+    gd: GDMode = "ec_preserving"
+    """Gradient Disentanglement of (MVC, EC); the paper projects MVC orthogonal to EC."""
+    gd_scope: Literal["mvc", "mvc_aux"] = "mvc"
+    """``mvc`` (paper): only the MVC gradient is disentangled, the auxiliary terms' gradient is added
+    after; ``mvc_aux``: the auxiliary terms are summed with MVC before GD (one backward pass fewer)."""
+    fan: FANConfig = dataclasses.field(default_factory=FANConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    refilter: bool = True
+    """Re-filter the sampled target-source matches (EC then MVC) with the current predictions
+    before every iteration (paper); off: use the filter stage's decision throughout."""
+    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
+    """Thresholds of the per-iteration re-filter."""
+    guard: GuardConfig = dataclasses.field(default_factory=GuardConfig)
+    seed: int = 0
+    """Seeds the torch RNG of the loop (LoRA dropout) and the view sampler."""
+    checkpoint_every: int = 10
+    """Iterations between resumable checkpoints (with a checkpoint writer)."""
+
+    def validate(self) -> None:
+        if self.checkpoint_every < 1:
+            raise ConfigError(f"TTAConfig.checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.seed < 0:
+            raise ConfigError(f"TTAConfig.seed must be >= 0, got {self.seed}")

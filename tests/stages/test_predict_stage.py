@@ -1,0 +1,118 @@
+"""Predict stage: adapted predictions in the baseline's schema, and the guard's choice of source."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import selfgeom.stages.predict as predict_module
+from selfgeom.models.lora import load_lora
+from selfgeom.models.registry import get_adapter
+from selfgeom.pipeline.layout import RunLayout
+from selfgeom.stages.adapt import AdaptConfig, load_scene_inputs, read_adapt_result, run_adapt
+from selfgeom.stages.baseline import read_predictions
+from selfgeom.stages.predict import GUARD_FILE, PredictConfig, run_predict
+from selfgeom.tta.guard import GuardDecision
+from selfgeom.tta.loop import predict_all_views
+
+from .adapt_worker import prepare_run
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def adapted(tmp_path_factory) -> tuple[Path, str]:
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("adapted")
+    layout, scene = prepare_run(root, tmp_path_factory.mktemp("cache"))
+    run_adapt(AdaptConfig.preset("smoke", tta={"optim": {"lr": 5e-3}}), layout, scene)
+    return root, scene
+
+
+def _copy(adapted: tuple[Path, str], dst: Path) -> tuple[RunLayout, str]:
+    shutil.copytree(adapted[0], dst)
+    return RunLayout(dst), adapted[1]
+
+
+def _guard(layout: RunLayout, scene: str) -> dict:
+    return json.loads(layout.stage_file(scene, "predict", GUARD_FILE).read_text())
+
+
+def _expected_adapted(layout: RunLayout, scene: str):
+    record = read_adapt_result(layout, scene)
+    adapter = get_adapter(record.model, weights=record.weights)
+    load_lora(adapter.module, layout.lora_dir(scene))
+    inputs, _, _ = load_scene_inputs(layout, scene, adapter)
+    return predict_all_views(adapter, inputs, chunk_size=64)
+
+
+def test_predict_writes_the_adapted_model_in_the_baseline_schema(adapted, tmp_path) -> None:
+    layout, scene = _copy(adapted, tmp_path / "run")
+    res = run_predict(PredictConfig(guard=False), layout, scene)
+    pred, base = read_predictions(layout, scene, "predict"), read_predictions(layout, scene, "baseline")
+    assert pred.image_names == base.image_names
+    for name in ("cam_from_world", "K", "depth", "conf"):
+        assert (
+            getattr(pred, name).shape == getattr(base, name).shape
+            and getattr(pred, name).dtype == getattr(base, name).dtype
+        )
+    info = _guard(layout, scene)
+    assert info["source"] == "adapted" and info["checked"] is False and "disabled" in info["reason"]
+    want = _expected_adapted(layout, scene)
+    assert np.array_equal(pred.depth, want.depth.numpy())
+    assert not np.array_equal(pred.depth, base.depth)  # the LoRA moved the model (lr 5e-3, 4 steps)
+    assert run_predict(PredictConfig(guard=False), layout, scene).skipped
+    assert not run_predict(PredictConfig(guard=True), layout, scene).skipped and res.key
+
+
+def _fixed_decision(accepted: bool):
+    def decide(holdout, baseline, adapted):
+        assert holdout, "the guard must get the adapt stage's held-out pairs"
+        return GuardDecision(accepted, 2.0, 1.0 if accepted else 3.0, 1.0, 0.5, "constructed", len(holdout), 7)
+
+    return decide
+
+
+@pytest.mark.parametrize("accepted", [True, False])
+def test_guard_decides_between_adapted_and_baseline(adapted, tmp_path, monkeypatch, accepted) -> None:
+    layout, scene = _copy(adapted, tmp_path / "run")
+    assert read_adapt_result(layout, scene).holdout_pairs, "the fixture scene must have held-out pairs"
+    monkeypatch.setattr(predict_module, "guard_decision", _fixed_decision(accepted))
+    run_predict(PredictConfig(), layout, scene)
+    pred, base = read_predictions(layout, scene, "predict"), read_predictions(layout, scene, "baseline")
+    info = _guard(layout, scene)
+    assert info["checked"] is True and info["accepted"] is accepted and info["mvc_base"] == 2.0
+    assert info["holdout_pairs"] == sorted(read_adapt_result(layout, scene).holdout_pairs)
+    if accepted:
+        assert info["source"] == "adapted" and np.array_equal(
+            pred.depth, _expected_adapted(layout, scene).depth.numpy()
+        )
+    else:
+        assert info["source"] == "baseline"
+        for name in ("cam_from_world", "K", "depth", "conf"):
+            assert np.array_equal(getattr(pred, name), getattr(base, name).astype(getattr(pred, name).dtype)), name
+
+
+def test_real_guard_records_its_medians(adapted, tmp_path) -> None:
+    layout, scene = _copy(adapted, tmp_path / "run")
+    run_predict(PredictConfig(), layout, scene)
+    info = _guard(layout, scene)
+    assert info["checked"] and info["n_pairs"] == len(read_adapt_result(layout, scene).holdout_pairs)
+    assert info["n_matches"] > 0 and all(
+        isinstance(info[k], float) for k in ("mvc_base", "mvc_adapted", "ec_base", "ec_adapted")
+    )
+    better = info["mvc_adapted"] <= info["mvc_base"] and info["ec_adapted"] <= info["ec_base"]
+    strictly = info["mvc_adapted"] < info["mvc_base"] or info["ec_adapted"] < info["ec_base"]
+    assert info["accepted"] == (better and strictly)
+    assert info["source"] == ("adapted" if info["accepted"] else "baseline")

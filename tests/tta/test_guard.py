@@ -1,0 +1,113 @@
+"""No-regression guard: deterministic whole-pair hold-out and accept/reject on constructed cameras."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from selfgeom.geometry.camera import invert_pose, pixel_grid, project_points, transform_points, unproject_pixels
+from selfgeom.geometry.so3 import axis_angle_to_rotmat
+from selfgeom.models.base import VFMOutput
+from selfgeom.tta.guard import guard_decision, holdout_residuals, split_holdout_pairs
+from selfgeom.tta.objectives import MatchPair
+
+
+def _pairs(n_views: int) -> list[MatchPair]:
+    z = torch.zeros(3, 2)
+    return [
+        MatchPair(i=i, j=j, uv_i=z, uv_j=z, keep=torch.ones(3, dtype=torch.bool))
+        for i in range(n_views)
+        for j in range(i + 1, n_views)
+    ]
+
+
+def test_split_is_deterministic_whole_pairs_and_sized() -> None:
+    pairs = _pairs(5)  # 10 pairs
+    train, hold = split_holdout_pairs(pairs[::-1], 0.2, seed=3)
+    again = split_holdout_pairs(pairs, 0.2, seed=3)
+    key = lambda ps: [(p.i, p.j) for p in ps]
+    assert (key(train), key(hold)) == (key(again[0]), key(again[1]))
+    assert len(hold) == 2 and len(train) == 8
+    assert not set(key(train)) & set(key(hold))
+    assert any(key(split_holdout_pairs(pairs, 0.2, seed=s)[1]) != key(hold) for s in range(4, 14))
+    assert len(split_holdout_pairs(pairs[:3], 0.2, seed=0)[1]) == 1  # at least one pair
+    train2, hold2 = split_holdout_pairs(pairs[:2], 0.5, seed=0)  # below min_pairs=3: nothing held out
+    assert hold2 == [] and len(train2) == 2
+    assert len(split_holdout_pairs(pairs[:3], 0.9, seed=0)[0]) == 1  # one pair always stays for training
+
+
+def _scene(seed: int = 0) -> tuple[VFMOutput, list[MatchPair]]:
+    """Three cameras looking at a plane 4 m away; exact matches from depth."""
+    g = torch.Generator().manual_seed(seed)
+    h, w, n = 24, 32, 3
+    K = torch.tensor([[30.0, 0, (w - 1) / 2], [0, 30.0, (h - 1) / 2], [0, 0, 1]], dtype=torch.float64).expand(n, 3, 3)
+    cams = []
+    for v in range(n):
+        T = torch.eye(4, dtype=torch.float64)
+        T[:3, :3] = axis_angle_to_rotmat(torch.tensor([0.0, 0.08 * v, 0.0], dtype=torch.float64))
+        T[:3, 3] = torch.tensor([-0.3 * v, 0.02 * v, 0.0], dtype=torch.float64)
+        cams.append(T)
+    cam = torch.stack(cams)
+    # depth of a fronto-parallel (world) plane z = 4
+    uv = pixel_grid(h, w, dtype=torch.float64).reshape(-1, 2)
+    depth = []
+    for v in range(n):
+        ray = unproject_pixels(uv, torch.ones(uv.shape[0], dtype=torch.float64), K[v])
+        R, t = invert_pose(cam[v])[:3, :3], invert_pose(cam[v])[:3, 3]
+        d = (4.0 - t[2]) / (ray @ R.T)[:, 2]
+        depth.append(d.reshape(h, w))
+    depth = torch.stack(depth)
+    pred = VFMOutput(cam_from_world=cam, K=K.clone(), depth=depth, depth_conf=torch.ones_like(depth))
+    pairs = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            idx = torch.randperm(h * w, generator=g)[:40]
+            uv_j = uv[idx] + 0.0
+            pts = unproject_pixels(uv_j, depth[j].reshape(-1)[idx], K[j])
+            uv_i, _ = project_points(transform_points(cam[i] @ invert_pose(cam[j]), pts), K[i])
+            inside = (uv_i[:, 0] > 0) & (uv_i[:, 0] < w - 1) & (uv_i[:, 1] > 0) & (uv_i[:, 1] < h - 1)
+            pairs.append(
+                MatchPair(
+                    i=i, j=j, uv_i=uv_i[inside], uv_j=uv_j[inside], keep=torch.ones(int(inside.sum()), dtype=torch.bool)
+                )
+            )
+    return pred, pairs
+
+
+def _perturbed(pred: VFMOutput, angle_rad: float, depth_scale: float) -> VFMOutput:
+    cam = pred.cam_from_world.clone()
+    dR = axis_angle_to_rotmat(torch.tensor([angle_rad, 0.0, 0.0], dtype=torch.float64))
+    cam[1:, :3, :3] = dR @ cam[1:, :3, :3]
+    depth = pred.depth.clone()
+    depth[1:] = depth[1:] * depth_scale
+    return VFMOutput(cam_from_world=cam, K=pred.K, depth=depth, depth_conf=pred.depth_conf)
+
+
+def test_residuals_vanish_at_exact_cameras() -> None:
+    pred, pairs = _scene()
+    mvc, ec = holdout_residuals(pairs, pred)
+    assert mvc.numel() > 50 and float(mvc.max()) < 1e-6 and float(ec.max()) < 1e-4
+
+
+def test_guard_accepts_better_rejects_worse_and_equal() -> None:
+    exact, pairs = _scene()
+    bad = _perturbed(exact, 0.02, 1.1)
+    better = guard_decision(pairs, baseline=bad, adapted=exact)
+    assert better.accepted and better.mvc_adapted < better.mvc_base and better.ec_adapted < better.ec_base
+    assert better.n_pairs == 3 and better.n_matches > 50
+    worse = guard_decision(pairs, baseline=exact, adapted=bad)
+    assert not worse.accepted and "worse" in worse.reason
+    same = guard_decision(pairs, baseline=bad, adapted=bad)
+    assert not same.accepted and "no held-out median improved" in same.reason
+    # depth-only regression: EC (depth-free) is unchanged, MVC worse -> reject
+    depth_only = guard_decision(pairs, baseline=exact, adapted=_perturbed(exact, 0.0, 1.2))
+    assert not depth_only.accepted and depth_only.ec_adapted == pytest.approx(depth_only.ec_base)
+    assert "MVC" in depth_only.reason
+    # depth-only improvement with EC equal: accepted (strictly better on one, not worse on the other)
+    assert guard_decision(pairs, baseline=_perturbed(exact, 0.0, 1.2), adapted=exact).accepted
+
+
+def test_guard_without_matches_rejects() -> None:
+    exact, _ = _scene()
+    d = guard_decision([], baseline=exact, adapted=exact)
+    assert not d.accepted and d.n_matches == 0
