@@ -60,7 +60,7 @@ __all__ = [
     "weights_path",
 ]
 
-CODE_VERSION = "adapt-1"
+CODE_VERSION = "adapt-2"
 RESULT_FILE = "result.json"
 _RESULT_VERSION = 1
 
@@ -74,10 +74,11 @@ HISTORY_SCHEMA = pa.schema(
         ("w_mvc", _F), ("w_ec", _F), ("w_pc", _F), ("w_eds", _F), ("w_bdc", _F),
         ("delta_mvc", _F), ("delta_ec", _F), ("delta_bdc", _F),
         ("grad_cos", _F), ("grad_norm", _F), ("metric", _F), ("is_best", pa.bool_()),
-        ("skipped", pa.string()), ("time_s", _F),
+        ("skipped", pa.string()), ("time_s", _F), ("terms", pa.string()),
     ]
 )  # fmt: skip
-"""The adapt history table (contract: one row per iteration; NaN for a term that is off)."""
+"""The adapt history table (contract: one row per iteration; NaN for a term that is off).
+``terms``: JSON of a peer objective's own loss terms (null for Self-Geometry)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

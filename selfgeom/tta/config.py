@@ -24,10 +24,11 @@ from selfgeom.models.lora import LoRAConfig
 from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.fan import FANConfig
 from selfgeom.tta.gd import GDMode
+from selfgeom.tta.peers.config import PEER_TTA_PRESETS, FreeGeometryConfig, TCOConfig
 
 __all__ = ["DWAConfig", "GuardConfig", "LossConfig", "ObjectiveName", "OptimConfig", "TTAConfig"]
 
-ObjectiveName = Literal["self-geometry"]
+ObjectiveName = Literal["self-geometry", "free-geometry", "tco"]
 """Objectives the loop can run (see :mod:`selfgeom.tta.objectives`)."""
 
 
@@ -137,6 +138,11 @@ _SG_TINY: dict[str, Any] = {
     # views_per_bin 1/4, bins 5/15 deg, no MVC) improved every GT metric on these scenes.
     "lora": {"r": 16, "alpha": 16.0},
     "optim": {"lr": 3e-3},
+    # Not in the preset: FANConfig.min_source_matches = 16 (sample only sources sharing matches with
+    # the target). On seed 200000 (8 views of an orbit, 160x120) sg-tiny's rotations put far views
+    # next to the target and 29 of 50 iterations draw a source without matches (skipped); with the
+    # rule none is skipped and the training metric falls 39 -> 23, but the held-out median EC
+    # rises 8.95 -> 9.91 px (the baseline's: 8.95), so the guard would reject it.
 }
 
 
@@ -160,6 +166,7 @@ class TTAConfig(StageConfig):
         "order-asc": {"fan": {"order": "asc_matches"}},
         "order-desc": {"fan": {"order": "desc_matches"}},
         "no-refilter": {"refilter": False},
+        **PEER_TTA_PRESETS,  # free-geometry, free-geometry-smoke, tco, tco-smoke
     }
 
     objective: ObjectiveName = "self-geometry"
@@ -183,6 +190,10 @@ class TTAConfig(StageConfig):
     """Seeds the torch RNG of the loop (LoRA dropout) and the view sampler."""
     checkpoint_every: int = 10
     """Iterations between resumable checkpoints (with a checkpoint writer)."""
+    free_geometry: FreeGeometryConfig = dataclasses.field(default_factory=FreeGeometryConfig)
+    """Settings of ``objective = "free-geometry"`` (:mod:`selfgeom.tta.peers.free_geometry`)."""
+    tco: TCOConfig = dataclasses.field(default_factory=TCOConfig)
+    """Settings of ``objective = "tco"`` (:mod:`selfgeom.tta.peers.tco`)."""
 
     def validate(self) -> None:
         if self.checkpoint_every < 1:

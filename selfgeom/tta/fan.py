@@ -35,7 +35,8 @@ are dropped (the last kept one may take fewer than ``views_per_bin``). Far bins 
 because views at large angles to the target share the fewest matches with it, and MVC/EC only
 supervise target-source matches (SIFT on 70 pairs of 5 synthetic ``demo`` scenes, by GT angle:
 15-30 deg 92 matches per pair, 30-45 deg 68, 45-90 deg 23, 90-180 deg 5). Views only in dropped
-bins are never sampled (:attr:`AngularNeighborSampler.unused_views` lists them).
+bins are never sampled (:attr:`AngularNeighborSampler.unused_views` lists them). Beyond the paper,
+``min_source_matches`` also keeps out views sharing too few filtered matches with the target.
 
 Target modes (``FANConfig.target``): ``grv`` (paper: GRV once on the baseline rotations),
 ``fixed0`` (view 0), ``dynamic`` (GRV re-run on the adapting model's rotations of all views: the
@@ -105,12 +106,18 @@ class FANConfig(StageConfig):
     """Source views taken from every active bin per iteration."""
     max_views: int | None = None
     """Cap on views per iteration, target included (None: no cap; far bins are dropped first)."""
+    min_source_matches: int = 0
+    """Beyond the paper: only views sharing at least this many filtered matches with the target
+    are sampled as sources (0: every view, as the paper). A source without matches to the target
+    gives MVC/EC nothing to supervise, and its iteration is skipped."""
 
     def validate(self) -> None:
         if not 0.0 < self.bin_width_deg <= 180.0:
             raise ConfigError(f"FANConfig.bin_width_deg must be in (0, 180], got {self.bin_width_deg}")
         if self.views_per_bin < 1:
             raise ConfigError(f"FANConfig.views_per_bin must be >= 1, got {self.views_per_bin}")
+        if self.min_source_matches < 0:
+            raise ConfigError(f"FANConfig.min_source_matches must be >= 0, got {self.min_source_matches}")
         if self.max_views is not None and self.max_views < 2:
             raise ConfigError(f"FANConfig.max_views must be >= 2 (target + one source) or None, got {self.max_views}")
 
@@ -245,7 +252,7 @@ class AngularNeighborSampler:
 
     Attributes (after construction and every :meth:`retarget`): ``target``; ``angles_rad`` ``(N,)``
     and ``view_bins`` ``(N,)`` (``-1`` for the target) of every view w.r.t. the target;
-    ``unused_views``, the views that ``max_views`` keeps out.
+    ``unused_views``, the views that ``max_views`` or ``min_source_matches`` keep out.
     """
 
     def __init__(
@@ -262,8 +269,8 @@ class AngularNeighborSampler:
         n = R64.shape[0]
         if n < 2:
             raise GeometryError(f"FAN needs at least 2 views (a target and a source), got {n}")
-        if config.order in ("asc_matches", "desc_matches") and match_counts is None:
-            raise ConfigError(f"FANConfig.order={config.order!r} needs match_counts (N, N)")
+        if (config.order in ("asc_matches", "desc_matches") or config.min_source_matches > 0) and match_counts is None:
+            raise ConfigError(f"FANConfig order={config.order!r} / min_source_matches need match_counts (N, N)")
         if match_counts is not None:
             mc = np.asarray(match_counts.cpu() if isinstance(match_counts, torch.Tensor) else match_counts)
             if mc.shape != (n, n) or not np.issubdtype(mc.dtype, np.number) or not np.isfinite(mc).all():
@@ -284,9 +291,10 @@ class AngularNeighborSampler:
         bins[self.target] = -1
         self.angles_rad = theta
         self.view_bins = bins
+        eligible = self._eligible_sources(n)
         members: list[tuple[int, list[int]]] = []
-        for b in sorted({int(x) for x in bins.tolist() if x >= 0}):
-            views = [v for v in range(n) if int(bins[v]) == b]
+        for b in sorted({int(bins[v]) for v in eligible}):
+            views = [v for v in eligible if int(bins[v]) == b]
             members.append((b, self._ordered(b, views, theta)))
         budget = (self.config.max_views - 1) if self.config.max_views is not None else None
         plan: list[tuple[int, list[int], int]] = []
@@ -302,11 +310,25 @@ class AngularNeighborSampler:
         self.unused_views: tuple[int, ...] = tuple(v for v in range(n) if v != self.target and v not in used)
         if self.unused_views:
             logger.info(
-                "ANS: max_views=%s drops the bins of views %s (target %d)",
-                self.config.max_views,
+                "ANS: views %s are not sampled around target %d (max_views=%s, min_source_matches=%d)",
                 list(self.unused_views),
                 self.target,
+                self.config.max_views,
+                self.config.min_source_matches,
             )
+
+    def _eligible_sources(self, n: int) -> list[int]:
+        """Views that may be sampled as sources: all but the target, less those sharing fewer than
+        ``min_source_matches`` matches with it (all of them again if that leaves none)."""
+        others = [v for v in range(n) if v != self.target]
+        k = self.config.min_source_matches
+        if k == 0 or self._match_counts is None:
+            return others
+        kept = [v for v in others if int(self._match_counts[self.target, v]) >= k]
+        if not kept:
+            logger.warning("ANS: no view shares >= %d matches with target %d; sampling all views", k, self.target)
+            return others
+        return kept
 
     def _ordered(self, b: int, views: list[int], theta: torch.Tensor) -> list[int]:
         order = self.config.order

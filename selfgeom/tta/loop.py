@@ -68,6 +68,7 @@ __all__ = [
     "TTAScene",
     "predict_all_views",
     "run_tta",
+    "set_train_mode",
     "subset_inputs",
 ]
 
@@ -204,7 +205,7 @@ def subset_inputs(inputs: ModelInput, views: Sequence[int]) -> ModelInput:
     )
 
 
-def _set_train_mode(module: nn.Module) -> None:
+def set_train_mode(module: nn.Module) -> None:
     """Train mode for the LoRA dropout only: base dropout / batch-norm stay deterministic."""
     module.train()
     for name, m in module.named_modules():
@@ -518,7 +519,7 @@ def _step(
         return row, pre
 
     batch = _batch(ctx.scene, ctx.inputs, pairs, views, t)
-    _set_train_mode(module)
+    set_train_mode(module)
     try:
         out = ctx.adapter(batch.inputs)
     except BadInputError as exc:

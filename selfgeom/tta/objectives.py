@@ -467,4 +467,12 @@ class SelfGeometry:
 
 def make_objective(config: TTAConfig) -> Objective:
     """The objective named by ``config.objective``."""
+    if config.objective == "free-geometry":
+        from selfgeom.tta.peers.free_geometry import FreeGeometry
+
+        return FreeGeometry(config, config.free_geometry)
+    if config.objective == "tco":
+        from selfgeom.tta.peers.tco import TCO
+
+        return TCO(config, config.tco)
     return SelfGeometry(config)

@@ -282,3 +282,22 @@ def test_world_frame_invariance_and_cap(R: torch.Tensor, seed: int, cap: int) ->
     kept = [b for b, _ in s.bins]
     dropped = {int(b) for b in so3_bins(R, g.target, W15)[list(s.unused_views)].tolist()}
     assert not dropped or min(dropped) >= max(kept)  # only the farthest bins are dropped
+
+
+def test_min_source_matches_keeps_sources_without_matches_out() -> None:
+    angles = torch.tensor([0.0, 10.0, 20.0, 40.0, 70.0], dtype=torch.float64)
+    axis = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    R = axis_angle_to_rotmat(axis * torch.deg2rad(angles)[:, None])
+    counts = np.zeros((5, 5), dtype=np.int64)
+    counts[0, [1, 3]] = counts[[1, 3], 0] = 40
+    counts[0, 2] = counts[2, 0] = 5
+    cfg = FANConfig(views_per_bin=4, min_source_matches=16)
+    sampler = AngularNeighborSampler(R, 0, cfg, counts)
+    assert sorted(sampler.sample(0)[1:]) == [1, 3]
+    assert sampler.unused_views == (2, 4)
+    every = AngularNeighborSampler(R, 0, FANConfig(views_per_bin=4), counts)
+    assert sorted(every.sample(0)[1:]) == [1, 2, 3, 4]
+    none = np.zeros((5, 5), dtype=np.int64)
+    assert sorted(AngularNeighborSampler(R, 0, cfg, none).sample(0)[1:]) == [1, 2, 3, 4]
+    with pytest.raises(ConfigError):
+        AngularNeighborSampler(R, 0, cfg, None)
