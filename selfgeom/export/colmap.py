@@ -75,6 +75,10 @@ class BundleAdjustmentStats:
     num_iterations: int
     termination: str
     usable: bool
+    num_observations_filtered: int
+    """Observations removed after BA (reprojection over the threshold, or behind the camera)."""
+    num_points_after: int
+    """3D points left after that filtering."""
 
 
 def _as_hw_list(image_hw: tuple[int, int] | Sequence[tuple[int, int]], n: int) -> list[tuple[int, int]]:
@@ -277,13 +281,21 @@ def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
 
 
 def run_bundle_adjustment(
-    rec: pycolmap.Reconstruction, *, refine_focal_length: bool = False, max_num_iterations: int = 100
+    rec: pycolmap.Reconstruction,
+    *,
+    refine_focal_length: bool = False,
+    max_num_iterations: int = 100,
+    robust_scale_px: float = 2.0,
+    max_reproj_px: float = 8.0,
 ) -> BundleAdjustmentStats:
     """Refine poses and points of ``rec`` in place with pycolmap's Ceres BA (one thread: deterministic).
 
     Gauge: ``TWO_CAMS_FROM_WORLD`` (the first image's pose is constant and one translation
     coordinate of a second image fixes the scale). Intrinsics are constant unless
-    ``refine_focal_length``; the principal point is never refined.
+    ``refine_focal_length``; the principal point is never refined. Residuals pass a Cauchy loss of
+    scale ``robust_scale_px``, and afterwards, as COLMAP's mapper does, observations reprojecting
+    worse than ``max_reproj_px`` or behind their camera are removed (a feed-forward model's points
+    can be far off; plain least squares let one of them drag a point behind a camera, 1e151 px).
     """
     if rec.num_points3D() == 0 or rec.num_reg_images() < 2:
         raise GeometryError(
@@ -305,8 +317,12 @@ def run_bundle_adjustment(
     options.refine_extra_params = False
     options.ceres.solver_options.num_threads = 1
     options.ceres.solver_options.max_num_iterations = max_num_iterations
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = robust_scale_px
     summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
     ceres = summary.todict()["ceres_summary"]
+    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_px, 0.0)
+    logger.debug("bundle adjustment: %d observations over %.1f px or behind a camera removed", filtered, max_reproj_px)
     after = mean_reprojection_error(rec)
     stats = BundleAdjustmentStats(
         mean_reproj_px_before=before,
@@ -316,6 +332,8 @@ def run_bundle_adjustment(
         num_iterations=int(ceres["num_successful_steps"]) + int(ceres["num_unsuccessful_steps"]),
         termination=str(summary.termination_type.name),
         usable=bool(summary.is_solution_usable()),
+        num_observations_filtered=int(filtered),
+        num_points_after=int(rec.num_points3D()),
     )
     logger.info("bundle adjustment: %.3f -> %.3f px (%s)", before, after, stats.termination)
     return stats

@@ -48,7 +48,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["CODE_VERSION", "EXPORT_FILES", "ExportConfig", "read_export_info", "run_export"]
 
-CODE_VERSION = "export-1"
+CODE_VERSION = "export-2"
 
 EXPORT_FILES = {
     "sparse": "sparse",
@@ -158,7 +158,8 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
         }
         if config.run_ba and rec.num_points3D() > 0:
             ba = run_bundle_adjustment(
-                rec, refine_focal_length=config.ba_refine_focal, max_num_iterations=config.ba_max_iterations
+                rec, refine_focal_length=config.ba_refine_focal, max_num_iterations=config.ba_max_iterations,
+                max_reproj_px=config.max_reproj_px,
             )
             write_model(rec, root / EXPORT_FILES["sparse_ba"])
             info["ba"] = dataclasses.asdict(ba)

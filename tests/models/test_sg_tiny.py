@@ -27,6 +27,7 @@ from selfgeom.models.sg_tiny.data import (
     load_pool_scene,
     make_batch,
     make_clip,
+    ref_patch_labels,
     scene_config,
 )
 from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig
@@ -150,8 +151,9 @@ def test_bad_images_are_refused() -> None:
 def test_non_finite_outputs_are_reported() -> None:
     adapter = _micro_adapter()
     with torch.no_grad():
-        adapter.model.depth_out[-2].bias.fill_(float("nan"))
-    with pytest.raises(BadInputError, match="depth"):
+        # the last 16 channels are the confidence's 4x4 sub-pixels (the camera head never reads them)
+        adapter.model.depth_out[-2].bias[16:].fill_(float("nan"))
+    with pytest.raises(BadInputError, match="depth_conf"):
         adapter(adapter.preprocess(_images(2, 96, 128)))
 
 
@@ -244,6 +246,18 @@ def test_reference_patch_labels(pool_dir: Path) -> None:
     moved = same.ref_patch[0, 2]
     assert 0 < int((moved >= 0).sum()) < 48 and int(moved.max()) < 48
     assert not torch.equal(moved[moved >= 0], own[moved >= 0])
+
+
+def test_clip_labels_agree_with_metric_geometry(pool_dir: Path) -> None:
+    # the clip normalises depth and translations together: its labels are those of the metric scene
+    scene = load_pool_scene(3, pool_dir, width=128, height=96, n_views=8)
+    indices = torch.tensor([2, 4, 3, 6])
+    clip = make_clip(scene, indices, 16)
+    T = scene.cam_from_world[indices]
+    metric = ref_patch_labels(scene.depth_m[indices], scene.K, T @ torch.linalg.inv(T[0]), 16)
+    scale = float(scene.depth_m[2][scene.depth_m[2] > 0].median())
+    assert abs(scale - 1.0) > 0.5  # a scene whose unit change matters
+    assert torch.equal(clip.ref_patch[0], metric) and int((metric[1:] >= 0).sum()) > 20
 
 
 # ----------------------------------------------------------------------------------- shipped model

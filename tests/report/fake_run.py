@@ -126,6 +126,7 @@ def history_table(target: int, n: int = 12) -> pa.Table:
     cols["is_best"] = pa.array(it == 9, pa.bool_())
     cols["skipped"] = pa.array(skipped, pa.string())
     cols["time_s"] = pa.array(np.full(n, 0.5), pa.float64())
+    cols["terms"] = pa.array([None] * n, pa.string())
     meta = {"kind": "adapt_history", "schema_version": "1", "stage_key": "fake", "config": "{}"}
     return pa.table(cols, schema=HISTORY_SCHEMA).replace_schema_metadata(meta)
 

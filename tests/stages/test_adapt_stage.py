@@ -17,7 +17,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from selfgeom.models.base import resolve_target_modules
 from selfgeom.models.lora import ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE
+from selfgeom.models.registry import get_adapter
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.stages.adapt import HISTORY_SCHEMA, AdaptConfig, read_adapt_result, read_history, run_adapt
 
@@ -63,7 +65,9 @@ def test_adapt_writes_lora_history_result_and_skips_when_current(prepared, tmp_p
     rows = table.to_pylist()
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     record = read_adapt_result(layout, scene)
-    assert record.iterations == 4 and record.model == "sg-tiny" and len(record.lora_targets) == 8
+    adapter = get_adapter("sg-tiny")
+    expected = resolve_target_modules(adapter.module, adapter.qkv_target_regex)
+    assert record.iterations == 4 and record.model == "sg-tiny" and sorted(record.lora_targets) == sorted(expected)
     assert record.target == json.loads(rows[0]["views"])[0]
     assert set(map(tuple, record.holdout_pairs)).isdisjoint(map(tuple, record.train_pairs))
     best = [r for r in rows if r["is_best"]]

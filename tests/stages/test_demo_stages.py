@@ -39,14 +39,15 @@ def _config(work: Path, scene_dir: Path, weights: Path) -> DemoConfig:
         baseline=BaselineConfig(weights=str(weights)),
         matcher=MatcherConfig(max_keypoints=512),
         evaluate=EvaluateConfig(modes=("pose", "sim3", "depth")),
+        stages=("ingest", "baseline", "match", "evaluate"),
     )
 
 
 def test_stages_run_then_skip_then_resume(tmp_path, scene_dir, weights) -> None:
     cfg = _config(tmp_path / "run", scene_dir, weights)
     scene, first = run_demo_stages(cfg)
-    assert [name for name, _, _ in first] == ["ingest", "baseline", "match", "evaluate"]
-    assert not any(skipped for _, skipped, _ in first)
+    assert list(first.stages) == ["ingest", "baseline", "match", "evaluate"]
+    assert first.ok and "skipped" not in first.states().values()
     layout = RunLayout(tmp_path / "run")
     pred = read_predictions(layout, scene)
     assert pred.depth.shape[0] == 4 and pred.cam_from_world.shape == (4, 4, 4)
@@ -54,11 +55,11 @@ def test_stages_run_then_skip_then_resume(tmp_path, scene_dir, weights) -> None:
     assert {r["mode"] for r in rows} == {"pose", "sim3", "depth"}
 
     _, second = run_demo_stages(cfg)
-    assert all(skipped for _, skipped, _ in second)
+    assert set(second.states().values()) == {"skipped"}
 
     shutil.rmtree(layout.stage_dir(scene, "match"))
     _, third = run_demo_stages(cfg)
-    assert [(n, s) for n, s, _ in third] == [("ingest", True), ("baseline", True), ("match", False), ("evaluate", True)]
+    assert third.states() == {"ingest": "skipped", "baseline": "skipped", "match": "done", "evaluate": "skipped"}
 
 
 def test_changed_config_recomputes_downstream_only(tmp_path, scene_dir, weights) -> None:
@@ -66,7 +67,7 @@ def test_changed_config_recomputes_downstream_only(tmp_path, scene_dir, weights)
     run_demo_stages(cfg)
     changed = cfg.replace(evaluate=EvaluateConfig(modes=("pose",)))
     _, log = run_demo_stages(changed)
-    assert [(n, s) for n, s, _ in log] == [("ingest", True), ("baseline", True), ("match", True), ("evaluate", False)]
+    assert log.states() == {"ingest": "skipped", "baseline": "skipped", "match": "skipped", "evaluate": "done"}
 
 
 def test_edited_manifest_reingests(tmp_path, scene_dir) -> None:

@@ -53,7 +53,8 @@ def test_export_writes_a_readable_model(prepared, tmp_path) -> None:
     refined = pycolmap.Reconstruction(out / "sparse_ba")
     for rec in (binary, text, refined):
         assert rec.num_images() == rec.num_cameras() == 12
-        assert rec.num_points3D() == info["num_points"]
+    assert binary.num_points3D() == text.num_points3D() == info["num_points"]
+    assert refined.num_points3D() == info["ba"]["num_points_after"] <= info["num_points"]
     assert info["num_points"] >= 20, info
     assert info["num_observations"] == binary.compute_num_observations()
     assert info["mean_track_length"] == pytest.approx(binary.compute_mean_track_length())

@@ -126,7 +126,7 @@ def test_history_columns_determinism_and_best_state(synth) -> None:
     r1, a1 = _run(synth, _config())
     r2, _ = _run(synth, _config())
     cols = set(LOOP_COLUMNS) | set(SelfGeometry(_config()).history_columns())
-    assert cols == set(HISTORY_SCHEMA.names)
+    assert cols | {"terms"} == set(HISTORY_SCHEMA.names)  # terms: peer objectives' own loss terms
     assert all(set(r) == cols for r in r1.history) and len(r1.history) == 4
     _same_rows(r1.history, r2.history)
     assert r1.lora_state.keys() == r2.lora_state.keys()
@@ -284,8 +284,9 @@ def test_chunked_forward_is_exact_for_a_set_independent_model(synth) -> None:
 
 def test_chunked_forward_matches_one_forward_for_sg_tiny(synth) -> None:
     """Measured with the shipped weights on this 4-view scene, chunks of 2 and 3 vs one forward:
-    rotations differ by at most 0.10 deg, per-view median depth ratios by at most 0.07 %. The
-    bounds are 5x those; the difference is the set-dependence of the global attention, not the
+    rotations differ by at most 1.36 deg, per-view median depth ratios by at most 0.5 % (the
+    weights before 2026-12-14: 0.10 deg, 0.07 %; the camera head now reads the depth matched in
+    view 0, so it depends more on the view set). The bounds are about 3x those; the difference is the set-dependence of the global attention, not the
     alignment (the set-independent fake above is exact)."""
     adapter = get_adapter("sg-tiny")
     inputs = adapter.preprocess([v.rgb.numpy() for v in synth.views])
@@ -297,8 +298,8 @@ def test_chunked_forward_matches_one_forward_for_sg_tiny(synth) -> None:
             geodesic_angle_rad(part.cam_from_world[:, :3, :3].double(), full.cam_from_world[:, :3, :3].double())
         )
         ratio = (part.depth / full.depth).flatten(1).median(dim=1).values
-        assert float(rot.max()) < 0.5, rot
-        assert float((ratio - 1).abs().max()) < 0.0035, ratio
+        assert float(rot.max()) < 4.0, rot
+        assert float((ratio - 1).abs().max()) < 0.015, ratio
 
 
 @pytest.mark.parametrize(

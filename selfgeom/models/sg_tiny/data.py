@@ -220,9 +220,10 @@ def make_clip(scene: PoolScene, indices: torch.Tensor, patch_size: int) -> Clip:
     rel = T @ invert_pose(T[0])
     rel[:, :3, 3] /= scale
     fx_over_w = float(scene.K[0, 0]) / scene.images.shape[2]
+    depth = depth / scale  # the same unit as the normalised translations (the labels need both)
     return Clip(
         images=images[None],
-        depth=(depth / scale)[None],
+        depth=depth[None],
         valid=valid[None],
         cam_from_world=rel.to(torch.float32)[None],
         focal_over_width=torch.full((1, len(indices)), fx_over_w, dtype=torch.float32),

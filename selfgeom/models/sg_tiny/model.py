@@ -14,8 +14,10 @@ Architecture (shapes for ``B`` clips of ``N`` views, input ``H x W``, patch ``p`
 - Correspondence to the reference: each patch of view ``n`` is softly matched to view 0's
   patches twice, with learned descriptors from the final patch tokens (``match_logits``,
   supervised with GT correspondences in training) and with a fixed normalised cross-correlation
-  of blurred luma windows (useful from the first step); a set encoder pools (position, matched
-  positions, flows, match confidences) over the patches.
+  of blurred RGB windows (useful from the first step); a set encoder pools (position, own
+  predicted log-depth, and per matcher: matched position, flow, matched reference log-depth,
+  match confidence) over the patches. The depth cues are detached: pose gradients do not reach
+  the depth head through them.
 - Camera head: an MLP on each view's final camera token and that pooled flow code gives a 6D
   rotation (residual on the identity), a translation and ``log(fx / W)``. Depth head: a U-Net style decoder from the patch
   tokens back to ``H x W``, with ``depth = exp(.)`` and ``conf = 1 + exp(.)``.
@@ -84,10 +86,10 @@ class SGTinyConfig(StageConfig):
     """Stem stride; a power of two >= 8."""
     stem_channels: tuple[int, ...] = (32, 64, 128)
     """Channels of the stem's stride-2 convolutions before the last one (``log2(patch) - 1`` entries)."""
-    dim: int = 192
-    depth: int = 4
+    dim: int = 128
+    depth: int = 3
     """Number of (frame, global) attention block pairs."""
-    heads: int = 6
+    heads: int = 4
     mlp_ratio: float = 4.0
     n_registers: int = 2
     decoder_out: int = 16
@@ -221,11 +223,18 @@ def _appearance_correlation(images: torch.Tensor, patch_size: int) -> torch.Tens
     return desc @ desc[:, :1].transpose(-1, -2)
 
 
-def _soft_match(logits: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Expected matched position ``(B, N, P, 2)``, flow (matched - own position) and peak probability."""
+def _soft_match(logits: torch.Tensor, pos: torch.Tensor, log_depth: torch.Tensor) -> torch.Tensor:
+    """Per-patch match features ``(B, N, P, 6)``: expected matched reference position, flow
+    (matched - own position), expected reference log-depth there and the peak probability.
+
+    Args:
+        logits: ``(B, N, P, P)`` match logits to the reference view; pos: ``(B, N, P, 2)``;
+        log_depth: ``(B, N, P, 1)`` patch-mean predicted log-depth.
+    """
     prob = logits.softmax(dim=-1)
-    matched = prob @ pos[:, :1]
-    return matched, matched - pos, prob.amax(dim=-1, keepdim=True)
+    matched = prob @ torch.cat([pos[:, :1], log_depth[:, :1]], dim=-1)
+    peak = prob.amax(dim=-1, keepdim=True)
+    return torch.cat([matched[..., :2], matched[..., :2] - pos, matched[..., 2:], peak], dim=-1)
 
 
 class SGTiny(nn.Module):
@@ -249,7 +258,7 @@ class SGTiny(nn.Module):
         # set encoder of (position, matched position, flow, match confidence) per patch
         self.match_proj = nn.Linear(c.dim, c.match_dim)
         self.match_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
-        self.flow_encoder = nn.Sequential(nn.Linear(12, c.dim), nn.GELU(), nn.Linear(c.dim, c.dim))
+        self.flow_encoder = nn.Sequential(nn.Linear(15, c.dim), nn.GELU(), nn.Linear(c.dim, c.dim))
         self.camera_head = nn.Sequential(nn.Linear(3 * c.dim, c.dim), nn.GELU(), nn.Linear(c.dim, 10))
         # depth decoder: from the token grid up through the stem levels down to 1/4 resolution,
         # then a learned 4x4 sub-pixel layer (pixel shuffle) to full resolution
@@ -316,6 +325,13 @@ class SGTiny(nn.Module):
         tokens = self.norm(tokens)
 
         patch_tokens = tokens[:, 1 + c.n_registers :]
+        y = self.decoder_in(patch_tokens.transpose(1, 2).reshape(b * n, c.dim, gh, gw))
+        for up, fuse, skip in zip(self.decoder_up, self.decoder_fuse, reversed(skips[1:]), strict=True):
+            y = fuse(torch.cat([up(y), skip], dim=1))
+        raw = self.depth_out(y).reshape(b, n, 2, h, w)
+        depth = torch.exp(raw[:, :, 0])
+        patch_log_depth = F.avg_pool2d(raw[:, :, 0].detach().reshape(b * n, 1, h, w), c.patch_size)
+        patch_log_depth = patch_log_depth.reshape(b, n, gh * gw, 1)
         desc = F.normalize(self.match_proj(patch_tokens), dim=-1).reshape(b, n, gh * gw, c.match_dim)
         match_logits = self.match_log_scale.exp() * desc @ desc[:, :1].transpose(-1, -2)  # (B, N, P, P)
         ys, xs = torch.meshgrid(
@@ -325,7 +341,12 @@ class SGTiny(nn.Module):
         )
         pos = torch.stack([xs, ys], -1).reshape(gh * gw, 2).expand(b, n, -1, -1)
         fixed_logits = _APPEARANCE_TEMPERATURE * _appearance_correlation(images, c.patch_size)
-        flow_in = [pos, *_soft_match(match_logits, pos), *_soft_match(fixed_logits, pos)]
+        flow_in = [
+            pos,
+            patch_log_depth,
+            _soft_match(match_logits, pos, patch_log_depth),
+            _soft_match(fixed_logits, pos, patch_log_depth),
+        ]
         flow_feat = self.flow_encoder(torch.cat(flow_in, dim=-1))
         flow_summary = torch.cat([flow_feat.mean(dim=2), flow_feat.amax(dim=2)], dim=-1)  # (B, N, 2D)
         cam = self.camera_head(torch.cat([tokens[:, 0].reshape(b, n, c.dim), flow_summary], dim=-1))
@@ -337,14 +358,10 @@ class SGTiny(nn.Module):
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=cam.dtype, device=cam.device).expand(b, n, 1, 4)
         cam_from_world = torch.cat([torch.cat([R, trans[..., None]], dim=-1), bottom], dim=-2)
 
-        y = self.decoder_in(patch_tokens.transpose(1, 2).reshape(b * n, c.dim, gh, gw))
-        for up, fuse, skip in zip(self.decoder_up, self.decoder_fuse, reversed(skips[1:]), strict=True):
-            y = fuse(torch.cat([up(y), skip], dim=1))
-        raw = self.depth_out(y).reshape(b, n, 2, h, w)
         return SGTinyPrediction(
             cam_from_world=cam_from_world,
             focal_over_width=torch.exp(cam[..., 9]),
-            depth=torch.exp(raw[:, :, 0]),
+            depth=depth,
             depth_conf=1.0 + torch.exp(raw[:, :, 1]),
             match_logits=match_logits,
         )

@@ -158,13 +158,13 @@ class TrainTinyConfig(StageConfig):
     n_test_scenes: int = 32
     eval_views: int = 8
     """Held-out clips: the first ``eval_views`` views of each scene's trajectory, in order."""
-    steps: int = 900
-    batch_views: int = 24
+    steps: int = 3600
+    batch_views: int = 16
     """Views per step; a step with clips of ``N`` views has ``batch_views // N`` clips."""
-    n_views_choices: tuple[int, ...] = (3, 4, 5, 6)
-    max_stride: int = 2
+    n_views_choices: tuple[int, ...] = (3, 4, 6, 8)
+    max_stride: int = 1
     photometric: float = 0.1
-    lr: float = 8e-4
+    lr: float = 1e-3
     weight_decay: float = 0.05
     warmup_steps: int = 50
     min_lr_ratio: float = 0.05
@@ -172,13 +172,13 @@ class TrainTinyConfig(StageConfig):
     w_depth: float = 1.0
     w_scale: float = 0.5
     w_rot: float = 1.0
-    w_trans: float = 1.0
-    w_dir: float = 0.5
+    w_trans: float = 0.5
+    w_dir: float = 1.0
     w_fov: float = 1.0
-    w_match: float = 0.2
+    w_match: float = 0.5
     conf_alpha: float = 0.1
-    val_every: int = 100
-    checkpoint_every: int = 100
+    val_every: int = 200
+    checkpoint_every: int = 200
     target_val_auc30: float | None = None
     """Stop early (deterministically) once the validation AUC@30 reaches this."""
     stop_at_step: int | None = None
@@ -781,6 +781,7 @@ def write_model_card(
             "trained on synthetic rooms and streets only; real-image accuracy is far lower (see the real-scene table)",
             f"focal lengths outside a {FOV_RANGE_DEG[0]:g}-{FOV_RANGE_DEG[1]:g} degree horizontal FoV were never seen",
             "look-around (pure rotation) trajectories were not trained on",
+            "poses come from correspondences to view 0 plus learned priors: views sharing little content with view 0 err more",
             "input 128 px long side: fine structure below ~2 px at that scale is not resolved",
         ],
     }

@@ -1,0 +1,214 @@
+"""``RunConfig``: one batch run — which scenes, which stages, every stage's config, how to execute.
+
+``model`` / ``weights`` set the network of both ``baseline`` and ``adapt`` (they must agree: the
+adapted model is a LoRA on the baseline's); use :meth:`RunConfig.stage_config` for the config a
+stage actually runs with.
+
+The nested stage configs are the stage functions' own config types, so a run's keys are exactly
+those of calling the stages by hand. Execution fields (engine, Dask, retries, threads) do not
+enter any stage key: changing them never recomputes anything.
+
+Presets:
+
+- ``demo``: CPU, sg-tiny, SIFT, the sg-tiny TTA preset with 25 iterations instead of 50 (adapt is
+  the longest stage: 33 s of the sample scene's 71 s first run on 2 cores), COLMAP's ``small-images`` preset (global
+  mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
+  samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
+- ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
+- ``fast``: like ``demo`` with 10 TTA iterations and 20,000 evaluation points.
+- ``smoke``: for tests: 512 SIFT keypoints, the TTA ``smoke`` preset, pose + depth metrics only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from selfgeom.datasets.registry import MANIFEST_FILE, DatasetConfig, list_scenes
+from selfgeom.errors import BadInputError, ConfigError
+from selfgeom.matching.base import MatcherConfig
+from selfgeom.pipeline.layout import RunLayout
+from selfgeom.pipeline.stages import STAGE_ORDER
+from selfgeom.schemas.config import StageConfig
+from selfgeom.stages.adapt import AdaptConfig
+from selfgeom.stages.baseline import BaselineConfig
+from selfgeom.stages.colmap_reference import ColmapReferenceConfig
+from selfgeom.stages.evaluate import EvaluateConfig
+from selfgeom.stages.export import ExportConfig
+from selfgeom.stages.filter import FilterStageConfig
+from selfgeom.stages.ingest import IngestConfig
+from selfgeom.stages.predict import PredictConfig
+from selfgeom.stages.select_views import SelectViewsConfig
+from selfgeom.tta.config import TTAConfig
+
+__all__ = ["DETECT_ORDER", "Engine", "RunConfig", "dataset_from_path"]
+
+Engine = Literal["plain", "prefect"]
+
+
+def _tta(name: str, **changes: Any) -> dict[str, Any]:
+    return TTAConfig.preset(name, **changes).to_dict()
+
+
+_SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
+_DEMO: dict[str, Any] = {
+    "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 25})},
+    "colmap_reference": _SMALL_COLMAP,
+    "evaluate": {"num_sample_points": 100_000},
+}
+_FAST: dict[str, Any] = {
+    "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10})},
+    "colmap_reference": _SMALL_COLMAP,
+    "evaluate": {"num_sample_points": 20_000},
+}
+_SMOKE: dict[str, Any] = {
+    "matcher": {"max_keypoints": 512},
+    "adapt": {"tta": _tta("smoke")},
+    "colmap_reference": _SMALL_COLMAP,
+    "evaluate": {"num_sample_points": 5_000, "modes": ["pose", "sim3", "depth"]},
+}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RunConfig(StageConfig):
+    """A batch run over a dataset (or one scene) into ``work_dir``."""
+
+    PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
+        "demo": _DEMO,
+        "paper": {"adapt": {"tta": _tta("paper")}},
+        "fast": _FAST,
+        "smoke": _SMOKE,
+    }
+
+    work_dir: str = dataclasses.field(default="runs/selfgeom", metadata={"help": "run root (artifacts per scene)"})
+    dataset: DatasetConfig | None = dataclasses.field(
+        default=None, metadata={"help": "the scenes to process (None: scenes already ingested in work_dir)"}
+    )
+    stages: tuple[str, ...] = dataclasses.field(
+        default=STAGE_ORDER, metadata={"help": "stages to run (their upstream stages are added)"}
+    )
+    model: str | None = dataclasses.field(
+        default=None, metadata={"help": "model of baseline and adapt (None: each stage's own setting)"}
+    )
+    weights: str | None = dataclasses.field(
+        default=None, metadata={"help": "weights of baseline and adapt (None: each stage's own setting)"}
+    )
+    ingest: IngestConfig = dataclasses.field(default_factory=IngestConfig)
+    baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
+    matcher: MatcherConfig = dataclasses.field(default_factory=MatcherConfig)
+    filter: FilterStageConfig = dataclasses.field(default_factory=FilterStageConfig)
+    select_views: SelectViewsConfig = dataclasses.field(default_factory=SelectViewsConfig)
+    adapt: AdaptConfig = dataclasses.field(default_factory=AdaptConfig)
+    predict: PredictConfig = dataclasses.field(default_factory=PredictConfig)
+    export: ExportConfig = dataclasses.field(default_factory=ExportConfig)
+    colmap_reference: ColmapReferenceConfig = dataclasses.field(default_factory=ColmapReferenceConfig)
+    evaluate: EvaluateConfig = dataclasses.field(default_factory=EvaluateConfig)
+
+    engine: Engine = dataclasses.field(
+        default="plain", metadata={"help": "plain: in-process loop; prefect: Prefect flows (retries, fan-out, UI)"}
+    )
+    concurrency: int | None = dataclasses.field(
+        default=None,
+        metadata={"help": "scenes in flight at once, prefect engine (None: 1 on threads, one per Dask worker)"},
+    )
+    dask_address: str | None = dataclasses.field(
+        default=None, metadata={"help": "Dask scheduler tcp://host:port to fan scenes out to (prefect engine)"}
+    )
+    dask_workers: int = dataclasses.field(
+        default=0, metadata={"help": "start a local Dask cluster of this many worker processes (0: none)"}
+    )
+    gpu_ids: tuple[int, ...] = dataclasses.field(
+        default=(), metadata={"help": "local Dask cluster: CUDA devices given to the workers in turn (one each)"}
+    )
+    gpus_per_scene: int | None = dataclasses.field(
+        default=None,
+        metadata={"help": "Dask: GPU resources one scene task needs (None: 1 if gpu_ids is given, else 0)"},
+    )
+    retries: int = dataclasses.field(default=2, metadata={"help": "retries of a stage after a transient error"})
+    retry_delay_s: tuple[float, ...] = dataclasses.field(
+        default=(2.0, 10.0), metadata={"help": "seconds before each retry (the last value repeats)"}
+    )
+    torch_threads: int | None = dataclasses.field(
+        default=None, metadata={"help": "torch.set_num_threads per scene run (None: leave torch's default)"}
+    )
+
+    def validate(self) -> None:
+        unknown = [s for s in self.stages if s not in STAGE_ORDER]
+        if unknown:
+            raise ConfigError(f"RunConfig.stages: unknown stages {unknown}; stages are {list(STAGE_ORDER)}")
+        if not self.stages:
+            raise ConfigError("RunConfig.stages must name at least one stage")
+        if self.concurrency is not None and self.concurrency < 1:
+            raise ConfigError(f"RunConfig.concurrency must be >= 1, got {self.concurrency}")
+        if self.dask_workers < 0 or self.retries < 0 or (self.gpus_per_scene or 0) < 0:
+            raise ConfigError("RunConfig.dask_workers, retries and gpus_per_scene must be >= 0")
+        if self.dask_address is not None and self.dask_workers:
+            raise ConfigError("RunConfig: give dask_address (an existing cluster) or dask_workers (a local one)")
+        if (self.dask_address or self.dask_workers) and self.engine != "prefect":
+            raise ConfigError("RunConfig: Dask fan-out needs engine='prefect'")
+        if self.gpu_ids and not self.dask_workers:
+            raise ConfigError("RunConfig.gpu_ids pins the workers of a local cluster: set dask_workers too")
+        if self.dask_workers and self.scene_gpus() > (1 if self.gpu_ids else 0):
+            raise ConfigError(
+                "RunConfig: local Dask workers advertise GPU=1 only when gpu_ids is given; "
+                f"a scene asking for {self.scene_gpus()} GPU(s) would never be scheduled"
+            )
+        if not self.retry_delay_s or any(d < 0 for d in self.retry_delay_s):
+            raise ConfigError("RunConfig.retry_delay_s must be non-empty and >= 0")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ConfigError("RunConfig.torch_threads must be >= 1 or None")
+        base = (self.model or self.baseline.model, self.weights or self.baseline.weights)
+        adapt = (self.model or self.adapt.model, self.weights or self.adapt.weights)
+        if base != adapt:
+            raise ConfigError(
+                f"RunConfig: baseline runs {base[0]!r} (weights {base[1]!r}) but adapt runs {adapt[0]!r} "
+                f"(weights {adapt[1]!r}); set --model / --weights for both"
+            )
+
+    def scene_gpus(self) -> int:
+        """GPU resources a scene task asks Dask for."""
+        if self.gpus_per_scene is not None:
+            return self.gpus_per_scene
+        return 1 if self.gpu_ids else 0
+
+    def layout(self) -> RunLayout:
+        return RunLayout(self.work_dir)
+
+    def stage_config(self, stage: str) -> StageConfig:
+        """The config ``stage`` runs with: its nested config, with ``model`` / ``weights`` applied."""
+        from selfgeom.pipeline.stages import get_spec
+
+        config: StageConfig = getattr(self, get_spec(stage).config_field)
+        if stage in ("baseline", "adapt"):
+            changes = {k: v for k, v in (("model", self.model), ("weights", self.weights)) if v is not None}
+            if changes:
+                config = config.replace(**changes)
+        return config
+
+
+DETECT_ORDER: tuple[str, ...] = ("synthetic", "colmap", "strecha", "middlebury", "folder")
+"""Loader kinds tried, in this order, when a dataset directory's kind is not given."""
+
+
+def dataset_from_path(path: str | Path, kind: str | None = None, **fields: Any) -> DatasetConfig:
+    """A :class:`DatasetConfig` for a scene directory, a directory of scenes, or a ``manifest.json``.
+
+    Without ``kind`` the first of :data:`DETECT_ORDER` that finds a scene there is used; other
+    fields (frame sampling ...) are ``DatasetConfig``'s defaults unless ``fields`` set them.
+    """
+    p = Path(path).expanduser().absolute()
+    if p.is_file() and p.name == MANIFEST_FILE:
+        p, kind = p.parent, kind or "synthetic"
+    if not p.is_dir():
+        raise BadInputError("dataset directory does not exist", path=p, fix="give a scene directory or a manifest.json")
+    if kind is None:
+        kind = next((k for k in DETECT_ORDER if list_scenes(k, p)), None)
+        if kind is None:
+            raise BadInputError(
+                f"no scene of any kind {list(DETECT_ORDER)} found",
+                path=p,
+                fix="point at a scene directory (images/ or a manifest.json) or give --dataset.kind",
+            )
+    return DatasetConfig.from_dict({"kind": kind, "root": str(p), **fields})

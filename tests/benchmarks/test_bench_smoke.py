@@ -1,0 +1,200 @@
+"""Smoke runs of the benchmark scripts' core functions at the smallest sizes, so the scripts cannot rot.
+
+One tiny synthetic scene (5 views of a walk at 128x96, seed 200100) and 1-iteration TTA runs; the
+checks are on what each function must return, not on quality figures.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from selfgeom.pipeline.config import RunConfig
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import _common as C
+import bench_ablations
+import bench_gpu_adapt
+import bench_pipeline
+import bench_quality
+import bench_tta_cost
+import make_results
+
+TINY = {
+    "preset": "eval-indoor",
+    "trajectory": "walk",
+    "seed": C.BENCH_SEED0,
+    "n_views": 5,
+    "width": 128,
+    "height": 96,
+    "gt_points": 5000,
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def tiny_manifest(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    return C.synthetic_manifest(TINY, tmp_path_factory.mktemp("scenes"))
+
+
+@pytest.fixture(scope="module")
+def quality(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    work = tmp_path_factory.mktemp("quality")
+    cfg = bench_quality.base_config(work, iterations=1, num_sample_points=2000)
+    scene = bench_quality.run_scene_rows(cfg, tiny_manifest)
+    return {"cfg": cfg, "scene": scene, "summary": bench_quality.suite_summary([scene])}
+
+
+def test_quality_rows(quality: dict[str, Any]) -> None:
+    scene, summary = quality["scene"], quality["summary"]
+    for stage in ("baseline", "adapt", "predict", "evaluate"):
+        assert scene["stages"]["pass1"][stage]["state"] == "done", scene["stages"]["pass1"][stage]
+    assert scene["stages"]["pass2"]["predict"]["state"] == "done"  # guard on: a new predict key
+    base = scene["metrics"]["baseline"]
+    assert 0.0 <= base["pose/auc30"] <= 1.0 and base["depth/abs_rel"] > 0
+    assert scene["guard"] is not None and scene["guard"]["source"] in ("adapted", "baseline")
+    guarded = scene["metrics"]["self-geometry+guard"]
+    expected = scene["metrics"]["self-geometry"] if scene["guard"]["source"] == "adapted" else base
+    assert guarded["pose/auc30"] == pytest.approx(expected["pose/auc30"])
+    rows = bench_quality.table_rows(summary)
+    assert rows[0][0] == bench_quality.ROW_LABELS["baseline"] and len(rows[0]) == len(bench_quality.HEADERS)
+    assert summary["baseline"]["time_s"] > 0
+
+
+@pytest.fixture(scope="module")
+def ablations(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    variants = bench_ablations.variant_specs(["ours", "filter-raw"])
+    res = bench_ablations.run_scene_variants(tiny_manifest, tmp_path_factory.mktemp("abl"), variants, 1, 2000)
+    return {"scene": res, "summary": bench_ablations.summarise([res], list(variants)), "variants": variants}
+
+
+def test_ablation_variants(ablations: dict[str, Any]) -> None:
+    res, summary = ablations["scene"], ablations["summary"]
+    assert set(res["variants"]) == {"ours", "filter-raw"}
+    assert all(v["ok"] for v in res["variants"].values())
+    raw = summary["filter_quality"]["filter-raw"]
+    assert raw["n_kept"] == raw["n_raw"] > 0 and raw["recall"] == 1.0  # raw keeps every match
+    ours = summary["filter_quality"]["ours"]
+    assert ours["n_kept"] <= ours["n_raw"] and 0.0 <= ours["precision"] <= 1.0
+    assert summary["blocks"]["filtering"]["order_ours"][0] in ("ours", "filter-raw")
+    cfg = bench_ablations.variant_config(RunConfig(), "gd-bidirectional", None, 3)
+    assert cfg.adapt.tta.gd == "bidirectional" and cfg.adapt.tta.optim.iterations == 3
+    assert cfg.adapt.tta.lora.r == 16 and not cfg.adapt.tta.guard.enabled
+
+
+@pytest.fixture(scope="module")
+def cost(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    scene, work = bench_tta_cost.prepare_scene(tmp_path_factory.mktemp("cost"))
+    return bench_tta_cost.measure_case(work, scene, "sg-tiny", reps=1, max_views=4)
+
+
+def test_tta_cost_case(cost: dict[str, Any]) -> None:
+    assert cost["reps"] == 1 and len(cost["references"]) == 1
+    ref = cost["references"][0]
+    assert ref["fwd_s"] < ref["fwd1_s"] < ref["fwd2_s"] < ref["fwd3_s"]
+    assert math.isfinite(cost["ratio_vs_fwd2"]) and cost["ratio_vs_fwd2"] > 0
+    assert cost["lora_params"] > 0 and cost["peak_rss_mib"] > 0
+    headers, rows = bench_tta_cost.table([cost])
+    assert len(rows[0]) == len(headers)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    stages = ("ingest", "baseline", "match", "filter", "select_views", "adapt")
+    return bench_pipeline.run(
+        tmp_path_factory.mktemp("demo") / "w", iterations=1, num_sample_points=2000, stages=stages
+    )
+
+
+def test_pipeline_rerun_is_cached(pipeline: dict[str, Any]) -> None:
+    assert pipeline["exit_codes"] == [0, 0]
+    assert all(v["state"] == "done" for v in pipeline["stages_first"].values())
+    assert pipeline["all_skipped_on_rerun"] and pipeline["rerun_ratio"] < 1.0
+    cx = pipeline["complexity_s"]
+    assert cx["total_s"] == pytest.approx(cx["init_s"] + cx["fan_s"] + cx["gdo_s"]) and cx["gdo_s"] > 0
+    assert pipeline["adapt_iterations"] == 1
+
+
+def test_gpu_script_fails_fast_without_cuda() -> None:
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    with pytest.raises(SystemExit, match="no CUDA device"):
+        bench_gpu_adapt.main(["--models", "da3-small"])
+
+
+def test_make_results_renders_every_section(
+    quality: dict[str, Any], ablations: dict[str, Any], cost: dict[str, Any], pipeline: dict[str, Any], tmp_path: Path
+) -> None:
+    machine = C.machine_record()
+    q = {
+        "benchmark": "bench_quality",
+        "seeds": [TINY["seed"]],
+        "wall_s": 1.0,
+        "machine": machine,
+        "config": {
+            "views": 5,
+            "synthetic_hw": [96, 128],
+            "tta_preset": "sg-tiny",
+            "iterations": 1,
+            "eval_modes": list(C.FAST_MODES),
+            "num_sample_points": 2000,
+            "real_image_scale": 0.25,
+        },
+        "suites": {"synthetic": {"scenes": [quality["scene"]], "summary": quality["summary"]}},
+        "da3_small_timing": None,
+    }
+    a = {
+        "benchmark": "bench_ablations",
+        "seeds": [TINY["seed"]],
+        "wall_s": 1.0,
+        "machine": machine,
+        "config": {"iterations": 1, "preset_iterations": 50, "eval_modes": list(C.FAST_MODES)},
+        "paper_reference": "VGGT on ETH3D",
+        "paper_columns": [k for k, _ in bench_ablations.PAPER_COLUMNS],
+        "paper_baseline": list(bench_ablations.PAPER_BASELINE),
+        "scenes": [ablations["scene"]],
+        "summary": ablations["summary"],
+    }
+    c = {
+        "benchmark": "bench_tta_cost",
+        "machine": machine,
+        "config": {"reps": 1, "target_ratio": 1.25},
+        "cases": [cost],
+    }
+    p = {
+        "benchmark": "bench_pipeline",
+        "machine": machine,
+        "config": {"iterations": 1, "num_sample_points": 2000},
+        **pipeline,
+    }
+    results = tmp_path / "results"
+    for name, payload in (("bench_quality", q), ("bench_ablations", a), ("bench_tta_cost", c), ("bench_pipeline", p)):
+        C.write_json(name, payload, results / f"{name}.json")
+    out = tmp_path / "RESULTS.md"
+    assert make_results.main(["--results", str(results), "--out", str(out)]) == 0
+    text = out.read_text()
+    for heading in (
+        "## Where we differ from the paper",
+        "## Quality (bench_quality)",
+        "## Ablations (bench_ablations)",
+        "## TTA iteration cost",
+        "## End-to-end demo",
+        "## GPU adaptation",
+        "### filtering",
+    ):
+        assert heading in text, heading
+    assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
