@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from selfgeom.eval.scene import SceneEvaluation
@@ -189,4 +190,4 @@ def print_summary(
     for table in summary_tables(list(rows), baseline_method=baseline_method):
         console.print(table)
     for note in dict.fromkeys(notes):
-        console.print(f"[dim]note: {note}[/dim]")
+        console.print(f"[dim]note: {escape(note)}[/dim]")
