@@ -7,14 +7,24 @@ import contextlib
 import json
 import math
 from collections.abc import Iterator, Mapping
+from typing import Any
 
 import torch
 from torch import nn
 
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
+from selfgeom.tta.objectives import LossTerms
 
-__all__ = ["CONTRACT_COLUMNS", "TERMS_COLUMN", "frozen_forward", "frozen_model", "lora_disabled", "peer_row"]
+__all__ = [
+    "CONTRACT_COLUMNS",
+    "TERMS_COLUMN",
+    "WeightedSumObjective",
+    "frozen_forward",
+    "frozen_model",
+    "lora_disabled",
+    "peer_row",
+]
 
 CONTRACT_COLUMNS: tuple[str, ...] = (
     "loss_mvc", "loss_ec", "loss_pc", "loss_eds", "loss_bdc", "raw_mvc_px", "raw_ec_px",
@@ -81,3 +91,32 @@ def peer_row(
         row["views"] = json.dumps(views)
         row["target_view"] = views[0]
     return row
+
+
+class WeightedSumObjective:
+    """What the peers share: one update from the weighted sum of their terms (no per-term gradient
+    treatment), the unweighted sum as the best-state metric, and no state of their own."""
+
+    def _weight(self, term: str) -> float:
+        raise NotImplementedError
+
+    def _total(self, terms: LossTerms, weights: Mapping[str, float] | None) -> torch.Tensor:
+        parts = [(1.0 if weights is None else weights[k]) * self._weight(k) * v for k, v in terms.values.items()]
+        return torch.stack(parts).sum()
+
+    def gradient_losses(self, terms: LossTerms, weights: Mapping[str, float]) -> dict[str, torch.Tensor]:
+        return {"total": self._total(terms, weights)}
+
+    def combine(
+        self, grads: Mapping[str, torch.Tensor], weights: Mapping[str, float]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        return grads["total"], {}
+
+    def metric(self, terms: LossTerms) -> float:
+        return float(self._total(terms, None).detach())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        return None

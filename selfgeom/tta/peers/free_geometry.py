@@ -43,7 +43,7 @@ import contextlib
 import dataclasses
 import logging
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -55,7 +55,7 @@ from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import set_train_mode, subset_inputs
 from selfgeom.tta.objectives import Batch, LossTerms, TTAContext
-from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, frozen_model, peer_row
+from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, WeightedSumObjective, frozen_model, peer_row
 from selfgeom.tta.peers.config import FreeGeometryConfig
 
 logger = logging.getLogger(__name__)
@@ -221,7 +221,7 @@ def cross_frame_losses(
     return angle, distance
 
 
-class FreeGeometry:
+class FreeGeometry(WeightedSumObjective):
     """The Free-Geometry objective (module docstring); ``settings`` are its hyper-parameters."""
 
     name = "free-geometry"
@@ -298,24 +298,3 @@ class FreeGeometry:
         values = {k: v for k, v in values.items() if self._weight(k) > 0}
         terms.update({k: float(v.detach()) for k, v in values.items()})
         return LossTerms(values=values, logs=peer_row(student_views, terms, {}), n_matches=0)
-
-    def _total(self, terms: LossTerms, weights: Mapping[str, float] | None) -> torch.Tensor:
-        parts = [(1.0 if weights is None else weights[k]) * self._weight(k) * v for k, v in terms.values.items()]
-        return torch.stack(parts).sum()
-
-    def gradient_losses(self, terms: LossTerms, weights: Mapping[str, float]) -> dict[str, torch.Tensor]:
-        return {"total": self._total(terms, weights)}
-
-    def combine(
-        self, grads: Mapping[str, torch.Tensor], weights: Mapping[str, float]
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        return grads["total"], {}
-
-    def metric(self, terms: LossTerms) -> float:
-        return float(self._total(terms, None).detach())
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        return None

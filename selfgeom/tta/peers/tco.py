@@ -50,7 +50,7 @@ from selfgeom.models.base import VFMAdapter, VFMOutput
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.losses import photometric_residuals, robust_mean
 from selfgeom.tta.objectives import Batch, LossTerms, TTAContext
-from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, frozen_forward, peer_row
+from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, WeightedSumObjective, frozen_forward, peer_row
 from selfgeom.tta.peers.config import TCOConfig
 
 logger = logging.getLogger(__name__)
@@ -182,7 +182,7 @@ def tco_photometric(
     return robust_mean(r, valid & seen, None)
 
 
-class TCO:
+class TCO(WeightedSumObjective):
     """The TCO objective in the GT-free setting (module docstring)."""
 
     name = "tco"
@@ -239,24 +239,3 @@ class TCO:
         contract = {"loss_pc": terms.get("photometric", float("nan")), "loss_bdc": terms.get("depth", float("nan"))}
         skip = None if values else f"no active TCO term for the {out.n_views} views {list(batch.views)}"
         return LossTerms(values=values, logs=peer_row(None, terms, contract), n_matches=0, skip=skip)
-
-    def _total(self, terms: LossTerms, weights: Mapping[str, float] | None) -> torch.Tensor:
-        parts = [(1.0 if weights is None else weights[k]) * self._weight(k) * v for k, v in terms.values.items()]
-        return torch.stack(parts).sum()
-
-    def gradient_losses(self, terms: LossTerms, weights: Mapping[str, float]) -> dict[str, torch.Tensor]:
-        return {"total": self._total(terms, weights)}
-
-    def combine(
-        self, grads: Mapping[str, torch.Tensor], weights: Mapping[str, float]
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        return grads["total"], {}
-
-    def metric(self, terms: LossTerms) -> float:
-        return float(self._total(terms, None).detach())
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        return None
