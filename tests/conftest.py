@@ -30,3 +30,15 @@ def real_data_dir(shared_dir: Path) -> Path:
     if not path.is_dir():
         pytest.skip("../shared/data/real is not present")
     return path
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch on one thread for a module: two threads on a shared 2-core box are several times slower
+    (use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

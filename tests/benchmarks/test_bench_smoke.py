@@ -27,6 +27,8 @@ import bench_quality
 import bench_tta_cost
 import make_results
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 TINY = {
     "preset": "eval-indoor",
     "trajectory": "walk",
@@ -36,14 +38,6 @@ TINY = {
     "height": 96,
     "gt_points": 5000,
 }
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -24,22 +23,16 @@ from selfgeom.models.da3 import (
 )
 from selfgeom.models.lora import LoRAConfig, inject_lora
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("depth_anything_3") is None,
-    reason="depth-anything-3 is not installed; see selfgeom.models.da3 for the install command",
-)
+pytestmark = [
+    pytest.mark.usefixtures("one_torch_thread"),
+    pytest.mark.skipif(
+        importlib.util.find_spec("depth_anything_3") is None,
+        reason="depth-anything-3 is not installed; see selfgeom.models.da3 for the install command",
+    ),
+]
 
 LONG_SIDE = 140
 N_VIEWS = 3  # >= 3 exercises DA3's reference-view reordering with strategy "first"
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    # two threads on a shared 2-core machine are several times slower than one
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +53,9 @@ def base_output(adapter: DA3Adapter, inputs: ModelInput) -> dict[str, torch.Tens
     return {k: getattr(out, k) for k in ("cam_from_world", "K", "depth", "depth_conf")}
 
 
-def test_forward_shapes_and_conventions(adapter: DA3Adapter, inputs: ModelInput,
-                                        base_output: dict[str, torch.Tensor]) -> None:
+def test_forward_shapes_and_conventions(
+    adapter: DA3Adapter, inputs: ModelInput, base_output: dict[str, torch.Tensor]
+) -> None:
     h, w = inputs.input_hw
     assert (h, w) == (112, 140)
     assert adapter.reference_view_is_first and adapter.name == "da3-small"
@@ -81,8 +75,9 @@ def test_forward_shapes_and_conventions(adapter: DA3Adapter, inputs: ModelInput,
     assert torch.equal(depth, raw["depth"][0]) and torch.equal(K, raw["intrinsics"][0])
 
 
-def test_forward_is_deterministic(adapter: DA3Adapter, inputs: ModelInput,
-                                  base_output: dict[str, torch.Tensor]) -> None:
+def test_forward_is_deterministic(
+    adapter: DA3Adapter, inputs: ModelInput, base_output: dict[str, torch.Tensor]
+) -> None:
     with torch.no_grad():
         again = adapter(inputs)
     assert torch.equal(again.depth, base_output["depth"])
@@ -114,8 +109,9 @@ def test_input_cameras_are_normalised_like_the_da3_api() -> None:
         normalise_da3_input_cameras(torch.eye(4))
 
 
-def test_camera_conditioning_changes_the_prediction(adapter: DA3Adapter, inputs: ModelInput,
-                                                    base_output: dict[str, torch.Tensor]) -> None:
+def test_camera_conditioning_changes_the_prediction(
+    adapter: DA3Adapter, inputs: ModelInput, base_output: dict[str, torch.Tensor]
+) -> None:
     h, w = inputs.input_hw
     T = torch.eye(4).repeat(N_VIEWS, 1, 1)
     T[:, 0, 3] = torch.arange(N_VIEWS, dtype=torch.float32)
@@ -167,7 +163,7 @@ def test_strict_loading_round_trip(adapter: DA3Adapter, tmp_path: Path) -> None:
     ref, got = adapter.module.state_dict(), other.module.state_dict()
     assert all(torch.equal(ref[k], got[k]) for k in ref)
     # the six aux LayerNorm aliases are the only keys safetensors drops, and they load through the alias
-    assert set(ref) - {k[len("model."):] for k in load_file(str(d / "model.safetensors"))} == DA3_ALLOWED_MISSING
+    assert set(ref) - {k[len("model.") :] for k in load_file(str(d / "model.safetensors"))} == DA3_ALLOWED_MISSING
 
 
 def test_wrong_weights_are_refused(adapter: DA3Adapter, tmp_path: Path) -> None:

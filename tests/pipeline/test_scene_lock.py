@@ -75,10 +75,9 @@ def test_wait_gets_the_lock_when_the_holder_releases(tmp_path: Path) -> None:
 
 def test_scenes_are_independent_and_modes_checked(tmp_path: Path) -> None:
     layout = RunLayout(tmp_path)
-    with scene_lock(layout, "a", mode="fail"), scene_lock(layout, "b", mode="fail"):
-        with pytest.raises(LockedError):
-            with scene_lock(layout, "a", mode="fail"):
-                pass
+    with scene_lock(layout, "a", mode="fail"), scene_lock(layout, "b", mode="fail"), pytest.raises(LockedError):
+        with scene_lock(layout, "a", mode="fail"):
+            pass
     with pytest.raises(ConfigError, match="lock mode"):
         with scene_lock(layout, "a", mode="sometimes"):  # type: ignore[arg-type]
             pass

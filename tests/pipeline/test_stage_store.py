@@ -256,9 +256,8 @@ def test_run_stage_respects_the_scene_lock(tmp_path: Path) -> None:
             store.run_stage(layout, SCENE, "match", key, Writer(layout), lock_mode="wait", lock_timeout_s=0.2)
         # Passing the held lock runs it.
         assert not store.run_stage(layout, SCENE, "match", key, Writer(layout), lock=lock).skipped
-        with scene_lock(layout, "other-scene") as other:
-            with pytest.raises(LockedError, match="not for scene"):
-                store.run_stage(layout, SCENE, "match", key, Writer(layout), lock=other)
+        with scene_lock(layout, "other-scene") as other, pytest.raises(LockedError, match="not for scene"):
+            store.run_stage(layout, SCENE, "match", key, Writer(layout), lock=other)
     with pytest.raises(LockedError, match="released"):
         store.run_stage(layout, SCENE, "match", key, Writer(layout), lock=lock)
 
@@ -333,9 +332,8 @@ def test_resumable_stage_resumes_only_its_own_key(tmp_path: Path) -> None:
 
 def test_resumable_needs_the_held_lock(tmp_path: Path) -> None:
     layout = RunLayout(tmp_path)
-    with scene_lock(layout, "other") as other:
-        with pytest.raises(LockedError):
-            store.open_resumable(layout, SCENE, "adapt", akey(1), lock=other)
+    with scene_lock(layout, "other") as other, pytest.raises(LockedError):
+        store.open_resumable(layout, SCENE, "adapt", akey(1), lock=other)
     with scene_lock(layout, SCENE) as lock:
         work = store.open_resumable(layout, SCENE, "adapt", akey(1), lock=lock)
     with pytest.raises(LockedError, match="released"):

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from selfgeom.errors import ConfigError
@@ -21,19 +20,13 @@ from selfgeom.stages.select_views import read_selected_views
 from tests.report.fake_run import COLMAP_UNREGISTERED, METRICS, build_bare_scene, build_full_scene, write_run_record
 from tests.report.htmlparse import parse
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 SECTIONS = ["overview", "metrics", "adaptation", "views", "trajectories", "depth", "outputs"]
 FIGURES = {"history.png", "grad_conflict.png", "so3_bins.png", "trajectories.png", "depth_errors.png"}
 FAILED_SECTION = "This section could not be built"
 CHEAP = ReportConfig(dpi=40, depth_views=1)
 """Small figures for the tests that do not look at them."""
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -25,15 +25,9 @@ from selfgeom.stages.adapt import HISTORY_SCHEMA, AdaptConfig, read_adapt_result
 
 from .adapt_worker import prepare_run
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 WORKER = Path(__file__).with_name("adapt_worker.py")
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

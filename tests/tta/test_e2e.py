@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.eval.gt import ground_truth_from_manifest
@@ -42,16 +41,10 @@ from selfgeom.stages.match import match
 from selfgeom.stages.predict import GUARD_FILE, PredictConfig, run_predict
 from selfgeom.stages.select_views import SelectViewsConfig, run_select_views
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 ABS_REL_RATIO = 0.85
 """Adapted AbsRel must be at most this share of the baseline's (measured 0.585 / 0.800 = 0.73)."""
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _prepare(root: Path) -> tuple[RunLayout, str]:

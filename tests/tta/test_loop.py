@@ -26,13 +26,7 @@ from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import LOOP_COLUMNS, FileCheckpoint, predict_all_views, run_tta
 from selfgeom.tta.objectives import MatchPair, SelfGeometry, TTAScene
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -42,15 +42,9 @@ from selfgeom.tta.peers.free_geometry import (
 )
 from selfgeom.tta.peers.tco import TCO, depth_prior, intrinsics_prior, pose_priors, tco_photometric
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 SAMPLE_SCENE = Path(__file__).resolve().parents[2] / "data" / "sample_scene"
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
