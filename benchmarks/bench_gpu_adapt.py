@@ -1,0 +1,248 @@
+"""GPU per-scene adaptation time and peak memory of DA3 small / base / large / giant, next to the paper's complexity table.
+
+Not run in this session (no GPU was lent); ready to run on one CUDA device. Without CUDA it exits
+at once with status 2 and says so.
+
+Scene: synthetic suite seed 200100 (eval-indoor orbit) with ``--views`` 40 views rendered at
+``--render`` 336x252 (4:3; DA3 resizes to ``--long-side`` 504 px, i.e. 504x378, the paper's
+resolution), 20,000 GT points (GT is not used here), cached under ``.cache/benchmarks``. Matches,
+filter and target come from the pipeline's stages (RunConfig preset ``demo``: SIFT on the CPU, the
+sg-tiny baseline for the filter; LightGlue would be the paper's matcher).
+
+Per model (random weights: no checkpoint offline; time and memory do not depend on the weights):
+:func:`selfgeom.tta.loop.run_tta` with TTA preset ``paper`` (LoRA r = alpha = 64 on the QKV
+projections, EC-preserving GD, FAN 15 deg bins), guard hold-out off (the paper's setting), the
+select_views target (GRV on the sg-tiny baseline), and — because random cameras make the
+per-iteration re-filter reject every match and warp every pixel out of view (a NaN photometric
+loss), which would skip each step before its backward passes — the re-filter and the photometric
+loss off (MVC, EC, EDS, BDC; still three gradients). ``--iterations`` (default 5) measured
+iterations; the first is a warm-up, the 50-iteration GDO time is extrapolated as
+``50 x median(non-skipped iterations 2..n)``, stated in the output.
+Init = the baseline forward of all views + the loop's init; FAN = the loop's sampler set-up.
+Peak memory: ``torch.cuda.max_memory_allocated`` over the model's baseline forward and TTA
+(reset per model). ``torch.backends.cuda.matmul.allow_tf32`` stays at torch's default.
+
+Paper (Tab. complexity, ETH3D per-scene mean, one NVIDIA RTX PRO 6000 (Blackwell, 96 GB), up to 40
+views): Init includes LightGlue matching + filtering, which here is the CPU pipeline (reported
+separately, not in the GPU figures).
+
+Runtime: scene preparation ~2-4 min on the CPU (40-view SIFT matching), then ~1-3 min of GPU per
+model at 5 iterations; ``--models da3-small`` for a quick check.
+
+Usage: ``python benchmarks/bench_gpu_adapt.py [--models da3-small da3-base da3-large da3-giant]
+[--iterations 5] [--views 40]``. Prints a table and writes ``benchmarks/results/bench_gpu_adapt.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C
+
+MODELS = ("da3-small", "da3-base", "da3-large", "da3-giant")
+PAPER = {
+    # model: (LoRA M params, Init, FAN, GDO, Total) minutes, ETH3D, RTX PRO 6000 (paper Tab. complexity)
+    "da3-small": (1.18, 0.26, 0.02, 0.21, 0.49),
+    "da3-base": (2.36, 0.26, 0.02, 0.39, 0.66),
+    "da3-large": (6.29, 0.26, 0.01, 0.98, 1.25),
+    "da3-giant": (15.73, 0.26, 0.01, 1.37, 1.65),
+}
+FULL_ITERATIONS = 50
+
+
+def require_cuda() -> None:
+    import torch
+
+    if not torch.cuda.is_available():
+        raise SystemExit(
+            "bench_gpu_adapt: no CUDA device (torch.cuda.is_available() is False, torch "
+            f"{torch.__version__}); run it on a GPU machine with a CUDA build of torch"
+        )
+
+
+def prepare(work: Path, views: int, render_hw: tuple[int, int]) -> tuple[str, float]:
+    """CPU stages ingest .. select_views of the 40-view scene; returns the scene id and their seconds."""
+    from selfgeom.pipeline.config import RunConfig
+
+    spec = {**C.synthetic_suite(1, n_views=views, width=render_hw[1], height=render_hw[0], gt_points=20_000)[0]}
+    manifest = C.synthetic_manifest(spec)
+    cfg = RunConfig.preset("demo").replace(work_dir=str(work))
+    run = C.run_pipeline(cfg, manifest, ("ingest", "baseline", "match", "filter", "select_views"))
+    if not run["ok"]:
+        raise RuntimeError(f"bench_gpu_adapt: preparing the scene failed: {run['stages']}")
+    return manifest.scene_id, run["wall_s"]
+
+
+def measure(
+    work: Path, scene: str, model: str, *, long_side: int, iterations: int, device: str = "cuda"
+) -> dict[str, Any]:
+    """Baseline forward + ``iterations`` TTA iterations of ``model`` on ``device`` (``cpu``: a dry run of
+    the code path, peak memory then the process's peak RSS)."""
+    import torch
+
+    from selfgeom.models.lora import lora_parameters
+    from selfgeom.models.registry import get_adapter
+    from selfgeom.pipeline.layout import RunLayout
+    from selfgeom.stages.adapt import load_scene_inputs, match_pairs
+    from selfgeom.stages.filter import read_filtered
+    from selfgeom.stages.select_views import read_selected_views
+    from selfgeom.tta.config import TTAConfig
+    from selfgeom.tta.loop import run_tta
+    from selfgeom.tta.objectives import TTAScene
+
+    layout = RunLayout(str(work))
+    dev = torch.device(device)
+    cuda = dev.type == "cuda"
+
+    def sync() -> None:
+        if cuda:
+            torch.cuda.synchronize(dev)
+
+    if cuda:
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(dev)
+    adapter = get_adapter(model, random_init=True, device=dev, long_side=long_side)
+    inputs, images, names = load_scene_inputs(layout, scene, adapter)
+    inputs = type(inputs)(images=inputs.images.to(dev), original_hw=inputs.original_hw, input_hw=inputs.input_hw)
+    sync()
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        baseline = adapter(inputs)
+    sync()
+    forward_s = time.perf_counter() - t0
+    pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
+    pairs = [type(p)(i=p.i, j=p.j, uv_i=p.uv_i.to(dev), uv_j=p.uv_j.to(dev), keep=p.keep.to(dev)) for p in pairs]
+    # Random weights: random cameras make the re-filter reject every match and warp every pixel out of
+    # view (NaN photometric loss), so each step would be skipped before its backward passes.
+    cfg = TTAConfig.preset(
+        "paper", optim={"iterations": iterations}, guard={"enabled": False}, refilter=False, losses={"use_pc": False}
+    )
+    target = read_selected_views(layout, scene).target
+    tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images.to(dev), target=target)
+    result = run_tta(adapter, inputs, tta_scene, cfg, baseline=baseline)
+    sync()
+    times = [r["time_s"] for r in result.history]
+    done = [r["time_s"] for r in result.history[1:] if r["skipped"] is None]  # the first is a warm-up
+    steady = C.median(done) if done else float("nan")
+    t = result.timings
+    init_s = forward_s + t["init_s"]
+    gdo_50 = steady * FULL_ITERATIONS
+    out = {
+        "model": f"{model} (random weights)",
+        "input_hw": list(inputs.input_hw),
+        "views": inputs.n_views,
+        "lora_params_m": sum(p.numel() for p in lora_parameters(adapter.module)) / 1e6,
+        "baseline_forward_s": forward_s,
+        "loop_timings": t,
+        "iteration_s": times,
+        "views_per_iteration": [len(json.loads(r["views"])) for r in result.history],
+        "skipped": [r["skipped"] for r in result.history],
+        "steady_iteration_s": steady,
+        "init_s": init_s,
+        "fan_s": t["fan_s"],
+        "gdo_50_extrapolated_s": gdo_50,
+        "total_50_extrapolated_s": init_s + t["fan_s"] + gdo_50,
+        "peak_memory_gib": torch.cuda.max_memory_allocated(dev) / 2**30 if cuda else C.peak_rss_mib() / 1024,
+        "measured_iterations": len(times),
+    }
+    del adapter, baseline, result
+    if cuda:
+        torch.cuda.empty_cache()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--views", type=int, default=40)
+    parser.add_argument("--long-side", type=int, default=504)
+    parser.add_argument("--render", type=int, nargs=2, default=(252, 336), metavar=("H", "W"))
+    parser.add_argument("--device", default="cuda", help="cpu: a dry run of the code path (no timing claims)")
+    parser.add_argument("--work", type=Path, default=C.CACHE / "gpu_adapt")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    import torch
+
+    if args.device.startswith("cuda"):
+        require_cuda()
+
+    threads = C.pin_threads(4)
+    t0 = time.perf_counter()
+    scene, prep_s = prepare(args.work, args.views, tuple(args.render))
+    cases = [
+        measure(args.work, scene, m, long_side=args.long_side, iterations=args.iterations, device=args.device)
+        for m in args.models
+    ]
+    device_name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu (dry run)"
+    rows = []
+    for c, m in zip(cases, args.models, strict=True):
+        p = PAPER[m]
+        rows.append(
+            [
+                c["model"],
+                "x".join(map(str, c["input_hw"])),
+                c["views"],
+                C.fmt(c["lora_params_m"], 2),
+                C.fmt(c["init_s"] / 60, 3),
+                C.fmt(c["fan_s"] / 60, 4),
+                C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
+                C.fmt(c["total_50_extrapolated_s"] / 60, 2),
+                C.fmt(c["peak_memory_gib"], 1),
+                f"{p[0]:.2f} | {p[1]:.2f} {p[2]:.2f} {p[3]:.2f} {p[4]:.2f}",
+            ]
+        )
+    C.print_table(
+        f"bench_gpu_adapt on {device_name}: minutes, GDO extrapolated from "
+        f"{args.iterations} iterations to {FULL_ITERATIONS}",
+        [
+            "model",
+            "input",
+            "views",
+            "LoRA M",
+            "Init",
+            "FAN",
+            "GDO(50)",
+            "Total",
+            "peak GiB",
+            "paper LoRA M | Init FAN GDO Total (RTX PRO 6000, ETH3D)",
+        ],
+        rows,
+    )
+    result = {
+        "benchmark": "bench_gpu_adapt",
+        "seeds": [C.BENCH_SEED0],
+        "config": {
+            "views": args.views,
+            "long_side": args.long_side,
+            "render_hw": list(args.render),
+            "iterations_measured": args.iterations,
+            "iterations_extrapolated": FULL_ITERATIONS,
+            "tta_preset": "paper (re-filter and photometric loss off: random weights)",
+            "holdout": False,
+            "torch_threads": threads,
+        },
+        "device": device_name,
+        "cpu_prepare_s": prep_s,
+        "wall_s": time.perf_counter() - t0,
+        "machine": C.machine_record(),
+        "paper": {
+            m: dict(zip(("lora_m", "init_min", "fan_min", "gdo_min", "total_min"), v, strict=True))
+            for m, v in PAPER.items()
+        },
+        "cases": cases,
+    }
+    path = C.write_json("bench_gpu_adapt", result, args.out)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,407 @@
+"""Quality of sg-tiny, +Self-Geometry, +Self-Geometry with the no-regression guard, and COLMAP (the paper's main tables).
+
+Suites:
+
+- ``synthetic``: held-out procedural scenes, generator presets ``eval-indoor`` / ``eval-outdoor``
+  alternating (orbit and walk trajectories in turn), seeds 200100.. (disjoint from sg-tiny's
+  training 0..9999, validation/test 100000.. and the older benchmarks' 200000..200099), 12 views
+  at 256x192 (4:3; sg-tiny sees 128x96), 100,000 GT surface samples (protocol: 1M; stated), cached
+  under ``.cache/benchmarks/scenes``. Exact GT poses, depth and geometry: every metric.
+- ``real``: the scenes of ``/work/shared/data/real`` (fountain-P11, Strecha, 11 views 3072x2048;
+  templeSparseRing, Middlebury, 16 views 640x480) through the existing loaders. GT poses only
+  (no GT depth or geometry there): pose metrics only. SIFT runs at ``--real-image-scale`` of the
+  image size (fountain's 3072 px would take minutes per pair on this box); COLMAP uses its own
+  defaults (preset ``colmap``: incremental mapping, 1600 px) with 4096 instead of 8192 features
+  per image (exhaustive matching of 8192 took minutes per scene here).
+- ``--dataset DIR``: any dataset directory :func:`selfgeom.pipeline.config.dataset_from_path`
+  detects (a DA3 layout with ``--dataset-kind``), each scene as it loads.
+
+Protocol, per scene, the same code users run (:func:`selfgeom.pipeline.scene.run_scene`, plain
+engine) with :class:`~selfgeom.pipeline.config.RunConfig` preset ``demo`` (sg-tiny, SIFT, COLMAP
+``small-images``, evaluation with 100,000 sampled points) but the full TTA preset ``sg-tiny``
+(50 iterations where the demo runs 25; lr 3e-3, LoRA r 16 — the documented deviations from the
+paper's values):
+
+1. every stage but export with ``predict.guard = false``: rows *baseline*, *+Self-Geometry*
+   (the adapted model as trained, i.e. on the ~80 % of usable pairs the guard's split leaves for
+   training — the paper trains on all pairs), and *COLMAP*;
+2. ``predict`` and ``evaluate`` again with ``predict.guard = true``: row *+SG + guard* (the
+   baseline's predictions whenever the guard rejects; its decision is recorded).
+
+The DA3-small row is timing only: random weights (no checkpoint is available offline), the same
+TTA loop (:func:`selfgeom.tta.loop.run_tta`, preset ``paper`` with the re-filter and the photometric
+loss off — random cameras reject every match and warp every pixel out of view — and at most 6 views
+per iteration) on the first synthetic scene's
+stored matches at ``--da3-long-side`` px, ``--da3-iterations`` (3) measured iterations, the 50-iteration
+time extrapolated from the last ones' median (the first is a warm-up; stated in the output).
+
+Columns as the paper: AUC@1 (our extension), AUC@3, AUC@30, F1 unposed / posed, depth AbsRel,
+with the change in % vs the baseline; means are unweighted over scenes (per suite); time per scene
+(baseline: the baseline stage; +SG: match + filter + select_views + adapt + predict; COLMAP: the
+colmap_reference stage), each stage's compute time from its marker (``duration_s``: the run that
+made the current output, also when this run reused it). torch runs on 1 thread.
+
+Runtime (2 shared cores, scenes cached): about 4 min for the 10 synthetic and 2 real scenes and
+the DA3 row; ``--recon`` adds F1 (two TSDF fusions per prediction set and mode: minutes per scene
+here, not in the recorded run); ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA
+iterations) about 2 min.
+
+Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
+tables and writes ``benchmarks/results/bench_quality.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C
+
+ROWS = ("baseline", "self-geometry", "self-geometry+guard", "colmap")
+ROW_LABELS = {
+    "baseline": "sg-tiny (baseline)",
+    "self-geometry": "+Self-Geometry",
+    "self-geometry+guard": "+SG + guard",
+    "colmap": "COLMAP",
+}
+PIPELINE_STAGES = (
+    "ingest",
+    "baseline",
+    "match",
+    "filter",
+    "select_views",
+    "adapt",
+    "predict",
+    "colmap_reference",
+    "evaluate",
+)
+SG_STAGES = ("match", "filter", "select_views", "adapt", "predict")
+
+
+def base_config(
+    work_dir: Path,
+    *,
+    iterations: int | None = None,
+    real: bool = False,
+    image_scale: float = 1.0,
+    num_sample_points: int = 100_000,
+    recon: bool = False,
+) -> Any:
+    """The ``demo`` RunConfig with the benchmark's changes (evaluation modes; pose only on real scenes)."""
+    from selfgeom.pipeline.config import RunConfig
+    from selfgeom.stages.colmap_reference import ColmapReferenceConfig
+    from selfgeom.tta.config import TTAConfig
+
+    modes = ["pose", "sim3"] if real else list(C.RECON_MODES if recon else C.FAST_MODES)
+    changes: dict[str, Any] = {
+        "work_dir": str(work_dir),
+        "evaluate": {"num_sample_points": num_sample_points, "modes": modes},
+    }
+    # The method's own sg-tiny preset (50 iterations); the demo preset shortens it to fit a quick demo.
+    tta = (
+        TTAConfig.preset("sg-tiny")
+        if iterations is None
+        else TTAConfig.preset("sg-tiny", optim={"iterations": iterations})
+    )
+    changes["adapt"] = {"tta": tta.to_dict()}
+    if real:
+        changes["matcher"] = {"image_scale": image_scale}
+        changes["colmap_reference"] = ColmapReferenceConfig.preset("colmap", max_num_features=4096).to_dict()
+    return RunConfig.preset("demo").replace(**changes)
+
+
+def run_scene_rows(config: Any, manifest: Any) -> dict[str, Any]:
+    """Both passes on one scene; metrics per row, stage times, guard decision, adapt timings."""
+    from selfgeom.stages.adapt import read_adapt_result
+
+    layout = config.layout()
+    scene = manifest.scene_id
+    t0 = time.perf_counter()
+    unguarded = config.replace(predict={"guard": False})
+    run1 = C.run_pipeline(unguarded, manifest, PIPELINE_STAGES)
+    # Compute time of each stage's current output (its marker), whether this run computed or reused it.
+    compute_s = {st: C.stage_compute_s(layout, scene, st) for st in PIPELINE_STAGES}
+    m1 = (
+        C.scene_metrics(layout, scene) if run1["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
+    )
+    guarded = config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]})
+    run2 = C.run_pipeline(guarded, manifest, ("predict", "evaluate"))
+    m2 = (
+        C.scene_metrics(layout, scene) if run2["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
+    )
+    guard_path = layout.stage_file(scene, "predict", "guard.json")
+    guard = json.loads(guard_path.read_text()) if guard_path.is_file() else None
+    try:
+        adapt = read_adapt_result(layout, scene)
+        adapt_info = {
+            "timings": adapt.timings,
+            "best_iteration": adapt.best_iteration,
+            "stop_reason": adapt.stop_reason,
+            "target": adapt.target,
+            "guard_note": adapt.guard_note,
+        }
+    except OSError:
+        adapt_info = None
+
+    def secs(names: Sequence[str]) -> float | None:
+        vals = [compute_s.get(n) for n in names]
+        return None if any(v is None for v in vals) else float(sum(vals))
+
+    return {
+        "scene": scene,
+        "views": len(manifest.views),
+        "metrics": {
+            "baseline": m1.get("baseline"),
+            "self-geometry": m1.get("self-geometry"),
+            "self-geometry+guard": m2.get("self-geometry"),
+            "colmap": m1.get("colmap"),
+        },
+        "time_s": {
+            "baseline": secs(["baseline"]),
+            "self-geometry": secs(SG_STAGES),
+            "self-geometry+guard": secs(SG_STAGES),
+            "colmap": secs(["colmap_reference"]),
+            "evaluate": secs(["evaluate"]),
+        },
+        "guard": guard,
+        "adapt": adapt_info,
+        "stage_compute_s": compute_s,
+        "stages": {"pass1": run1["stages"], "pass2": run2["stages"]},
+        "failed": [n for n, r in {**run1["stages"], **run2["stages"]}.items() if r["state"] == "failed"],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def da3_timing(
+    config: Any, scene: str, *, long_side: int, iterations: int, full_iterations: int = 50
+) -> dict[str, Any]:
+    """Timing-only DA3-small (random weights) on a scene already run: baseline forward + ``iterations`` TTA steps."""
+    import torch
+
+    from selfgeom.models.registry import get_adapter
+    from selfgeom.stages.adapt import load_scene_inputs, match_pairs
+    from selfgeom.stages.filter import read_filtered
+    from selfgeom.stages.select_views import read_selected_views
+    from selfgeom.tta.config import TTAConfig
+    from selfgeom.tta.loop import run_tta
+    from selfgeom.tta.objectives import TTAScene
+
+    layout = config.layout()
+    adapter = get_adapter("da3-small", random_init=True, long_side=long_side)
+    inputs, images, names = load_scene_inputs(layout, scene, adapter)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        baseline = adapter(inputs)
+    forward_s = time.perf_counter() - t0
+    pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
+    # Random cameras make the per-iteration re-filter reject every match (each step would be skipped
+    # before its backward passes): keep the filter stage's matches.
+    # ... and every pixel warps out of view (no valid photometric pixel, a NaN loss): no PC loss either.
+    tta_cfg = TTAConfig.preset(
+        "paper", optim={"iterations": iterations}, refilter=False, losses={"use_pc": False}, fan={"max_views": 6}
+    )
+    # sg-tiny's GRV target (select_views): DA3's random cameras would pick one without matched neighbours
+    target = read_selected_views(layout, scene).target
+    tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images, target=target)
+    result = run_tta(adapter, inputs, tta_scene, tta_cfg, baseline=baseline)
+    times = [r["time_s"] for r in result.history]
+    done = [r["time_s"] for r in result.history[1:] if r["skipped"] is None]  # the first is a warm-up
+    per_it = C.median(done) if done else float("nan")
+    return {
+        "model": "da3-small (random weights)",
+        "input_hw": list(inputs.input_hw),
+        "views": inputs.n_views,
+        "baseline_forward_s": forward_s,
+        "measured_iterations": len(result.history),
+        "skipped_iterations": sum(r["skipped"] is not None for r in result.history),
+        "skip_reasons": [r["skipped"] for r in result.history],
+        "timings": result.timings,
+        "iteration_s": times,
+        "s_per_iteration": per_it,
+        "extrapolated_total_s": result.timings["init_s"] + result.timings["fan_s"] + per_it * full_iterations,
+        "extrapolated_iterations": full_iterations,
+    }
+
+
+def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per row: mean metrics over scenes that have them, mean time, scene count; guard acceptance."""
+    out: dict[str, Any] = {}
+    for row in ROWS:
+        per = [s["metrics"].get(row) for s in scenes if s["metrics"].get(row)]
+        out[row] = {
+            "metrics": C.mean_metrics(per),
+            "n_scenes": len(per),
+            "time_s": C.mean(s["time_s"].get(row) for s in scenes),
+        }
+    decided = [s["guard"] for s in scenes if s.get("guard") and s["guard"].get("checked")]
+    out["guard_accepted"] = sum(bool(g["accepted"]) for g in decided)
+    out["guard_checked"] = len(decided)
+    return out
+
+
+def table_rows(summary: Mapping[str, Any], da3: Mapping[str, Any] | None = None) -> list[list[str]]:
+    base = summary["baseline"]["metrics"]
+    rows = []
+    for row in ROWS:
+        r = summary[row]
+        if not r["n_scenes"]:
+            continue
+        cells = C.metric_cells(r["metrics"], None if row in ("baseline", "colmap") else base)
+        rows.append([ROW_LABELS[row], str(r["n_scenes"]), *cells, C.fmt(r["time_s"], 1)])
+    if da3 is not None and "error" not in da3:
+        rows.append(
+            [
+                f"DA3-small rnd (timing, {da3['measured_iterations']} it. -> 50)",
+                "1",
+                *["-"] * len(C.METRIC_COLUMNS),
+                C.fmt(da3["extrapolated_total_s"], 1),
+            ]
+        )
+    return rows
+
+
+HEADERS = ["method", "scenes", *[c[0] for c in C.METRIC_COLUMNS], "time/scene s"]
+
+
+def run(
+    specs: Sequence[Mapping[str, Any]],
+    real: Sequence[Path],
+    datasets: Sequence[tuple[Path, str | None]],
+    work: Path,
+    *,
+    iterations: int | None,
+    real_image_scale: float,
+    da3: bool,
+    da3_long_side: int,
+    da3_iterations: int,
+    num_sample_points: int,
+    recon: bool = False,
+) -> dict[str, Any]:
+    """Run every suite; returns the JSON payload (without the machine record)."""
+    from selfgeom.datasets.registry import load_from_config, scene_names
+    from selfgeom.pipeline.config import dataset_from_path
+
+    suites: dict[str, list[dict[str, Any]]] = {}
+    cfg = base_config(work / "synthetic", iterations=iterations, num_sample_points=num_sample_points, recon=recon)
+    for spec in specs:
+        manifest = C.synthetic_manifest(spec)
+        res = run_scene_rows(cfg, manifest)
+        res["spec"] = dict(spec)
+        suites.setdefault("synthetic", []).append(res)
+    sources = [(p, None, "real", True) for p in real] + [(p, k, f"dataset:{p.name}", False) for p, k in datasets]
+    for path, kind, suite, is_real in sources:
+        dcfg = dataset_from_path(path, kind)
+        rcfg = base_config(
+            work / suite.replace(":", "_"),
+            iterations=iterations,
+            real=is_real,
+            image_scale=real_image_scale,
+            num_sample_points=num_sample_points,
+        )
+        for name in scene_names(dcfg):
+            manifest = load_from_config(dcfg, name)
+            res = run_scene_rows(rcfg, manifest)
+            res["source"] = str(path)
+            suites.setdefault(suite, []).append(res)
+    da3_row = None
+    if da3 and suites.get("synthetic"):
+        try:
+            da3_row = da3_timing(
+                cfg, suites["synthetic"][0]["scene"], long_side=da3_long_side, iterations=da3_iterations
+            )
+        except Exception as exc:  # noqa: BLE001 - a timing-only row must not lose the suites' results
+            da3_row = {"error": f"{type(exc).__name__}: {exc}"}
+    return {
+        "suites": {name: {"scenes": scenes, "summary": suite_summary(scenes)} for name, scenes in suites.items()},
+        "da3_small_timing": da3_row,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument(
+        "--small", action="store_true", help="2 synthetic scenes, templeSparseRing only, 10 TTA iterations"
+    )
+    parser.add_argument("--scenes", type=int, default=10, help="synthetic scenes (indoor/outdoor alternating)")
+    parser.add_argument("--views", type=int, default=12)
+    parser.add_argument("--iterations", type=int, default=None, help="TTA iterations (default: the preset's 50)")
+    parser.add_argument("--real", type=Path, default=C.REAL_ROOT, help="directory of real scenes (skipped if absent)")
+    parser.add_argument("--real-image-scale", type=float, default=0.25, help="SIFT image scale on real scenes")
+    parser.add_argument("--dataset", type=Path, action="append", default=[], help="extra dataset directory")
+    parser.add_argument("--dataset-kind", default=None, help="loader kind of --dataset (default: detected)")
+    parser.add_argument("--no-da3", action="store_true", help="skip the DA3-small timing row")
+    parser.add_argument("--da3-long-side", type=int, default=224)
+    parser.add_argument("--da3-iterations", type=int, default=3)
+    parser.add_argument("--num-sample-points", type=int, default=100_000)
+    parser.add_argument("--recon", action="store_true", help="also F1 (TSDF fusion: minutes per scene on 2 cores)")
+    parser.add_argument("--work", type=Path, default=C.CACHE / "quality")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    threads = C.pin_threads(1)
+    n_scenes, iterations = args.scenes, args.iterations
+    real = sorted(p for p in args.real.iterdir() if p.is_dir()) if args.real.is_dir() else []
+    if args.small:
+        n_scenes, iterations = 2, iterations or 10
+        real = [p for p in real if p.name == "templeSparseRing"]
+    specs = C.synthetic_suite(n_scenes, n_views=args.views)
+    t0 = time.perf_counter()
+    payload = run(
+        specs,
+        real,
+        [(p, args.dataset_kind) for p in args.dataset],
+        args.work,
+        iterations=iterations,
+        real_image_scale=args.real_image_scale,
+        da3=not args.no_da3,
+        da3_long_side=args.da3_long_side,
+        da3_iterations=args.da3_iterations,
+        num_sample_points=args.num_sample_points,
+        recon=args.recon,
+    )
+    wall = time.perf_counter() - t0
+    for name, suite in payload["suites"].items():
+        C.print_table(
+            f"bench_quality: {name} ({len(suite['scenes'])} scenes)",
+            HEADERS,
+            table_rows(suite["summary"], payload["da3_small_timing"] if name == "synthetic" else None),
+        )
+        s = suite["summary"]
+        print(f"  guard kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} checked scenes")
+    result = {
+        "benchmark": "bench_quality",
+        "small": args.small,
+        "seeds": [s["seed"] for s in specs],
+        "config": {
+            "run_config_preset": "demo",
+            "tta_preset": "sg-tiny",
+            "iterations": base_config(args.work, iterations=iterations).adapt.tta.optim.iterations,
+            "views": args.views,
+            "synthetic_hw": [specs[0]["height"], specs[0]["width"]] if specs else None,
+            "gt_points": specs[0]["gt_points"] if specs else None,
+            "num_sample_points": args.num_sample_points,
+            "eval_modes": list(C.RECON_MODES if args.recon else C.FAST_MODES),
+            "real_image_scale": args.real_image_scale,
+            "torch_threads": threads,
+            "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
+            "real_scenes": [str(p) for p in real],
+            "datasets": [str(p) for p in args.dataset],
+        },
+        "columns": [list(c) for c in C.METRIC_COLUMNS],
+        "wall_s": wall,
+        "machine": C.machine_record(),
+        **payload,
+    }
+    path = C.write_json("bench_quality", result, args.out)
+    print(f"wrote {path} ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

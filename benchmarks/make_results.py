@@ -1,0 +1,572 @@
+"""Write ``benchmarks/RESULTS.md`` (generated, dated) from the JSON files in ``benchmarks/results/``.
+
+Every table of bench_quality, bench_ablations, bench_tta_cost, bench_pipeline and bench_gpu_adapt
+(a missing file is listed as not run), short summaries of the older benchmarks (bench_synthetic,
+bench_matching, bench_filtering), the machine and versions of each file, and a "where we differ
+from the paper" section computed from the numbers.
+
+Usage: ``python benchmarks/make_results.py [--results DIR] [--out FILE]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C
+
+# Paper (DA3-Small rows of the main tables, "Mean" column): the change of Self-Geometry vs the baseline.
+PAPER_DA3S_MEAN_DELTA = {"AUC@3": 15.6, "AUC@30": 2.6, "F1 w/o p.": 13.9, "F1 w/ p.": 2.7}
+
+
+def _load(results: Path) -> dict[str, dict[str, Any]]:
+    out = {}
+    for path in sorted(results.glob("*.json")):
+        try:
+            out[path.stem] = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            continue
+    return out
+
+
+def _machine_line(d: Mapping[str, Any]) -> str:
+    m = d.get("machine") or d.get("env") or {}
+    pk = m.get("packages") or {}
+    parts = [
+        f"date {m.get('date_utc', '?')}",
+        f"{m.get('cpu_model') or m.get('processor') or m.get('machine', '?')}",
+        f"{m.get('cpu_count', '?')} cores",
+        f"load {', '.join(f'{x:.1f}' for x in m['load_average_1_5_15'])}" if m.get("load_average_1_5_15") else None,
+        f"torch {pk.get('torch') or m.get('torch', '?')} ({m.get('torch_threads', '?')} thread)",
+        f"python {m.get('python', '?')}",
+        f"git {str((m.get('git') or {}).get('commit') or m.get('git_head') or '?')[:10]}",
+    ]
+    return "; ".join(p for p in parts if p)
+
+
+def _versions(data: Mapping[str, Mapping[str, Any]]) -> str:
+    for name in ("bench_quality", "bench_ablations", "bench_tta_cost", "bench_pipeline"):
+        pk = (data.get(name, {}).get("machine") or {}).get("packages")
+        if pk:
+            return ", ".join(f"{k} {v}" for k, v in pk.items() if v)
+    return "unknown"
+
+
+def _cells(metrics: Mapping[str, float] | None, base: Mapping[str, float] | None) -> list[str]:
+    return C.metric_cells(metrics, base)
+
+
+HEADERS_Q = ["method", "scenes", *[c[0] for c in C.METRIC_COLUMNS], "time/scene s"]
+ROW_LABELS = {
+    "baseline": "sg-tiny (baseline)",
+    "self-geometry": "+Self-Geometry",
+    "self-geometry+guard": "+SG + guard",
+    "colmap": "COLMAP",
+}
+
+
+def quality_section(d: Mapping[str, Any]) -> list[str]:
+    cfg = d["config"]
+    out = [
+        "## Quality (bench_quality)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. Wall {d['wall_s'] / 60:.1f} min (stages whose keys were current are "
+            "reused; the time columns are each stage's compute time from its marker). Seeds "
+            f"{d['seeds']}; {cfg['views']} views "
+            f"at {cfg['synthetic_hw']} (HxW), TTA preset {cfg['tta_preset']} with {cfg['iterations']} iterations, "
+            f"evaluation modes {cfg.get('eval_modes')}, {cfg['num_sample_points']:,} sampled points; real scenes "
+            f"SIFT at image scale {cfg['real_image_scale']}. Change vs the baseline in parentheses."
+        ),
+        "",
+    ]
+    da3 = d.get("da3_small_timing")
+    for name, suite in d["suites"].items():
+        s = suite["summary"]
+        base = s["baseline"]["metrics"]
+        rows = []
+        for key in ("baseline", "self-geometry", "self-geometry+guard", "colmap"):
+            r = s[key]
+            if r["n_scenes"]:
+                rows.append(
+                    [
+                        ROW_LABELS[key],
+                        r["n_scenes"],
+                        *_cells(r["metrics"], None if key in ("baseline", "colmap") else base),
+                        C.fmt(r["time_s"], 1),
+                    ]
+                )
+        if da3 and "error" in da3 and name == "synthetic":
+            out_err = f"DA3-small timing row failed: {da3['error']}"
+            rows.append([out_err, "-", *["-"] * len(C.METRIC_COLUMNS), "-"])
+        elif da3 and name == "synthetic":
+            rows.append(
+                [
+                    (
+                        f"DA3-small, random weights (timing only: {da3['measured_iterations']} iterations "
+                        f"measured, 50 extrapolated, {da3['views']} views at {da3['input_hw']})"
+                    ),
+                    1,
+                    *["-"] * len(C.METRIC_COLUMNS),
+                    C.fmt(da3["extrapolated_total_s"], 1),
+                ]
+            )
+        out += [f"### {name} ({len(suite['scenes'])} scenes)", "", C.markdown_table(HEADERS_Q, rows), ""]
+        out.append(
+            f"No-regression guard: kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} "
+            "scenes it checked (else the baseline's predictions are the output)."
+        )
+        out.append("")
+        per = []
+        for sc in suite["scenes"]:
+            m = sc["metrics"]
+            b, a = m.get("baseline") or {}, m.get("self-geometry") or {}
+            g = sc.get("guard") or {}
+            per.append(
+                [
+                    sc["scene"],
+                    sc["views"],
+                    C.fmt(b.get("pose/auc30")),
+                    C.fmt(a.get("pose/auc30")),
+                    C.fmt(b.get("depth/abs_rel")),
+                    C.fmt(a.get("depth/abs_rel")),
+                    g.get("source", "-"),
+                    (sc.get("adapt") or {}).get("best_iteration"),
+                    str((sc.get("adapt") or {}).get("stop_reason") or "-")[:60],
+                    ", ".join(sc.get("failed") or []) or "-",
+                ]
+            )
+        out += [
+            C.markdown_table(
+                [
+                    "scene",
+                    "views",
+                    "AUC@30 base",
+                    "AUC@30 SG",
+                    "AbsRel base",
+                    "AbsRel SG",
+                    "guard output",
+                    "best it.",
+                    "TTA stop reason",
+                    "failed stages",
+                ],
+                per,
+            ),
+            "",
+        ]
+    return out
+
+
+def ablation_section(d: Mapping[str, Any]) -> list[str]:
+    cfg = d["config"]
+    s = d["summary"]
+    out = [
+        "## Ablations (bench_ablations)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. Wall {d['wall_s'] / 60:.1f} min. {len(d['scenes'])} synthetic scenes "
+            f"(seeds {d['seeds']}), TTA base sg-tiny with {cfg['iterations']} iterations (preset: "
+            f"{cfg['preset_iterations']}), no hold-out, guard off, evaluation modes {cfg.get('eval_modes')}. "
+            f"Cells: ours (paper: {d['paper_reference']}). Score = mean of the available paper columns."
+        ),
+        "",
+    ]
+    base = s["means"]["baseline"]
+    cols = d["paper_columns"]
+    keys = {
+        "AUC@1": "pose/auc01",
+        "AUC@3": "pose/auc03",
+        "AUC@30": "pose/auc30",
+        "F1 w/ p.": "recon_posed/fscore",
+        "F1 w/o p.": "recon_unposed/fscore",
+    }
+    for block, b in s["blocks"].items():
+        rows = [
+            [
+                "baseline",
+                *[f"{C.fmt(base.get(keys[c]))} ({p:.2f})" for c, p in zip(cols, d["paper_baseline"], strict=True)],
+                C.fmt(base.get("depth/abs_rel")),
+                C.fmt(base.get("depth/abs_rel_median_scaled")),
+                "-",
+            ]
+        ]
+        for r in b["rows"]:
+            paper = r["paper"] or [None] * len(cols)
+            rows.append(
+                [
+                    r["label"],
+                    *[f"{C.fmt(r['ours'][c])} ({C.fmt(p, 2)})" for c, p in zip(cols, paper, strict=True)],
+                    C.fmt(r["ours_abs_rel"]),
+                    C.fmt(r.get("ours_abs_rel_med")),
+                    C.fmt(r["score_ours"]),
+                ]
+            )
+        out += [f"### {block}", "", C.markdown_table(["variant", *cols, "AbsRel", "AbsRel med.", "score"], rows), ""]
+        verdict = (
+            "same order as the paper"
+            if b["same_order"]
+            else f"**order differs**: ours {' > '.join(b['order_ours'])}; paper {' > '.join(b['order_paper'])}"
+        )
+        if not b["same_order"] and not b.get("distinguishable", True):
+            verdict += f" (but every score lies within {b['score_spread']:.4f}: not distinguishable on these scenes)"
+        out += [f"Ordering: {verdict}.", ""]
+    q = s.get("filter_quality") or {}
+    if q:
+        from bench_ablations import PAPER_FILTER_QUALITY
+
+        rows = [
+            [
+                n,
+                C.fmt(v["precision"]),
+                C.fmt(v["recall"]),
+                C.fmt(v["f1"]),
+                v["n_kept"],
+                v["n_raw"],
+                " / ".join(f"{x:.2f}" for x in PAPER_FILTER_QUALITY.get(n, ())),
+            ]
+            for n, v in q.items()
+        ]
+        out += [
+            "### filter quality (kept matches vs GT, pooled; the filter stage's first pass)",
+            "",
+            C.markdown_table(["variant", "precision", "recall", "F1", "kept", "raw", "paper P / R / F1"], rows),
+            "",
+        ]
+    gc = {k: v for k, v in (s.get("grad_conflict_share") or {}).items() if v is not None and math.isfinite(v)}
+    if gc:
+        out += [
+            "Share of iterations with an obtuse angle between grad MVC and grad EC (paper: 42.4 % on ETH3D): "
+            + ", ".join(f"{k} {100 * v:.0f} %" for k, v in gc.items()),
+            "",
+        ]
+    return out
+
+
+def cost_section(d: Mapping[str, Any]) -> list[str]:
+    from bench_tta_cost import table
+
+    headers, rows = table(d["cases"])
+    return [
+        "## TTA iteration cost (bench_tta_cost)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. {d['config']['reps']} reps after 1 warm-up, medians; target "
+            f"TTA iteration <= {d['config']['target_ratio']}x (one forward + two backward) on the same views."
+        ),
+        "",
+        C.markdown_table(headers, rows),
+        "",
+    ]
+
+
+def peers_section(d: Mapping[str, Any]) -> list[str]:
+    from bench_peers import table_rows
+
+    methods = list(d["config"]["presets"])
+    summary = d["summary"]
+    headers = ["method", *[c[0] for c in C.METRIC_COLUMNS], "adapt s/scene"]
+    return [
+        "## Peer TTA methods (bench_peers)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. {summary['n_scenes']} held-out synthetic scenes (seeds "
+            f"{', '.join(map(str, d['seeds']['scenes']))}, {d['config']['views']} views), each method with its own "
+            f"preset ({', '.join(f'{k}: `{v}`' for k, v in d['config']['presets'].items())}), guard off; means over "
+            "scenes, change vs the baseline in %. TCO's 2DGS-rendered term is replaced by our depth-warp "
+            "photometric loss (docs/tta-peers.md)."
+        ),
+        "",
+        C.markdown_table(headers, table_rows(summary, methods)),
+        "",
+    ]
+
+
+def pipeline_section(d: Mapping[str, Any]) -> list[str]:
+    from bench_pipeline import PAPER_COMPLEXITY_MIN
+
+    rows = [
+        [
+            k,
+            v["state"],
+            C.fmt(v["seconds"], 2),
+            d["stages_second"].get(k, {}).get("state", "-"),
+            C.fmt(d["stages_second"].get(k, {}).get("seconds"), 2),
+        ]
+        for k, v in d["stages_first"].items()
+    ]
+    cx = d["complexity_s"]
+    crow = [
+        ["sg-tiny, this CPU, sample scene", *(C.fmt(cx[k] / 60.0, 3) for k in ("init_s", "fan_s", "gdo_s", "total_s"))]
+    ]
+    crow += [[f"{m} (paper, RTX PRO 6000, ETH3D)", *(f"{x:.2f}" for x in v)] for m, v in PAPER_COMPLEXITY_MIN.items()]
+    out = [
+        "## End-to-end demo (bench_pipeline)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. `selfgeom demo` on the shipped sample scene in a fresh work dir "
+            f"({d['config']['iterations']} TTA iterations, {d['config']['num_sample_points']:,} evaluation points): "
+            f"first run **{d['first_run_s']:.1f} s**, cached re-run **{d['second_run_s']:.1f} s** (ratio "
+            f"{d['rerun_ratio']:.3f}; every stage skipped: {d['all_skipped_on_rerun']}); exit codes {d['exit_codes']}."
+        ),
+        "",
+        C.markdown_table(["stage", "first run", "s", "re-run", "s"], rows),
+        "",
+        (
+            "Complexity split (minutes; Init = match + filter + loop init, FAN = select_views + sampler, GDO = "
+            "TTA iterations):"
+        ),
+        "",
+        C.markdown_table(["model", "Init", "FAN", "GDO", "Total"], crow),
+        "",
+    ]
+    dm = d.get("demo_metrics")
+    if dm:
+        base = dm.get("baseline")
+        rows = [[k, *_cells(v, None if k in ("baseline", "colmap") else base)] for k, v in dm.items()]
+        out += [
+            "Demo scene metrics (full evaluation, F1 included):",
+            "",
+            C.markdown_table(["method", *[c[0] for c in C.METRIC_COLUMNS]], rows),
+            "",
+        ]
+    return out
+
+
+def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
+    if d is None:
+        return [
+            "## GPU adaptation (bench_gpu_adapt)",
+            "",
+            (
+                "Not run: no GPU was available in this session. On a CUDA machine: "
+                "`python benchmarks/bench_gpu_adapt.py` (DA3 small/base/large/giant, random weights, 40 views at "
+                "504 px, paper preset, 5 iterations measured and 50 extrapolated)."
+            ),
+            "",
+        ]
+    rows = [
+        [
+            c["model"],
+            "x".join(map(str, c["input_hw"])),
+            c["views"],
+            C.fmt(c["lora_params_m"], 2),
+            C.fmt(c["init_s"] / 60, 3),
+            C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
+            C.fmt(c["total_50_extrapolated_s"] / 60, 2),
+            C.fmt(c["peak_memory_gib"], 1),
+        ]
+        for c in d["cases"]
+    ]
+    return [
+        "## GPU adaptation (bench_gpu_adapt)",
+        "",
+        f"Device {d['device']}; {_machine_line(d)}.",
+        "",
+        C.markdown_table(
+            ["model", "input", "views", "LoRA M", "Init min", "GDO(50) min", "Total min", "peak GiB"], rows
+        ),
+        "",
+    ]
+
+
+def others_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    out = ["## Other benchmarks (summaries; full tables in their JSON)", ""]
+    d = data.get("bench_synthetic")
+    if d:
+        rows = [[c["case"], c["views"], C.fmt(c["fps_best"], 2), C.fmt(c["fps_cpu_time_best"], 2)] for c in d["cases"]]
+        out += [
+            f"bench_synthetic (renderer, 1 thread; {_machine_line(d)}):",
+            "",
+            C.markdown_table(["case", "views", "fps best", "fps per CPU s"], rows),
+            "",
+        ]
+    d = data.get("bench_matching")
+    if d:
+        rows = [
+            [
+                r.get("scene"),
+                r.get("n_views"),
+                C.fmt(r.get("ours_all_s"), 2),
+                C.fmt(r.get("colmap_all_s"), 2),
+                C.fmt(r.get("ratio_all"), 2),
+            ]
+            for r in d.get("rows", [])
+        ]
+        out += [
+            "bench_matching (SIFT matching vs COLMAP's, seconds):",
+            "",
+            C.markdown_table(["scene", "views", "ours s", "COLMAP s", "ratio"], rows),
+            "",
+        ]
+    d = data.get("bench_filtering")
+    if d:
+        q = d.get("sg_tiny_quality_mean", {})
+        out += [
+            (
+                f"bench_filtering: chosen MAD multiple k = {d.get('chosen_k')}; sg-tiny on its scenes: AUC@30 "
+                f"{C.fmt(q.get('auc30'))}, median-scaled AbsRel {C.fmt(q.get('abs_rel_median_scaled'))}."
+            ),
+            "",
+        ]
+    return out
+
+
+def _mean_delta(summary: Mapping[str, Any], row: str, label: str) -> float | None:
+    key = next(f"{m}/{n}" for lab, m, n, _ in C.METRIC_COLUMNS if lab == label)
+    return C.delta_pct(summary[row]["metrics"].get(key), summary["baseline"]["metrics"].get(key))
+
+
+def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    out = ["## Where we differ from the paper (computed from the numbers above)", ""]
+    q = data.get("bench_quality")
+    if q:
+        for name, suite in q["suites"].items():
+            s = suite["summary"]
+            parts = []
+            for label in ("AUC@3", "AUC@30", "F1 w/o p.", "F1 w/ p.", "AbsRel", "AbsRel med."):
+                dv = _mean_delta(s, "self-geometry", label)
+                if dv is not None:
+                    paper = PAPER_DA3S_MEAN_DELTA.get(label)
+                    parts.append(
+                        f"{label} {dv:+.1f} %" + (f" (paper DA3-S mean {paper:+.1f} %)" if paper is not None else "")
+                    )
+            out.append(
+                f"- Quality, {name}: +Self-Geometry vs sg-tiny: "
+                + ("; ".join(parts) if parts else "no change measurable (the baseline's metrics are 0)")
+                + "."
+            )
+            b30 = s["baseline"]["metrics"].get("pose/auc30")
+            if b30 is not None and b30 < 0.2:
+                out.append(
+                    f"  - the baseline is weak here (AUC@30 {b30:.3f}; the paper's weakest baseline, DA3-S, has "
+                    "0.71 mean): sg-tiny is a small CPU stand-in trained on synthetic scenes, not a foundation model."
+                )
+            if s["guard_checked"]:
+                out.append(
+                    f"  - the guard (not in the paper) rejected the adaptation on "
+                    f"{s['guard_checked'] - s['guard_accepted']} of {s['guard_checked']} scenes."
+                )
+        cfg = q["config"]
+        out.append(
+            f"- Matcher: SIFT (CPU) instead of LightGlue; TTA preset `{cfg['tta_preset']}` (lr 3e-3, LoRA r 16) "
+            "instead of the paper's lr 5e-5, r 64; the +Self-Geometry row trains on the pairs the guard's "
+            "hold-out leaves (~80 %)."
+        )
+        if "recon_unposed" not in (cfg.get("eval_modes") or []):
+            out.append(
+                "- F1 (w/o p., w/ p.) is not computed in the suites (`--recon` adds it): TSDF fusion made each "
+                "scene's evaluation take minutes on this box and the F1 runs did not fit the time budget; the demo "
+                "scene (bench_pipeline) has F1."
+            )
+    a = data.get("bench_ablations")
+    if a:
+        blocks = a["summary"]["blocks"]
+        diff = [k for k, b in blocks.items() if not b["same_order"]]
+        flat = [k for k, b in blocks.items() if not b.get("distinguishable", True)]
+        best = [k for k, b in blocks.items() if not b["same_best"]]
+        out.append(
+            f"- Ablations ({len(a['scenes'])} scenes, {a['config']['iterations']} iterations): ranking differs "
+            f"from the paper's in {len(diff)} of {len(blocks)} blocks ({', '.join(diff) or 'none'}); the best "
+            f"variant differs in {', '.join(best) or 'none'}."
+        )
+        if flat:
+            out.append(
+                f"  - not distinguishable (score spread < 0.005): {', '.join(flat)}; the variants barely move "
+                "sg-tiny on these scenes."
+            )
+        for k in best:
+            b = blocks[k]
+            out.append(f"  - {k}: ours best `{b['order_ours'][0]}`, paper best `{b['order_paper'][0]}`.")
+    c = data.get("bench_tta_cost")
+    if c:
+        for case in c["cases"]:
+            r = case["ratio_vs_fwd2"]
+            verdict = "meets" if r <= c["config"]["target_ratio"] else "misses"
+            out.append(
+                f"- TTA iteration cost, {case['model']}: {r:.2f}x of forward + 2 backward ({verdict} the "
+                f"{c['config']['target_ratio']}x target; the loop runs 3 backward passes: MVC, EC, auxiliary "
+                f"sum; {case['ratio_vs_fwd3']:.2f}x of forward + 3 backward)."
+            )
+    p = data.get("bench_pipeline")
+    if p:
+        ev = float(p["stages_first"].get("evaluate", {}).get("seconds") or 0.0)
+        share = 100.0 * ev / p["stage_sum_first_s"] if p.get("stage_sum_first_s") else float("nan")
+        out.append(
+            f"- The demo's first run took {p['first_run_s']:.0f} s, {share:.0f} % of its stage time in evaluate "
+            "(TSDF fusion of the predicted depth); the cached re-run "
+            f"{p['second_run_s']:.1f} s ({100 * p['rerun_ratio']:.1f} %)."
+        )
+        t = p["complexity_s"]["total_s"] / 60.0
+        out.append(
+            f"- Per-scene adaptation (Init + FAN + GDO) of sg-tiny on this CPU: {t:.2f} min for the sample "
+            "scene; the paper: 0.49 min (DA3-Small) to 3.29 min (VGGT) on an RTX PRO 6000 GPU."
+        )
+    if "bench_gpu_adapt" not in data:
+        out.append("- No GPU figures: bench_gpu_adapt is ready but was not run (no GPU in this session).")
+    return out + [""]
+
+
+def render(data: Mapping[str, Mapping[str, Any]]) -> str:
+    lines = [
+        "# Benchmark results",
+        "",
+        (
+            f"Generated by `python benchmarks/make_results.py` on {C.now_utc()} from `benchmarks/results/*.json` "
+            "(do not edit by hand; rerun the benchmarks, then this script)."
+        ),
+        "",
+        f"Versions: {_versions(data)}.",
+        "",
+    ]
+    lines += differences_section(data)
+    sections = (
+        ("bench_quality", quality_section),
+        ("bench_ablations", ablation_section),
+        ("bench_peers", peers_section),
+        ("bench_tta_cost", cost_section),
+        ("bench_pipeline", pipeline_section),
+    )
+    for name, fn in sections:
+        if name in data:
+            lines += fn(data[name])
+        else:
+            lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
+    lines += gpu_section(data.get("bench_gpu_adapt"))
+    lines += others_section(data)
+    known = {
+        "bench_quality",
+        "bench_ablations",
+        "bench_peers",
+        "bench_tta_cost",
+        "bench_pipeline",
+        "bench_gpu_adapt",
+        "bench_synthetic",
+        "bench_matching",
+        "bench_filtering",
+    }
+    rest = sorted(set(data) - known)
+    if rest:
+        lines += ["Not rendered here (see the JSON): " + ", ".join(f"`benchmarks/results/{n}.json`" for n in rest), ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--results", type=Path, default=C.RESULTS)
+    parser.add_argument("--out", type=Path, default=C.REPO / "benchmarks" / "RESULTS.md")
+    args = parser.parse_args(argv)
+    text = render(_load(args.results))
+    args.out.write_text(text, encoding="utf-8")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
