@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, get_args
 
 from selfgeom.datasets.registry import MANIFEST_FILE, DatasetConfig, list_scenes
 from selfgeom.errors import BadInputError, ConfigError
@@ -41,11 +41,14 @@ from selfgeom.stages.filter import FilterStageConfig
 from selfgeom.stages.ingest import IngestConfig
 from selfgeom.stages.predict import PredictConfig
 from selfgeom.stages.select_views import SelectViewsConfig
-from selfgeom.tta.config import TTAConfig
+from selfgeom.tta.config import ObjectiveName, TTAConfig
 
 __all__ = ["DETECT_ORDER", "Engine", "RunConfig", "dataset_from_path"]
 
 Engine = Literal["plain", "prefect"]
+
+OBJECTIVES: tuple[str, ...] = get_args(ObjectiveName)
+"""TTA methods ``RunConfig.objective`` can name."""
 
 
 def _tta(name: str, **changes: Any) -> dict[str, Any]:
@@ -95,6 +98,13 @@ class RunConfig(StageConfig):
     weights: str | None = dataclasses.field(
         default=None, metadata={"help": "weights of baseline and adapt (None: each stage's own setting)"}
     )
+    objective: str | None = dataclasses.field(
+        default=None,
+        metadata={
+            "help": "TTA method: self-geometry (adapt.tta as configured), free-geometry or tco (their own "
+            "TTA presets: LoRA targets, rank, optimiser, schedule); None: adapt.tta as configured"
+        },
+    )
     ingest: IngestConfig = dataclasses.field(default_factory=IngestConfig)
     baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
     matcher: MatcherConfig = dataclasses.field(default_factory=MatcherConfig)
@@ -135,6 +145,8 @@ class RunConfig(StageConfig):
     )
 
     def validate(self) -> None:
+        if self.objective not in (None, *OBJECTIVES):
+            raise ConfigError(f"RunConfig.objective must be one of {list(OBJECTIVES)}, got {self.objective!r}")
         unknown = [s for s in self.stages if s not in STAGE_ORDER]
         if unknown:
             raise ConfigError(f"RunConfig.stages: unknown stages {unknown}; stages are {list(STAGE_ORDER)}")
@@ -182,7 +194,13 @@ class RunConfig(StageConfig):
 
         config: StageConfig = getattr(self, get_spec(stage).config_field)
         if stage in ("baseline", "adapt"):
-            changes = {k: v for k, v in (("model", self.model), ("weights", self.weights)) if v is not None}
+            changes: dict[str, Any] = {
+                k: v for k, v in (("model", self.model), ("weights", self.weights)) if v is not None
+            }
+            if stage == "adapt" and self.objective in ("free-geometry", "tco"):
+                changes["tta"] = TTAConfig.preset(self.objective).to_dict()
+            elif stage == "adapt" and self.objective == "self-geometry":
+                changes["tta"] = {"objective": "self-geometry"}
             if changes:
                 config = config.replace(**changes)
         return config
