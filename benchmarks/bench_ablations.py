@@ -246,6 +246,22 @@ def run_scene_variants(
     return out
 
 
+def filter_quality_rows(quality: Mapping[str, Mapping[str, Any]]) -> list[list[Any]]:
+    """Rows of the filtering table: variant, precision, recall, F1, kept, raw, the paper's figures."""
+    return [
+        [
+            n,
+            C.fmt(v["precision"]),
+            C.fmt(v["recall"]),
+            C.fmt(v["f1"]),
+            v["n_kept"],
+            v["n_raw"],
+            " / ".join(f"{x:.2f}" for x in PAPER_FILTER_QUALITY.get(n, ())),
+        ]
+        for n, v in quality.items()
+    ]
+
+
 def _score(m: Mapping[str, float] | None) -> float:
     if not m:
         return float("nan")
@@ -327,18 +343,7 @@ def print_summary(summary: Mapping[str, Any], iterations: int, n_scenes: int) ->
                 print(f"  (all scores within {b['score_spread']:.4f} < {TIE_TOL}: not distinguishable on these scenes)")
     q = summary["filter_quality"]
     if q:
-        rows = [
-            [
-                n,
-                C.fmt(v["precision"]),
-                C.fmt(v["recall"]),
-                C.fmt(v["f1"]),
-                v["n_kept"],
-                v["n_raw"],
-                " / ".join(f"{x:.2f}" for x in PAPER_FILTER_QUALITY.get(n, ())),
-            ]
-            for n, v in q.items()
-        ]
+        rows = filter_quality_rows(q)
         C.print_table(
             "filter quality of kept matches vs GT (pooled)",
             ["variant", "P", "R", "F1", "kept", "raw", "paper P / R / F1"],

@@ -219,20 +219,9 @@ def ablation_section(d: Mapping[str, Any]) -> list[str]:
         out += [f"Ordering: {verdict}.", ""]
     q = s.get("filter_quality") or {}
     if q:
-        from bench_ablations import PAPER_FILTER_QUALITY
+        from bench_ablations import filter_quality_rows
 
-        rows = [
-            [
-                n,
-                C.fmt(v["precision"]),
-                C.fmt(v["recall"]),
-                C.fmt(v["f1"]),
-                v["n_kept"],
-                v["n_raw"],
-                " / ".join(f"{x:.2f}" for x in PAPER_FILTER_QUALITY.get(n, ())),
-            ]
-            for n, v in q.items()
-        ]
+        rows = filter_quality_rows(q)
         out += [
             "### filter quality (kept matches vs GT, pooled; the filter stage's first pass)",
             "",
