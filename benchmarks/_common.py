@@ -30,7 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CACHE = REPO / ".cache" / "benchmarks"
-REAL_ROOT = Path("/work/shared/data/real")
+REAL_ROOT = REPO.parent / "shared" / "data" / "real"
 
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on

@@ -7,7 +7,7 @@ Suites:
   training 0..9999, validation/test 100000.. and the older benchmarks' 200000..200099), 12 views
   at 256x192 (4:3; sg-tiny sees 128x96), 100,000 GT surface samples (protocol: 1M; stated), cached
   under ``.cache/benchmarks/scenes``. Exact GT poses, depth and geometry: every metric.
-- ``real``: the scenes of ``/work/shared/data/real`` (fountain-P11, Strecha, 11 views 3072x2048;
+- ``real``: the scenes of ``../shared/data/real`` (beside the checkout) (fountain-P11, Strecha, 11 views 3072x2048;
   templeSparseRing, Middlebury, 16 views 640x480) through the existing loaders. GT poses only
   (no GT depth or geometry there): pose metrics only. SIFT runs at ``--real-image-scale`` of the
   image size (fountain's 3072 px would take minutes per pair on this box); COLMAP uses its own

@@ -3,7 +3,7 @@
 The scene is the shipped sample (12 views, 192x144, GT poses and depth), ingested by the real
 ingest stage. Predictions are GT seen through a known similarity plus noise (baseline noisier than
 adapted), at the sg-tiny input size 128x96; the real select_views stage runs on the fake baseline.
-The other stages' files follow the contracts in /work/notes/s2/contracts.md (history in the adapt
+The other stages' files follow the stages' own schemas (history in the adapt
 stage's schema, run.json as the runner writes it) and are published with ``run_stage``.
 """
 
