@@ -32,6 +32,13 @@ RESULTS = REPO / "benchmarks" / "results"
 CACHE = REPO / ".cache" / "benchmarks"
 REAL_ROOT = REPO.parent / "shared" / "data" / "real"
 
+
+def record_path(path: str | Path) -> str:
+    """``path`` as the results JSON records it: relative to the checkout when it lies beside it
+    (``../shared/...``), so results carry no machine-specific directory."""
+    p = Path(path).absolute()
+    return os.path.relpath(p, REPO) if p.is_relative_to(REPO.parent) else str(path)
+
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on
 100000.., the older benchmarks use 200000..200099)."""

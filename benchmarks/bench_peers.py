@@ -110,13 +110,20 @@ def main(argv: list[str] | None = None) -> int:
         scenes.append(res)
     summary = summarise(scenes, list(methods))
     headers = ["Method", *(label for label, *_ in C.METRIC_COLUMNS), "adapt s"]
-    C.print_table(f"Peers on {len(scenes)} held-out synthetic scenes (mean)", headers, table_rows(summary, list(methods)))
+    C.print_table(
+        f"Peers on {len(scenes)} held-out synthetic scenes (mean)", headers, table_rows(summary, list(methods))
+    )
     result = {
         "benchmark": "bench_peers",
         "small": args.small,
         "seeds": {"scenes": [s["seed"] for s in specs]},
-        "config": {"views": args.views, "presets": dict(methods), "num_sample_points": args.num_sample_points,
-                   "torch_threads": threads, "guard": False},  # fmt: skip
+        "config": {
+            "views": args.views,
+            "presets": dict(methods),
+            "num_sample_points": args.num_sample_points,
+            "torch_threads": threads,
+            "guard": False,
+        },
         "wall_s": time.perf_counter() - t0,
         "machine": C.machine_record(),
         "scenes": scenes,

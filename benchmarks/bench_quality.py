@@ -308,7 +308,7 @@ def run(
         for name in scene_names(dcfg):
             manifest = load_from_config(dcfg, name)
             res = run_scene_rows(rcfg, manifest)
-            res["source"] = str(path)
+            res["source"] = C.record_path(path)
             suites.setdefault(suite, []).append(res)
     da3_row = None
     if da3 and suites.get("synthetic"):
@@ -390,8 +390,8 @@ def main(argv: list[str] | None = None) -> int:
             "real_image_scale": args.real_image_scale,
             "torch_threads": threads,
             "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
-            "real_scenes": [str(p) for p in real],
-            "datasets": [str(p) for p in args.dataset],
+            "real_scenes": [C.record_path(p) for p in real],
+            "datasets": [C.record_path(p) for p in args.dataset],
         },
         "columns": [list(c) for c in C.METRIC_COLUMNS],
         "wall_s": wall,
