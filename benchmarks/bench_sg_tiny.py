@@ -3,7 +3,7 @@
 Usage (from the repository root)::
 
     .venv/bin/python benchmarks/bench_sg_tiny.py [--weights data/sg_tiny/sg_tiny.safetensors]
-        [--scenes 32] [--views 8] [--real ../shared/data/real] [--pool runs/sg-tiny-pool]
+        [--scenes 32] [--views 8] [--stride 1] [--real ../shared/data/real] [--pool runs/sg-tiny-pool]
 
 Prints one JSON object: mean and per-scene DA3 pose AUC / depth AbsRel on the first ``--views``
 views of ``--scenes`` held-out synthetic scenes, forward time per view, and the real-scene pose
@@ -28,6 +28,7 @@ def main() -> None:
     parser.add_argument("--weights", default=str(default_weights_path()))
     parser.add_argument("--scenes", type=int, default=32)
     parser.add_argument("--views", type=int, default=8)
+    parser.add_argument("--stride", type=int, default=1, help="take every stride-th trajectory view")
     parser.add_argument("--scene-views", type=int, default=24)
     parser.add_argument("--real", default="../shared/data/real")
     parser.add_argument("--pool", default="runs/sg-tiny-pool")
@@ -44,7 +45,7 @@ def main() -> None:
         height=cfg.image_height,
         n_views=args.scene_views,
     )
-    clips = heldout_clips(scenes, args.views, cfg.patch_size)
+    clips = heldout_clips(scenes, args.views, cfg.patch_size, stride=args.stride)
     t0 = time.perf_counter()
     mean, per_scene = evaluate_heldout(adapter.model, clips)
     seconds = time.perf_counter() - t0
@@ -55,6 +56,7 @@ def main() -> None:
             "per_scene": per_scene,
             "n_scenes": len(clips),
             "views": args.views,
+            "stride": args.stride,
             "eval_s_per_view": seconds / (len(clips) * args.views),
         },
         "real": evaluate_real_scenes(adapter, args.real),

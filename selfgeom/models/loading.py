@@ -48,8 +48,8 @@ CONFIG_FILE = "config.json"
 _PICKLE_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 _LIST_LIMIT = 8
 _TO_SAFETENSORS = (
-    "convert it once with: python -c \"import sys, torch, safetensors.torch as st; "
-    "st.save_file(torch.load(sys.argv[1], weights_only=True), sys.argv[2])\" IN.pth OUT.safetensors"
+    'convert it once with: python -c "import sys, torch, safetensors.torch as st; '
+    'st.save_file(torch.load(sys.argv[1], weights_only=True), sys.argv[2])" IN.pth OUT.safetensors'
 )
 
 
@@ -76,12 +76,13 @@ def sniff_format(path: Path) -> str:
     """``"safetensors"``, ``"torch-zip"`` (torch.save since 1.6), ``"pickle"`` or ``"unknown"``."""
     with path.open("rb") as fh:
         head = fh.read(9)
+    # safetensors first: its 8-byte little-endian header length may itself start with 0x80
+    if len(head) == 9 and head[8:9] == b"{" and struct.unpack("<Q", head[:8])[0] > 1:
+        return "safetensors"
     if head[:4] == b"PK\x03\x04":
         return "torch-zip"
     if head[:1] == b"\x80":
         return "pickle"
-    if len(head) == 9 and head[8:9] == b"{" and struct.unpack("<Q", head[:8])[0] > 1:
-        return "safetensors"
     return "unknown"
 
 
@@ -105,12 +106,13 @@ def _read_torch(path: Path) -> dict[str, torch.Tensor]:
     except pickle.UnpicklingError as exc:
         raise BadInputError(
             "torch.load(weights_only=True) refused the checkpoint: it stores Python objects, not just tensors",
-            path=path, fix=_TO_SAFETENSORS + " (from a trusted source only)",
+            path=path,
+            fix=_TO_SAFETENSORS + " (from a trusted source only)",
         ) from exc
     except (RuntimeError, OSError, EOFError) as exc:
         raise BadInputError(f"cannot read torch checkpoint: {exc}", path=path, fix="re-download the weights") from exc
     if isinstance(obj, Mapping) and len(obj) == 1:
-        (key, inner), = obj.items()
+        ((key, inner),) = obj.items()
         if key in ("state_dict", "model") and isinstance(inner, Mapping):
             logger.info("checkpoint %s: using the state dict nested under %r", path, key)
             obj = inner
@@ -118,15 +120,14 @@ def _read_torch(path: Path) -> dict[str, torch.Tensor]:
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items()
     ):
         raise BadInputError(
-            "checkpoint is not a flat mapping of parameter names to tensors", path=path,
+            "checkpoint is not a flat mapping of parameter names to tensors",
+            path=path,
             fix="save model.state_dict() itself, preferably as safetensors",
         )
     return dict(obj)
 
 
-def _read_dir(
-    path: Path, require_safetensors: bool
-) -> tuple[dict[str, torch.Tensor], str, dict[str, Any] | None]:
+def _read_dir(path: Path, require_safetensors: bool) -> tuple[dict[str, torch.Tensor], str, dict[str, Any] | None]:
     config = None
     if (path / CONFIG_FILE).is_file():
         try:
@@ -213,7 +214,7 @@ def load_state_dict_strict(
         raise ConfigError(f"{model_name}: cannot load weights into a meta-device model (built for counting only)")
     given: dict[str, torch.Tensor] = {}
     for k, v in state_dict.items():
-        given[k[len(strip_prefix):] if strip_prefix and k.startswith(strip_prefix) else k] = v
+        given[k[len(strip_prefix) :] if strip_prefix and k.startswith(strip_prefix) else k] = v
     rx = re.compile(ignore_unexpected) if ignore_unexpected else None
     ignored = sorted(k for k in given if k not in expected and rx is not None and rx.fullmatch(k))
     for k in ignored:

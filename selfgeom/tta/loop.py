@@ -230,8 +230,10 @@ def predict_all_views(adapter: VFMAdapter, inputs: ModelInput, *, chunk_size: in
     translations are multiplied by ``s = median(D_0^first) / median(D_0^c)`` (view 0's median
     depth ratio), then ``P_v <- P_v (P_0^c)^-1 P_0^first`` (exact for models whose world frame is
     view 0, where ``P_0`` is the identity in every chunk). View 0's outputs are the first chunk's.
-    The chunks still see different view sets, so a set-dependent model gives somewhat different
-    numbers than one forward over all views (sg-tiny: see tests/tta/test_loop.py).
+    The chunks still see different view sets, so a set-dependent model gives different numbers
+    than one forward over all views. sg-tiny, which solves its cameras over the views it is given,
+    can place a later chunk's views only through view 0 and each other, so chunking costs it pose
+    accuracy (tests/tta/test_loop.py): keep ``chunk_size`` at or above the scene's view count.
     """
     from selfgeom.geometry.camera import invert_pose
 

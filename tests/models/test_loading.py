@@ -91,6 +91,19 @@ def test_torch_checkpoint_with_weights_only_and_nested_state_dict(tmp_path: Path
     assert _same(src, dst)
 
 
+def test_safetensors_whose_header_length_starts_with_the_pickle_byte(tmp_path: Path) -> None:
+    # the 8-byte little-endian header length may begin with 0x80, pickle's first byte
+    for pad in range(200):
+        path = tmp_path / "w.safetensors"
+        save_file({"w": torch.zeros(2)}, str(path), metadata={"pad": "x" * pad})
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    else:
+        pytest.fail("no padding gave a header length with low byte 0x80")
+    assert sniff_format(path) == "safetensors"
+    assert torch.equal(read_checkpoint(path, require_safetensors=True).state_dict["w"], torch.zeros(2))
+
+
 class _Payload:
     def __reduce__(self) -> tuple[object, tuple[str]]:
         return (print, ("this must never run",))

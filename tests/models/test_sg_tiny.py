@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -27,7 +28,7 @@ from selfgeom.models.sg_tiny.data import (
     load_pool_scene,
     make_batch,
     make_clip,
-    ref_patch_labels,
+    pair_cell_labels,
     scene_config,
 )
 from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig
@@ -235,17 +236,28 @@ def test_clip_targets_are_geometrically_consistent(pool_dir: Path) -> None:
     assert float(rel.median()) < 0.02  # occlusions and pixel rounding aside, depths agree
 
 
-def test_reference_patch_labels(pool_dir: Path) -> None:
+def test_pair_cell_labels(pool_dir: Path) -> None:
     scene = load_pool_scene(3, pool_dir, width=128, height=96, n_views=8)
     same = make_clip(scene, torch.tensor([4, 4, 5]), 16)
-    own = torch.arange(48)
-    for view in (0, 1):  # a view identical to the reference matches every patch to itself
-        labels = same.ref_patch[0, view]
-        valid = same.depth[0, 0][8::16, 8::16].reshape(-1) > 0
-        assert torch.equal(labels[valid], own[valid]) and bool((labels[~valid] == -1).all())
-    moved = same.ref_patch[0, 2]
-    assert 0 < int((moved >= 0).sum()) < 48 and int(moved.max()) < 48
+    labels, uv = same.match_cell[0], same.match_uv[0]
+    assert tuple(labels.shape) == (3, 3, 192) and tuple(uv.shape) == (3, 3, 192, 2)
+    own = torch.arange(192)
+    valid = same.depth[0, 0][4::8, 4::8].reshape(-1) > 0
+    for i, j in ((0, 1), (1, 0)):  # identical views match every cell to itself, at its own pixel
+        assert torch.equal(labels[i, j][valid], own[valid]) and bool((labels[i, j][~valid] == -1).all())
+        v, u = torch.meshgrid(torch.arange(12) * 8 + 4, torch.arange(16) * 8 + 4, indexing="ij")
+        pix = torch.stack([u.reshape(-1), v.reshape(-1)], -1).float()
+        assert torch.allclose(uv[i, j][valid], pix[valid], atol=1e-3)
+    assert bool((labels.diagonal(dim1=0, dim2=1) == -1).all())  # no view matches itself
+    moved = labels[2, 0]
+    assert 0 < int((moved >= 0).sum()) < 192 and int(moved.max()) < 192
     assert not torch.equal(moved[moved >= 0], own[moved >= 0])
+    # the label is the cell that contains the exact matched pixel
+    ok = moved >= 0
+    cell = torch.div(uv[2, 0][ok, 1] + 0.5, 8, rounding_mode="floor") * 16 + torch.div(
+        uv[2, 0][ok, 0] + 0.5, 8, rounding_mode="floor"
+    )
+    assert float((cell.long() == moved[ok]).float().mean()) > 0.98
 
 
 def test_clip_labels_agree_with_metric_geometry(pool_dir: Path) -> None:
@@ -254,10 +266,10 @@ def test_clip_labels_agree_with_metric_geometry(pool_dir: Path) -> None:
     indices = torch.tensor([2, 4, 3, 6])
     clip = make_clip(scene, indices, 16)
     T = scene.cam_from_world[indices]
-    metric = ref_patch_labels(scene.depth_m[indices], scene.K, T @ torch.linalg.inv(T[0]), 16)
+    metric, _ = pair_cell_labels(scene.depth_m[indices], scene.K, T @ torch.linalg.inv(T[0]), 8)
     scale = float(scene.depth_m[2][scene.depth_m[2] > 0].median())
     assert abs(scale - 1.0) > 0.5  # a scene whose unit change matters
-    assert torch.equal(clip.ref_patch[0], metric) and int((metric[1:] >= 0).sum()) > 20
+    assert torch.equal(clip.match_cell[0], metric) and int((metric >= 0).sum()) > 200
 
 
 # ----------------------------------------------------------------------------------- shipped model
@@ -315,7 +327,12 @@ def test_shipped_model_card_matches_weights() -> None:
     assert card["model"] == "sg-tiny" and card["weights_bytes"] == SHIPPED.stat().st_size
     assert card["n_params"] == sum(p.numel() for p in SGTiny(SGTinyConfig()).parameters())
     assert SGTinyConfig.from_dict(card["architecture"]) == SGTinyConfig()
-    assert TrainTinyConfig.from_dict(card["training"]["config"]) == TrainTinyConfig.preset("full")
+    trained = TrainTinyConfig.from_dict(card["training"]["config"])
+    assert dataclasses.replace(trained, init_from="") == TrainTinyConfig.preset("full")
+    if trained.init_from:  # a warm start is recorded by its digest (the file itself is not shipped)
+        init = card["training"]["init_from"]
+        assert init["file"] == Path(trained.init_from).name and len(init["sha256"]) == 64
+        assert 0 < init["loaded"] <= init["total"]
     assert (SHIPPED.parent / "curves.png").stat().st_size > 0 and (SHIPPED.parent / "model_card.md").is_file()
     seeds = [s["seed"] for s in card["heldout_synthetic"]["per_scene"]]
     assert set(seeds) <= set(TEST_SEEDS) and set(seeds).isdisjoint(TRAIN_SEEDS)

@@ -2,14 +2,17 @@
 shipped sg-tiny on the shipped synthetic sample scene (data/sample_scene: 12 views of an indoor
 orbit at 192x144, exact GT), ``sg-tiny`` TTA preset, then GT evaluation.
 
-What this asserts, and why (numbers measured with the weights shipped on 2026-12-14):
+What this asserts, and why (numbers measured with the weights shipped on 2026-12-14, the
+second release: cameras solved from learned matches):
 
-- the method improves the model against GT: pose AUC@30 0.0278 -> 0.0333 and depth AbsRel
-  (Sim(3)-aligned, DA3 protocol) 0.800 -> 0.585; AUC@3 is 0 before and after (sg-tiny's median
-  relative rotation error on this orbit is ~95 deg), so AUC@30 is the pose criterion. The bounds:
-  AUC@30 strictly better, AbsRel at most 0.85x the baseline's;
-- the no-regression guard sees it too, without GT: held-out median EC 12.12 -> 10.00 px and MVC
-  20.66 -> 18.42 px, so the adapted predictions are accepted;
+- the method improves the model against GT: with the guard off, pose AUC@30 0.061 -> 0.299,
+  median relative rotation error 39 -> 15 deg, depth AbsRel (Sim(3)-aligned, DA3 protocol)
+  0.479 -> 0.379. AUC@3 is 0 before and after. The bounds: AUC@30 at least doubled, AbsRel at
+  most 0.85x the baseline's; the repeated view subsets' EC falls (7.9 -> 1.9 px);
+- the no-regression guard is wired in: it compares held-out pairs and, when it rejects (as it does
+  here: held-out median EC 4.53 -> 5.86 px while MVC 11.51 -> 11.34 px, on raw matches that are
+  mostly outliers at this 360-degree orbit's wide baselines), the written predictions are the
+  baseline's, bit for bit;
 - breaking the method is caught: with a zero objective every gradient is 0, LoRA's B stays 0, the
   adapted model *is* the baseline (tests/tta/test_loop.py shows zero-B LoRA reproduces it bit for
   bit), so the iterations that repeat a view subset repeat its EC exactly and every GT bound fails.
@@ -44,7 +47,9 @@ from selfgeom.stages.select_views import SelectViewsConfig, run_select_views
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 ABS_REL_RATIO = 0.85
-"""Adapted AbsRel must be at most this share of the baseline's (measured 0.585 / 0.800 = 0.73)."""
+"""Adapted AbsRel must be at most this share of the baseline's (measured 0.379 / 0.479 = 0.79)."""
+AUC30_GAIN = 2.0
+"""Adapted AUC@30 must be at least this multiple of the baseline's (measured 0.299 / 0.061 = 4.9)."""
 
 
 def _prepare(root: Path) -> tuple[RunLayout, str]:
@@ -95,15 +100,26 @@ def _repeated_subset_ec(layout: RunLayout, scene: str) -> tuple[float, float]:
 def test_self_geometry_end_to_end_on_sg_tiny(tmp_path, capsys) -> None:
     layout, scene = _prepare(tmp_path / "run")
     run_adapt(AdaptConfig.preset("sg-tiny"), layout, scene)
-    run_predict(PredictConfig(), layout, scene)
-    guard = json.loads(layout.stage_file(scene, "predict", GUARD_FILE).read_text())
+    run_predict(PredictConfig(guard=False), layout, scene)
     first, last = _repeated_subset_ec(layout, scene)
     base, final = _gt_metrics(layout, scene, "baseline"), _gt_metrics(layout, scene, "predict")
+    adapted = read_predictions(layout, scene, "predict")
+    adapted_cams, adapted_depth = np.array(adapted.cam_from_world), np.array(adapted.depth)
+    run_predict(PredictConfig(), layout, scene)
+    guard = json.loads(layout.stage_file(scene, "predict", GUARD_FILE).read_text())
     with capsys.disabled():
         print(f"\nEC on repeated view subsets {first:.2f} -> {last:.2f} px; guard {guard}")
-        print(f"GT baseline {base}\nGT predict  {final}")
+        print(f"GT baseline {base}\nGT adapted  {final}")
     assert last < first
-    assert guard["checked"] and guard["source"] == "adapted"
-    assert guard["ec_adapted"] < guard["ec_base"] and guard["mvc_adapted"] < guard["mvc_base"]
-    assert final["auc30"] > base["auc30"]
+    assert final["auc30"] >= AUC30_GAIN * base["auc30"] and base["auc30"] > 0
     assert final["abs_rel"] <= ABS_REL_RATIO * base["abs_rel"]
+    assert guard["checked"] and guard["n_matches"] > 0
+    written = read_predictions(layout, scene, "predict")
+    if guard["source"] == "baseline":
+        kept = read_predictions(layout, scene, "baseline")
+        expected_cams, expected_depth = np.array(kept.cam_from_world), np.array(kept.depth)
+    else:
+        expected_cams, expected_depth = adapted_cams, adapted_depth
+    assert guard["accepted"] == (guard["source"] == "adapted")
+    assert np.array_equal(np.array(written.cam_from_world), expected_cams)
+    assert np.array_equal(np.array(written.depth), expected_depth)

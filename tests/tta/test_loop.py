@@ -15,6 +15,7 @@ import torch
 import selfgeom.tta.objectives as objectives_module
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, generate_scene
 from selfgeom.datasets.synthetic.correspondences import gt_correspondences
+from selfgeom.eval.pose import evaluate_poses
 from selfgeom.geometry.so3 import geodesic_angle_rad
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
 from selfgeom.models.lora import LoRAConfig, inject_lora
@@ -276,24 +277,33 @@ def test_chunked_forward_is_exact_for_a_set_independent_model(synth) -> None:
             assert torch.allclose(getattr(full, name), getattr(part, name), atol=1e-5), (chunk, name)
 
 
-def test_chunked_forward_matches_one_forward_for_sg_tiny(synth) -> None:
-    """Measured with the shipped weights on this 4-view scene, chunks of 2 and 3 vs one forward:
-    rotations differ by at most 1.36 deg, per-view median depth ratios by at most 0.5 % (the
-    weights before 2026-12-14: 0.10 deg, 0.07 %; the camera head now reads the depth matched in
-    view 0, so it depends more on the view set). The bounds are about 3x those; the difference is the set-dependence of the global attention, not the
-    alignment (the set-independent fake above is exact)."""
+def test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views() -> None:
+    """sg-tiny solves its cameras over a spanning tree of the views it is given, so a chunk
+    ``[0] + group`` can only place its views through view 0 and each other. Measured with the
+    shipped weights on the first 5 views of a 24-view orbit (one forward: AUC@30 0.59): with
+    chunks of 3 the first chunk ``[0, 1, 2]`` agrees with one forward within 1.4 deg and 0.1 % in
+    depth, while the views of later chunks, cut off from their neighbours, are off by ~63 deg and
+    the AUC@30 falls to 0.21 (chunks of 2: 0.06). The bounds are about 2x those; the default
+    ``chunk_size`` (64) keeps every benchmark and demo scene in one forward."""
+    cfg = SyntheticSceneConfig(trajectory="orbit", n_views=24, width=128, height=96, seed=200010, n_objects=6)
+    scene = generate_scene(cfg)
     adapter = get_adapter("sg-tiny")
-    inputs = adapter.preprocess([v.rgb.numpy() for v in synth.views])
-    full = predict_all_views(adapter, inputs, chunk_size=4)
+    inputs = adapter.preprocess([v.rgb.numpy() for v in scene.views[:5]])
+    gt = scene.cam_from_world[:5].double().numpy()
+    full = predict_all_views(adapter, inputs, chunk_size=5)
     assert torch.equal(full.depth, predict_all_views(adapter, inputs, chunk_size=64).depth)
+    auc_full = evaluate_poses(full.cam_from_world.double().numpy(), gt).auc["auc30"]
+    assert auc_full > 0.4
+    part = predict_all_views(adapter, inputs, chunk_size=3)
+    rot = torch.rad2deg(
+        geodesic_angle_rad(part.cam_from_world[:, :3, :3].double(), full.cam_from_world[:, :3, :3].double())
+    )
+    ratio = (part.depth / full.depth).flatten(1).median(dim=1).values
+    assert float(rot[:3].max()) < 3.0, rot
+    assert float((ratio[:3] - 1).abs().max()) < 0.01, ratio
     for chunk in (2, 3):
-        part = predict_all_views(adapter, inputs, chunk_size=chunk)
-        rot = torch.rad2deg(
-            geodesic_angle_rad(part.cam_from_world[:, :3, :3].double(), full.cam_from_world[:, :3, :3].double())
-        )
-        ratio = (part.depth / full.depth).flatten(1).median(dim=1).values
-        assert float(rot.max()) < 4.0, rot
-        assert float((ratio - 1).abs().max()) < 0.015, ratio
+        chunked = predict_all_views(adapter, inputs, chunk_size=chunk)
+        assert evaluate_poses(chunked.cam_from_world.double().numpy(), gt).auc["auc30"] < auc_full
 
 
 @pytest.mark.parametrize(

@@ -47,7 +47,7 @@ __all__ = [
     "load_pool_scene",
     "make_batch",
     "make_clip",
-    "ref_patch_labels",
+    "pair_cell_labels",
     "scene_config",
 ]
 
@@ -56,7 +56,7 @@ HELDOUT_SEEDS = range(100_000, 110_000)
 VAL_SEEDS = range(100_000, 100_016)
 TEST_SEEDS = range(100_016, 110_000)
 FOV_RANGE_DEG = (30.0, 80.0)
-"""Horizontal field of view of the generated scenes (uniform); the camera head's training range."""
+"""Horizontal field of view of the generated scenes (uniform); the focal head's training range."""
 
 _CONFIG_STREAM = 0x5347_5459  # "SGTY": separates these draws from the generator's own use of the seed
 
@@ -162,10 +162,11 @@ class Clip:
     """``(B, N, 4, 4)`` float32, view 0 identity, translations normalised."""
     focal_over_width: torch.Tensor
     """``(B, N)`` float32 ``fx / W``."""
-    ref_patch: torch.Tensor
-    """``(B, N, P)`` int64: for the centre pixel of each patch (``patch_size`` grid, row-major) the
-    index of the reference-view patch that sees the same surface point, -1 when it is invalid,
-    outside view 0 or occluded there."""
+    match_cell: torch.Tensor
+    """``(B, N, N, P)`` int64 GT correspondences on the model's ``patch_size / 2`` cell grid
+    (:func:`pair_cell_labels`; -1 where there is none)."""
+    match_uv: torch.Tensor
+    """``(B, N, N, P, 2)`` float32 exact GT matched pixels."""
 
 
 def clip_indices(n_scene_views: int, n_views: int, stride: int, start: int) -> torch.Tensor:
@@ -176,35 +177,39 @@ def clip_indices(n_scene_views: int, n_views: int, stride: int, start: int) -> t
     return start + stride * torch.arange(n_views)
 
 
-def ref_patch_labels(
-    depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, patch_size: int
-) -> torch.Tensor:
-    """GT correspondences to view 0 at patch resolution (see :attr:`Clip.ref_patch`).
+def pair_cell_labels(
+    depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, cell: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GT correspondences between every ordered pair of views on a grid of ``cell``-pixel cells.
+
+    The pixel ``(cell * c + cell / 2, cell * r + cell / 2)`` of each cell stands for it.
 
     Args:
         depth: ``(N, H, W)`` z-depth (0 = invalid), any unit consistent with ``cam_from_world``.
         K: ``(3, 3)``; cam_from_world: ``(N, 4, 4)``.
-        patch_size: the model's patch size (``H`` and ``W`` divisible by it).
+        cell: the cell size in pixels (``H`` and ``W`` divisible by it).
 
     Returns:
-        ``(N, P)`` int64 labels, ``P = (H / p) (W / p)``.
+        ``labels (N, N, P)`` int64, ``[i, j, p]`` the cell of view ``j`` that sees cell ``p`` of
+        view ``i``'s surface point, -1 when it is invalid, outside view ``j``, occluded there or
+        ``i = j``; ``uv (N, N, P, 2)`` float32 its exact pixel in view ``j`` (centre-origin).
     """
     n, h, w = depth.shape
-    p = patch_size
-    gh, gw = h // p, w // p
-    vv, uu = torch.meshgrid(torch.arange(gh) * p + p // 2, torch.arange(gw) * p + p // 2, indexing="ij")
+    gh, gw = h // cell, w // cell
+    vv, uu = torch.meshgrid(torch.arange(gh) * cell + cell // 2, torch.arange(gw) * cell + cell // 2, indexing="ij")
     vv, uu = vv.reshape(-1), uu.reshape(-1)
-    uv = torch.stack([uu, vv], -1).to(torch.float64).expand(n, -1, -1)
-    z = depth[:, vv, uu].to(torch.float64)
+    p = vv.numel()
+    uv = torch.stack([uu, vv], -1).to(torch.float64).expand(n, n, p, 2)
+    z = depth[:, vv, uu].to(torch.float64)[:, None].expand(n, n, p)
     T = cam_from_world.to(torch.float64)
-    K64 = K.to(torch.float64).expand(n, 3, 3)
-    uv0, z0 = reproject_pixels(uv, z, K64, T, K64, T[:1].expand(n, 4, 4))
-    col, row = torch.round(uv0[..., 0]).long(), torch.round(uv0[..., 1]).long()
-    inside = (z > 0) & (z0 > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    d0 = depth[0][row.clamp(0, h - 1), col.clamp(0, w - 1)].to(torch.float64)
-    visible = inside & (d0 > 0) & (z0 <= 1.03 * d0)
-    label = torch.div(row, p, rounding_mode="floor") * gw + torch.div(col, p, rounding_mode="floor")
-    return torch.where(visible, label, torch.full_like(label, -1))
+    K64 = K.to(torch.float64).expand(n, n, 3, 3)
+    uv_j, z_j = reproject_pixels(uv, z, K64, T[:, None].expand(n, n, 4, 4), K64, T[None].expand(n, n, 4, 4))
+    col, row = torch.floor(uv_j[..., 0] + 0.5).long(), torch.floor(uv_j[..., 1] + 0.5).long()
+    inside = (z > 0) & (z_j > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    d_j = depth[torch.arange(n)[None, :, None], row.clamp(0, h - 1), col.clamp(0, w - 1)].to(torch.float64)
+    visible = inside & (d_j > 0) & (z_j <= 1.03 * d_j) & ~torch.eye(n, dtype=torch.bool)[..., None]
+    label = torch.div(row, cell, rounding_mode="floor") * gw + torch.div(col, cell, rounding_mode="floor")
+    return torch.where(visible, label, torch.full_like(label, -1)), uv_j.to(torch.float32)
 
 
 def make_clip(scene: PoolScene, indices: torch.Tensor, patch_size: int) -> Clip:
@@ -221,13 +226,15 @@ def make_clip(scene: PoolScene, indices: torch.Tensor, patch_size: int) -> Clip:
     rel[:, :3, 3] /= scale
     fx_over_w = float(scene.K[0, 0]) / scene.images.shape[2]
     depth = depth / scale  # the same unit as the normalised translations (the labels need both)
+    labels, uv = pair_cell_labels(depth, scene.K, rel, patch_size // 2)
     return Clip(
         images=images[None],
         depth=depth[None],
         valid=valid[None],
         cam_from_world=rel.to(torch.float32)[None],
         focal_over_width=torch.full((1, len(indices)), fx_over_w, dtype=torch.float32),
-        ref_patch=ref_patch_labels(depth, scene.K, rel, patch_size)[None],
+        match_cell=labels[None],
+        match_uv=uv[None],
     )
 
 

@@ -11,16 +11,21 @@ Architecture (shapes for ``B`` clips of ``N`` views, input ``H x W``, patch ``p`
 - ``depth`` pairs of blocks alternate frame-wise attention (tokens of one view) and global
   attention (all tokens of all views). Every attention has one fused ``qkv`` ``nn.Linear``
   (``frame_blocks.{i}.attn.qkv``, ``global_blocks.{i}.attn.qkv``): the LoRA targets.
-- Correspondence to the reference: each patch of view ``n`` is softly matched to view 0's
-  patches twice, with learned descriptors from the final patch tokens (``match_logits``,
-  supervised with GT correspondences in training) and with a fixed normalised cross-correlation
-  of blurred RGB windows (useful from the first step); a set encoder pools (position, own
-  predicted log-depth, and per matcher: matched position, flow, matched reference log-depth,
-  match confidence) over the patches. The depth cues are detached: pose gradients do not reach
-  the depth head through them.
-- Camera head: an MLP on each view's final camera token and that pooled flow code gives a 6D
-  rotation (residual on the identity), a translation and ``log(fx / W)``. Depth head: a U-Net style decoder from the patch
-  tokens back to ``H x W``, with ``depth = exp(.)`` and ``conf = 1 + exp(.)``.
+- Correspondences between every ordered pair of views: descriptors on a grid of ``p / 2``-pixel
+  cells (the stem's stride ``p / 2`` map fused with the upsampled patch tokens, so they see both
+  local texture and the other views) are correlated into ``match_logits``, supervised with GT
+  correspondences in training; a local soft-argmax gives sub-cell matches, weighted by their
+  peak probability mass and a mutual check (:func:`soft_correspondences`).
+- Cameras are solved, not regressed (:mod:`selfgeom.models.sg_tiny.solver`): per view pair a
+  robust weighted Sim(3) between the cells lifted with their depth and their matches lifted
+  with the other view's depth, refined by a robust PnP (Gauss-Newton on the reprojection
+  error), then chained from view 0 over a maximum spanning tree of the match support. Every step
+  is differentiable, so pose losses (in training) and test-time adaptation reach the depth
+  head, the descriptors and the attention (LoRA) through the geometry. The solver's per-view
+  scale makes the views' depth maps mutually consistent: ``depth`` is divided by it.
+- A focal head (MLP on each view's final camera token) gives ``log(fx / W)``. Depth head: a
+  U-Net style decoder from the patch tokens back to ``H x W``, with ``depth = exp(.)`` and
+  ``conf = 1 + exp(.)``.
 
 Output conventions (selfgeom): ``cam_from_world`` ``(B, N, 4, 4)`` OpenCV axes, the world frame is
 view 0's camera (its pose is exactly the identity), lengths in the scene's normalised unit: the
@@ -45,7 +50,7 @@ from torch import nn
 
 from selfgeom.errors import ConfigError, ShapeError
 from selfgeom.geometry.camera import intrinsics_from_params
-from selfgeom.geometry.so3 import rotation_6d_to_rotmat
+from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
@@ -132,8 +137,12 @@ class SGTinyPrediction:
     depth_conf: torch.Tensor
     """``(B, N, H, W)`` confidence (> 1)."""
     match_logits: torch.Tensor
-    """``(B, N, P, P)``: for each of view ``n``'s ``P`` patches (row-major grid), logits over the
-    reference view's patches being the same surface point (trained with GT correspondences)."""
+    """``(B, N, N, P, P)``: ``[b, i, j, p, q]`` logits of cell ``p`` of view ``i`` (a row-major
+    grid of ``patch_size / 2`` pixel cells) seeing the same surface point as cell ``q`` of view ``j``."""
+    match_uv: torch.Tensor
+    """``(B, N, N, P, 2)`` sub-cell matched pixel of each cell of view ``i`` in view ``j``."""
+    match_weight: torch.Tensor
+    """``(B, N, N, P)`` weight of each match in the camera solver (0 on the diagonal ``i = j``)."""
 
 
 def intrinsics_from_focal(
@@ -199,42 +208,43 @@ def sincos_position_codes(
     return codes.to(dtype=dtype, device=device)
 
 
-_APPEARANCE_TEMPERATURE = 20.0
-"""Scale of the fixed appearance correlation (normalised cross-correlation in [-1, 1]) logits."""
+def _cell_grid(
+    gh: int, gw: int, cell: int, *, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(P, 2)`` integer ``(row, col)`` and ``(P, 2)`` centre-origin pixel centres ``(u, v)`` of a
+    ``gh x gw`` grid of ``cell``-pixel cells, row-major."""
+    rows, cols = torch.meshgrid(torch.arange(gh, device=device), torch.arange(gw, device=device), indexing="ij")
+    rc = torch.stack([rows.reshape(-1), cols.reshape(-1)], dim=-1)
+    uv = (rc.flip(-1).to(dtype) + 0.5) * cell - 0.5
+    return rc, uv
 
 
-def _appearance_correlation(images: torch.Tensor, patch_size: int) -> torch.Tensor:
-    """Fixed (not learned) normalised cross-correlation of every patch with the reference view's.
+def soft_correspondences(
+    logits: torch.Tensor, cell_rc: torch.Tensor, cell_uv: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sub-cell matches and their weights from all-pairs match logits.
 
-    The descriptor of a patch is the RGB of a ``2p x 2p`` window centred on it, block-averaged to
-    ``8 x 8`` (tolerant to shifts of a few pixels), zero-mean per channel and unit-norm.
+    Each cell's match is the probability-weighted mean position over the 3 x 3 cells around its
+    most likely cell (a local soft-argmax: precise, and not pulled toward the image centre by a
+    second mode). Its weight is the probability mass in that window, zeroed unless the match is
+    mutual (matching back from the matched cell lands within one cell of the start).
 
     Args:
-        images: ``(B, N, 3, H, W)`` RGB in [0, 1].
+        logits: ``(B, N, N, P, P)``: ``[b, i, j, p, q]`` scores cell ``p`` of view ``i`` against
+            cell ``q`` of view ``j``. cell_rc: ``(P, 2)`` int grid positions; cell_uv: ``(P, 2)`` pixels.
 
     Returns:
-        ``(B, N, P, P)`` NCC in [-1, 1].
-    """
-    b, n, _, h, w = images.shape
-    small = F.avg_pool2d(images.reshape(b * n, 3, h, w), patch_size // 4)  # (B*N, 3, 4 gh, 4 gw)
-    windows = F.unfold(small, kernel_size=8, stride=4, padding=2).reshape(b * n, 3, 64, -1)
-    windows = (windows - windows.mean(dim=2, keepdim=True)).reshape(b * n, 3 * 64, -1)
-    desc = F.normalize(windows, dim=1, eps=1e-4).transpose(1, 2).reshape(b, n, -1, 3 * 64)
-    return desc @ desc[:, :1].transpose(-1, -2)
-
-
-def _soft_match(logits: torch.Tensor, pos: torch.Tensor, log_depth: torch.Tensor) -> torch.Tensor:
-    """Per-patch match features ``(B, N, P, 6)``: expected matched reference position, flow
-    (matched - own position), expected reference log-depth there and the peak probability.
-
-    Args:
-        logits: ``(B, N, P, P)`` match logits to the reference view; pos: ``(B, N, P, 2)``;
-        log_depth: ``(B, N, P, 1)`` patch-mean predicted log-depth.
+        ``uv (B, N, N, P, 2)`` matched pixels in view ``j``; ``weight (B, N, N, P)`` in [0, 1].
     """
     prob = logits.softmax(dim=-1)
-    matched = prob @ torch.cat([pos[:, :1], log_depth[:, :1]], dim=-1)
-    peak = prob.amax(dim=-1, keepdim=True)
-    return torch.cat([matched[..., :2], matched[..., :2] - pos, matched[..., 2:], peak], dim=-1)
+    best = prob.argmax(dim=-1)  # (B, N, N, P)
+    near = (cell_rc[best][..., None, :] - cell_rc).abs().amax(dim=-1) <= 1  # (B, N, N, P, P)
+    local = prob * near
+    mass = local.sum(dim=-1)
+    uv = (local @ cell_uv) / mass.clamp_min(1e-12)[..., None]
+    back = torch.gather(best.transpose(1, 2), -1, best)  # the match of the match
+    mutual = (cell_rc[back] - cell_rc).abs().amax(dim=-1) <= 1
+    return uv, mass * mutual
 
 
 class SGTiny(nn.Module):
@@ -254,12 +264,13 @@ class SGTiny(nn.Module):
         self.frame_blocks = nn.ModuleList([Block(c.dim, c.heads, c.mlp_ratio) for _ in range(c.depth)])
         self.global_blocks = nn.ModuleList([Block(c.dim, c.heads, c.mlp_ratio) for _ in range(c.depth)])
         self.norm = nn.LayerNorm(c.dim)
-        # correspondence to the reference view: patch descriptors, a soft match per patch, and a
-        # set encoder of (position, matched position, flow, match confidence) per patch
-        self.match_proj = nn.Linear(c.dim, c.match_dim)
-        self.match_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
-        self.flow_encoder = nn.Sequential(nn.Linear(15, c.dim), nn.GELU(), nn.Linear(c.dim, c.dim))
-        self.camera_head = nn.Sequential(nn.Linear(3 * c.dim, c.dim), nn.GELU(), nn.Linear(c.dim, 10))
+        # correspondences: descriptors on the stem's stride p/2 grid (local detail) fused with the
+        # upsampled patch tokens (multi-view context), correlated between every pair of views
+        self.match_head = nn.Sequential(
+            nn.Conv2d(c.stem_channels[-1] + c.dim, c.dim, 1), nn.GELU(), nn.Conv2d(c.dim, c.match_dim, 1)
+        )
+        self.match_log_scale = nn.Parameter(torch.tensor(math.log(20.0)))
+        self.focal_head = nn.Sequential(nn.Linear(c.dim, c.dim), nn.GELU(), nn.Linear(c.dim, 1))
         # depth decoder: from the token grid up through the stem levels down to 1/4 resolution,
         # then a learned 4x4 sub-pixel layer (pixel shuffle) to full resolution
         skips = tuple(reversed(c.stem_channels[1:]))
@@ -280,12 +291,11 @@ class SGTiny(nn.Module):
         self._init_heads()
 
     def _init_heads(self) -> None:
-        last = self.camera_head[-1]
+        last = self.focal_head[-1]
         assert isinstance(last, nn.Linear)
         nn.init.normal_(last.weight, std=1e-3)
         with torch.no_grad():
-            last.bias.zero_()
-            last.bias[9] = math.log(_DEFAULT_FOCAL_OVER_WIDTH)
+            last.bias.fill_(math.log(_DEFAULT_FOCAL_OVER_WIDTH))
         out = self.depth_out[-2]
         assert isinstance(out, nn.Conv2d)
         nn.init.normal_(out.weight, std=1e-3)
@@ -329,42 +339,87 @@ class SGTiny(nn.Module):
         for up, fuse, skip in zip(self.decoder_up, self.decoder_fuse, reversed(skips[1:]), strict=True):
             y = fuse(torch.cat([up(y), skip], dim=1))
         raw = self.depth_out(y).reshape(b, n, 2, h, w)
-        depth = torch.exp(raw[:, :, 0])
-        patch_log_depth = F.avg_pool2d(raw[:, :, 0].detach().reshape(b * n, 1, h, w), c.patch_size)
-        patch_log_depth = patch_log_depth.reshape(b, n, gh * gw, 1)
-        desc = F.normalize(self.match_proj(patch_tokens), dim=-1).reshape(b, n, gh * gw, c.match_dim)
-        match_logits = self.match_log_scale.exp() * desc @ desc[:, :1].transpose(-1, -2)  # (B, N, P, P)
-        ys, xs = torch.meshgrid(
-            torch.linspace(-1, 1, gh, dtype=desc.dtype, device=desc.device),
-            torch.linspace(-1, 1, gw, dtype=desc.dtype, device=desc.device),
-            indexing="ij",
-        )
-        pos = torch.stack([xs, ys], -1).reshape(gh * gw, 2).expand(b, n, -1, -1)
-        fixed_logits = _APPEARANCE_TEMPERATURE * _appearance_correlation(images, c.patch_size)
-        flow_in = [
-            pos,
-            patch_log_depth,
-            _soft_match(match_logits, pos, patch_log_depth),
-            _soft_match(fixed_logits, pos, patch_log_depth),
-        ]
-        flow_feat = self.flow_encoder(torch.cat(flow_in, dim=-1))
-        flow_summary = torch.cat([flow_feat.mean(dim=2), flow_feat.amax(dim=2)], dim=-1)  # (B, N, 2D)
-        cam = self.camera_head(torch.cat([tokens[:, 0].reshape(b, n, c.dim), flow_summary], dim=-1))
-        identity_6d = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=cam.dtype, device=cam.device)
-        R = rotation_6d_to_rotmat(cam[:, 1:, 0:6] + identity_6d)
-        eye = torch.eye(3, dtype=cam.dtype, device=cam.device).expand(b, 1, 3, 3)
-        R = torch.cat([eye, R], dim=1)
-        trans = torch.cat([torch.zeros_like(cam[:, :1, 6:9]), cam[:, 1:, 6:9]], dim=1)
-        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=cam.dtype, device=cam.device).expand(b, n, 1, 4)
-        cam_from_world = torch.cat([torch.cat([R, trans[..., None]], dim=-1), bottom], dim=-2)
+        focal_over_width = torch.exp(self.focal_head(tokens[:, 0]).reshape(b, n))
 
+        fine = skips[-1]  # (B*N, C, 2 gh, 2 gw): stride p / 2
+        fused = torch.cat(
+            [fine, F.interpolate(patch_tokens.transpose(1, 2).reshape(b * n, c.dim, gh, gw), scale_factor=2.0)], 1
+        )
+        desc = F.normalize(self.match_head(fused).flatten(2), dim=1)  # (B*N, M, P)
+        desc = desc.reshape(b, n, c.match_dim, -1).transpose(-1, -2)  # (B, N, P, M)
+        match_logits = self.match_log_scale.exp() * torch.einsum("bipm,bjqm->bijpq", desc, desc)
+        cell = c.patch_size // 2
+        cell_rc, cell_uv = _cell_grid(2 * gh, 2 * gw, cell, dtype=desc.dtype, device=desc.device)
+        match_uv, match_weight = soft_correspondences(match_logits, cell_rc, cell_uv)
+        eye_n = torch.eye(n, dtype=torch.bool, device=desc.device)
+        match_weight = match_weight.masked_fill(eye_n[None, :, :, None], 0.0)
+
+        cam_from_world, view_scale = self._solve_cameras(
+            raw[:, :, 0], focal_over_width, cell_uv, match_uv, match_weight
+        )
         return SGTinyPrediction(
-            cam_from_world=cam_from_world,
-            focal_over_width=torch.exp(cam[..., 9]),
-            depth=depth,
+            cam_from_world=cam_from_world.to(raw.dtype),
+            focal_over_width=focal_over_width,
+            depth=torch.exp(raw[:, :, 0]) / view_scale.to(raw.dtype)[..., None, None],
             depth_conf=1.0 + torch.exp(raw[:, :, 1]),
             match_logits=match_logits,
+            match_uv=match_uv,
+            match_weight=match_weight,
         )
+
+    def _solve_cameras(
+        self,
+        log_depth: torch.Tensor,
+        focal_over_width: torch.Tensor,
+        cell_uv: torch.Tensor,
+        match_uv: torch.Tensor,
+        match_weight: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Poses and per-view depth scales from depth + correspondences (:mod:`.solver`), in float64.
+
+        Args:
+            log_depth: ``(B, N, H, W)``; focal_over_width: ``(B, N)``; cell_uv: ``(P, 2)``;
+            match_uv: ``(B, N, N, P, 2)``; match_weight: ``(B, N, N, P)``.
+        """
+        b, n, h, w = log_depth.shape
+        p = cell_uv.shape[0]
+        f64 = torch.float64
+        K = intrinsics_from_focal(focal_over_width.to(f64), h, w)  # (B, N, 3, 3)
+
+        def lift(uv: torch.Tensor, src_view_log_depth: torch.Tensor, K_view: torch.Tensor) -> torch.Tensor:
+            # uv (B, V, Q, 2) pixels of view v, depth map (B, V, H, W) -> (B, V, Q, 3) camera points
+            scale = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)], dtype=uv.dtype, device=uv.device)
+            grid = (uv * scale - 1.0).reshape(b * n, -1, 1, 2)
+            z = (
+                F.grid_sample(
+                    src_view_log_depth.reshape(b * n, 1, h, w), grid.to(src_view_log_depth.dtype), align_corners=True
+                )
+                .reshape(b, n, -1)
+                .exp()
+                .to(f64)
+            )
+            uv64 = uv.to(f64)
+            x = (uv64[..., 0] - K_view[..., 0, 2, None]) / K_view[..., 0, 0, None]
+            y = (uv64[..., 1] - K_view[..., 1, 2, None]) / K_view[..., 1, 1, None]
+            return torch.stack([x * z, y * z, z], dim=-1)
+
+        own = lift(cell_uv.expand(b, n, p, 2), log_depth, K)  # (B, N, P, 3)
+        # the matches of view i's cells in view j, grouped by j to sample j's depth
+        by_j = match_uv.transpose(1, 2).reshape(b, n, n * p, 2)
+        matched = lift(by_j, log_depth, K).reshape(b, n, n, p, 3).transpose(1, 2)  # [b, i, j]: view j's frame
+        dst = own[:, :, None].expand(b, n, n, p, 3)
+        weight = match_weight.to(f64)
+        s, R, t, w_3d = robust_pair_sim3(matched, dst, weight)
+        R, t, w_final = refine_pair_reprojection(
+            matched,
+            cell_uv.to(f64).expand(b, n, n, p, 2),
+            K[:, :, None].expand(b, n, n, 3, 3),
+            R,
+            t / s[..., None],
+            w_3d,
+        )
+        T, view_scale, _ = chain_poses(s, R, t, w_final.sum(dim=-1))
+        return T, view_scale
 
     def intrinsics(self, pred: SGTinyPrediction, height: int, width: int) -> torch.Tensor:
         """``(B, N, 3, 3)`` ``K`` of a prediction for square pixels at ``height x width``."""

@@ -22,8 +22,12 @@ Losses (``B`` clips of ``N`` views, targets in the model convention of
   relative rotations (radians), the L1 error of the relative translation (normalised units) and
   ``1 - cos`` of its direction;
 - field of view: ``|log(fx/W) - log(fx*/W)|``;
-- correspondence: cross-entropy of each view's patch-to-reference match logits against the GT
-  match of the patch centre (:func:`~selfgeom.models.sg_tiny.data.ref_patch_labels`).
+- correspondence: for every ordered view pair, cross-entropy of each cell's match logits against
+  the GT cell (:func:`~selfgeom.models.sg_tiny.data.pair_cell_labels`), and a smooth L1 (in
+  cells) of the sub-cell soft match against the exact GT pixel where it lands within 1.5 cells.
+
+The cameras are solved from depth and matches (:mod:`selfgeom.models.sg_tiny.solver`), so the
+pose losses train the depth head and the descriptors through the solver as well.
 
 Validation (checkpoint selection) uses ``VAL_SEEDS``; the model card's held-out numbers use
 ``TEST_SEEDS`` and the real scenes, evaluated once at the end.
@@ -32,6 +36,7 @@ Validation (checkpoint selection) uses ``VAL_SEEDS``; the model card's held-out 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -45,6 +50,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file, safe_open, save_file
 
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
@@ -60,6 +66,7 @@ from selfgeom.models.sg_tiny.data import (
     VAL_SEEDS,
     Clip,
     PoolScene,
+    clip_indices,
     load_pool,
     load_pool_scene,
     make_batch,
@@ -135,6 +142,9 @@ class TrainTinyConfig(StageConfig):
 
     model: SGTinyConfig = dataclasses.field(default_factory=SGTinyConfig)
     seed: int = 0
+    init_from: str = ""
+    """Warm start: a safetensors file of sg-tiny weights; tensors whose name and shape fit the
+    current architecture are loaded, the rest stay freshly initialised (empty: from scratch)."""
     threads: int = 1
     device: str = "cpu"
     """Where the network trains (``cuda`` on a GPU machine; batches are drawn on the CPU). Results
@@ -147,7 +157,7 @@ class TrainTinyConfig(StageConfig):
     """Where the best weights and the model card are exported when training ends."""
     real_data_dir: str = "../shared/data/real"
     """Real scenes for the model card (skipped when absent; empty string: skip)."""
-    n_train_scenes: int = 320
+    n_train_scenes: int = 960
     """Training scenes: generator seeds ``TRAIN_SEEDS[:n_train_scenes]``."""
     pool_initial: int = 64
     pool_growth_every: int = 3
@@ -158,11 +168,11 @@ class TrainTinyConfig(StageConfig):
     n_test_scenes: int = 32
     eval_views: int = 8
     """Held-out clips: the first ``eval_views`` views of each scene's trajectory, in order."""
-    steps: int = 3600
+    steps: int = 6000
     batch_views: int = 16
     """Views per step; a step with clips of ``N`` views has ``batch_views // N`` clips."""
     n_views_choices: tuple[int, ...] = (3, 4, 6, 8)
-    max_stride: int = 1
+    max_stride: int = 2
     photometric: float = 0.1
     lr: float = 1e-3
     weight_decay: float = 0.05
@@ -176,9 +186,11 @@ class TrainTinyConfig(StageConfig):
     w_dir: float = 1.0
     w_fov: float = 1.0
     w_match: float = 0.5
+    w_match_px: float = 1.0
+    """Sub-cell match position (smooth L1 in cells) where the soft match lands near the GT."""
     conf_alpha: float = 0.1
-    val_every: int = 200
-    checkpoint_every: int = 200
+    val_every: int = 250
+    checkpoint_every: int = 250
     target_val_auc30: float | None = None
     """Stop early (deterministically) once the validation AUC@30 reaches this."""
     stop_at_step: int | None = None
@@ -262,13 +274,21 @@ def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) ->
     cos = (t_p * t_g).sum(-1) / (t_p.norm(dim=-1) * t_g.norm(dim=-1) + 1e-6)
     direction = (1 - cos).mean()
     fov = (torch.log(pred.focal_over_width) - torch.log(batch.focal_over_width)).abs().mean()
-    labels = batch.ref_patch[:, 1:]
-    logits = pred.match_logits[:, 1:]
-    match = (
-        torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=-1)
-        if bool((labels >= 0).any())
-        else logits.sum() * 0.0
-    )
+    labels = batch.match_cell
+    logits = pred.match_logits
+    has = labels >= 0
+    if bool(has.any()):
+        match = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=-1)
+        cell = cfg.model.patch_size / 2
+        # sub-cell precision where the soft match sits in the right neighbourhood
+        err = (pred.match_uv - batch.match_uv).abs() / cell
+        near = has & (err.amax(dim=-1) < 1.5)
+        match_px = (
+            F.smooth_l1_loss(err[near], torch.zeros_like(err[near]), beta=0.25) if bool(near.any()) else err.sum() * 0.0
+        )
+    else:
+        match = logits.sum() * 0.0
+        match_px = match
     total = (
         cfg.w_depth * depth
         + cfg.w_scale * scale
@@ -277,6 +297,7 @@ def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) ->
         + cfg.w_dir * direction
         + cfg.w_fov * fov
         + cfg.w_match * match
+        + cfg.w_match_px * match_px
     )
     return {
         "total": total,
@@ -287,15 +308,16 @@ def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) ->
         "dir": direction,
         "fov": fov,
         "match": match,
+        "match_px": match_px,
     }
 
 
 # ------------------------------------------------------------------------------------- evaluation
 
 
-def heldout_clips(scenes: Sequence[PoolScene], n_views: int, patch_size: int) -> list[Clip]:
-    """One clip per scene: its first ``n_views`` trajectory views, in order."""
-    return [make_clip(s, torch.arange(n_views), patch_size) for s in scenes]
+def heldout_clips(scenes: Sequence[PoolScene], n_views: int, patch_size: int, *, stride: int = 1) -> list[Clip]:
+    """One clip per scene: trajectory views ``0, stride, ..., (n_views - 1) * stride``, in order."""
+    return [make_clip(s, clip_indices(s.images.shape[0], n_views, stride, 0), patch_size) for s in scenes]
 
 
 @torch.no_grad()
@@ -431,6 +453,27 @@ def _warm_pool(seeds: list[int], pool_dir: str, width: int, height: int, n_views
 # --------------------------------------------------------------------------------------- training
 
 
+def _warm_start(model: SGTiny, path: Path) -> None:
+    """Load the tensors of ``path`` whose name and shape fit ``model`` (see ``init_from``)."""
+    if not path.is_file():
+        raise BadInputError(
+            "sg-tiny init_from weights not found",
+            path=path,
+            fix="pass an existing sg-tiny safetensors file, or init_from='' to train from scratch",
+        )
+    given = load_file(str(path))
+    own = model.state_dict()
+    fits = {k: v for k, v in given.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(fits, strict=False)
+    logger.info(
+        "sg-tiny warm start from %s: %d of %d tensors loaded, fresh: %s",
+        path,
+        len(fits),
+        len(own),
+        sorted(k for k in own if k not in fits),
+    )
+
+
 def _param_count(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -479,7 +522,10 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
     pool = load_pool(train_seeds[: cfg.pool_initial], cfg.pool_dir, **shape)
 
     torch.manual_seed(cfg.seed)
-    model = SGTiny(cfg.model).to(torch.device(cfg.device))
+    model = SGTiny(cfg.model)
+    if cfg.init_from:
+        _warm_start(model, Path(cfg.init_from))
+    model = model.to(torch.device(cfg.device))
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -539,7 +585,10 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        if torch.isfinite(grad_norm):
+            opt.step()
+        else:  # a degenerate camera solve; deterministic, so a resumed run skips the same step
+            logger.warning("sg-tiny step %d: non-finite gradient, update skipped", step + 1)
         step += 1
         meta["history"].append(
             {"step": step, **{k: float(v.detach()) for k, v in losses.items()}, "grad_norm": float(grad_norm)}
@@ -628,6 +677,30 @@ def _plot_curves(meta: dict[str, Any], path: Path) -> None:
     fig.savefig(str(path), dpi=90)
 
 
+def _train_command(cfg: TrainTinyConfig) -> str:
+    if dataclasses.replace(cfg, init_from="") != TrainTinyConfig.preset("full"):
+        return "train_tiny(config)"
+    if not cfg.init_from:
+        return "selfgeom train-tiny --preset full"
+    return f"selfgeom train-tiny --preset full --init-from {Path(cfg.init_from).name}"
+
+
+def _init_record(cfg: TrainTinyConfig) -> dict[str, Any] | None:
+    """File name, sha256 and load counts of the warm-start weights (None without one)."""
+    if not cfg.init_from:
+        return None
+    path = Path(cfg.init_from)
+    given = load_file(str(path))
+    own = SGTiny(cfg.model).state_dict()
+    loaded = sum(1 for k, v in given.items() if k in own and own[k].shape == v.shape)
+    return {
+        "file": path.name,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "loaded": loaded,
+        "total": len(own),
+    }
+
+
 def _fmt(value: Any) -> str:
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
@@ -638,7 +711,9 @@ def _markdown(card: dict[str, Any]) -> str:
         "# sg-tiny model card",
         "",
         "selfgeom's own small multi-view geometry model (VGGT-style: camera token per view, alternating",
-        "frame / global attention with fused `qkv` linears, depth + confidence head, camera head).",
+        "frame / global attention with fused `qkv` linears, depth + confidence head, focal head; cameras",
+        "solved from all-pairs learned correspondences by a differentiable robust Sim(3) + PnP chained",
+        "over a spanning tree of the views).",
         "Trained only on procedural synthetic scenes; a real but imperfect model meant as the CPU default",
         "and as the starting point for test-time adaptation.",
         "",
@@ -653,6 +728,16 @@ def _markdown(card: dict[str, Any]) -> str:
         "## Training",
         "",
         f"- command: `{tr['command']}`",
+        *(
+            [
+                (
+                    f"- warm start: `{tr['init_from']['file']}` (sha256 `{tr['init_from']['sha256'][:16]}…`): "
+                    f"{tr['init_from']['loaded']} of {tr['init_from']['total']} tensors loaded (name and shape fit)"
+                )
+            ]
+            if tr.get("init_from")
+            else []
+        ),
         f"- steps: {tr['steps_done']} of {tr['steps']} (best validation checkpoint: step {tr['best_step']})",
         (
             f"- wall time: {tr['wall_s'] / 60:.1f} min of training on {tr['threads']} CPU thread(s)"
@@ -670,6 +755,18 @@ def _markdown(card: dict[str, Any]) -> str:
         "|---|" + "---|" * len(_CARD_METRICS),
         "| sg-tiny | " + " | ".join(_fmt(syn["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
         "| random init | " + " | ".join(_fmt(base["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
+        *(
+            [
+                f"| sg-tiny, view stride {card['heldout_synthetic_wide']['stride']} | "
+                + " | ".join(_fmt(card["heldout_synthetic_wide"]["mean"].get(k, "n/a")) for k in _CARD_METRICS)
+                + " |"
+            ]
+            if "heldout_synthetic_wide" in card
+            else []
+        ),
+        "",
+        "The view-stride row takes every second trajectory view of the same scenes (about twice the",
+        "baseline and rotation between neighbours, as in the 12-view benchmark scenes and the sample scene).",
         "",
         "`abs_rel` is scaled by the Sim(3) of the pose alignment (DA3 protocol); `abs_rel_median_scaled`",
         "uses one median scale per view. Per-scene values are in `model_card.json`.",
@@ -713,9 +810,14 @@ def write_model_card(
     adapter = SGTinyAdapter(weights=best_path)
     shape = {"width": cfg.model.image_width, "height": cfg.model.image_height, "n_views": cfg.scene_views}
     test_seeds = list(TEST_SEEDS[: cfg.n_test_scenes])
-    test_clips = heldout_clips(load_pool(test_seeds, cfg.pool_dir, **shape), cfg.eval_views, cfg.model.patch_size)
+    test_scenes = load_pool(test_seeds, cfg.pool_dir, **shape)
+    test_clips = heldout_clips(test_scenes, cfg.eval_views, cfg.model.patch_size)
     mean, per_scene = evaluate_heldout(adapter.model, test_clips)
     base_mean, _ = evaluate_heldout(SGTinyAdapter(cfg.model, random_init=True, seed=cfg.seed + 1).model, test_clips)
+    wide_stride = 2 if (cfg.eval_views - 1) * 2 < cfg.scene_views else 1
+    wide_mean, _ = evaluate_heldout(
+        adapter.model, heldout_clips(test_scenes, cfg.eval_views, cfg.model.patch_size, stride=wide_stride)
+    )
     real = evaluate_real_scenes(adapter, cfg.real_data_dir)
 
     weights = out_dir / "sg_tiny.safetensors"
@@ -741,9 +843,8 @@ def write_model_card(
             "point at ((w-1)/2, (h-1)/2) (centre-origin pixels); depth = z-depth; confidence = 1 + exp(.)"
         ),
         "training": {
-            "command": "selfgeom train-tiny --preset full"
-            if cfg == TrainTinyConfig.preset("full")
-            else "train_tiny(config)",
+            "command": _train_command(cfg),
+            "init_from": _init_record(cfg),
             "config": cfg.to_dict(),
             "steps": cfg.steps,
             "steps_done": meta["step"],
@@ -761,8 +862,9 @@ def write_model_card(
             ),
             "losses": (
                 "confidence-weighted scale-invariant log-depth L1 + scene-scale term, pairwise relative "
-                "rotation geodesic + translation L1 + direction (1-cos), log focal L1; AdamW with warm-up "
-                "and cosine decay"
+                "rotation geodesic + translation L1 + direction (1-cos) of the solved cameras, log focal L1, "
+                "all-pairs cell match cross-entropy + sub-cell match smooth L1; AdamW with warm-up and "
+                "cosine decay"
             ),
             "val_curve": meta["val"],
         },
@@ -776,12 +878,17 @@ def write_model_card(
             "per_scene": [{"seed": s, **m} for s, m in zip(test_seeds, per_scene, strict=True)],
         },
         "heldout_synthetic_random_init": {"mean": base_mean},
+        "heldout_synthetic_wide": {"stride": wide_stride, "mean": wide_mean},
         "real": real,
         "limits": [
             "trained on synthetic rooms and streets only; real-image accuracy is far lower (see the real-scene table)",
             f"focal lengths outside a {FOV_RANGE_DEG[0]:g}-{FOV_RANGE_DEG[1]:g} degree horizontal FoV were never seen",
             "look-around (pure rotation) trajectories were not trained on",
-            "poses come from correspondences to view 0 plus learned priors: views sharing little content with view 0 err more",
+            (
+                "poses are solved from predicted depth and matches: a view that shares no content with any "
+                "other view cannot be placed, and a wrong match cluster can flip a pair's pose"
+            ),
+            "all-pairs matching holds N^2 P^2 logits (P = 192 cells at 128x96): about 85 MB at 24 views",
             "input 128 px long side: fine structure below ~2 px at that scale is not resolved",
         ],
     }

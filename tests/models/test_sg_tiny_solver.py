@@ -1,0 +1,136 @@
+"""sg-tiny's camera solver: weighted Sim(3), robust PnP refinement and the spanning-tree chain."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from selfgeom.geometry.camera import invert_pose
+from selfgeom.geometry.so3 import axis_angle_to_rotmat, geodesic_angle_rad
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, _cell_grid, soft_correspondences
+from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3, weighted_sim3
+
+F64 = torch.float64
+
+
+def _random_sim3(g: torch.Generator) -> tuple[float, torch.Tensor, torch.Tensor]:
+    s = float(torch.empty(()).uniform_(0.5, 2.0, generator=g))
+    R = axis_angle_to_rotmat(torch.randn(3, generator=g, dtype=F64) * 0.8)
+    t = torch.randn(3, generator=g, dtype=F64)
+    return s, R, t
+
+
+def _points(g: torch.Generator, m: int) -> torch.Tensor:
+    """``(m, 3)`` points in front of a camera (depth 1..4)."""
+    xy = torch.empty(m, 2, dtype=F64).uniform_(-1.0, 1.0, generator=g)
+    z = torch.empty(m, 1, dtype=F64).uniform_(1.0, 4.0, generator=g)
+    return torch.cat([xy * z, z], dim=-1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_weighted_sim3_recovers_an_exact_similarity(seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    s, R, t = _random_sim3(g)
+    src = _points(g, 40)
+    dst = s * src @ R.T + t
+    weight = torch.rand(40, generator=g, dtype=F64) + 0.1
+    s_hat, R_hat, t_hat = weighted_sim3(src, dst, weight, eps=0.0)
+    assert math.isclose(float(s_hat), s, rel_tol=1e-6)
+    assert float(geodesic_angle_rad(R_hat, R)) < 1e-6 and torch.allclose(t_hat, t, atol=1e-6)
+
+
+def test_robust_fit_ignores_outliers_that_a_plain_fit_does_not() -> None:
+    g = torch.Generator().manual_seed(0)
+    s, R, t = _random_sim3(g)
+    src = _points(g, 100)
+    dst = s * src @ R.T + t
+    dst[:20] += torch.randn(20, 3, generator=g, dtype=F64) * 2.0  # 20 % gross outliers
+    weight = torch.ones(100, dtype=F64)
+    _, R_plain, _ = weighted_sim3(src, dst, weight)
+    _, R_robust, _, w = robust_pair_sim3(src, dst, weight, iterations=5)
+    assert float(geodesic_angle_rad(R_robust, R)) < 0.1 * float(geodesic_angle_rad(R_plain, R))
+    assert float(w[:20].mean()) < 0.2 * float(w[20:].mean())
+
+
+def test_zero_weights_give_finite_values_and_gradients() -> None:
+    g = torch.Generator().manual_seed(1)
+    src = _points(g, 30).requires_grad_(True)
+    dst = _points(g, 30)
+    s, R, t = weighted_sim3(src, dst, torch.zeros(30, dtype=F64))
+    (s + R.sum() + t.sum()).backward()
+    assert torch.isfinite(torch.stack([s, R.sum(), t.sum()])).all() and torch.isfinite(src.grad).all()
+
+
+def test_reprojection_refinement_converges_to_the_true_pose() -> None:
+    g = torch.Generator().manual_seed(2)
+    _, R, t = _random_sim3(g)
+    R = axis_angle_to_rotmat(torch.tensor([0.05, -0.2, 0.03], dtype=F64))
+    t = torch.tensor([0.3, -0.1, 0.2], dtype=F64)
+    src = _points(g, 80)
+    K = torch.tensor([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]], dtype=F64)
+    P = src @ R.T + t
+    uv = (P @ K.T)[:, :2] / P[:, 2:]
+    R0 = axis_angle_to_rotmat(torch.tensor([0.02, 0.03, -0.02], dtype=F64)) @ R
+    R_hat, t_hat, w = refine_pair_reprojection(src, uv, K, R0, t + 0.05, torch.ones(80, dtype=F64), iterations=8)
+    assert float(geodesic_angle_rad(R_hat, R)) < 1e-6 and torch.allclose(t_hat, t, atol=1e-6)
+    assert float(w.min()) > 0.99  # no residual left, so nothing is downweighted
+
+
+def test_chain_composes_pair_fits_along_the_best_overlap() -> None:
+    # views 0 - 1 - 2 on a line: 2 overlaps 1 strongly and 0 not at all, so it is placed through 1
+    g = torch.Generator().manual_seed(3)
+    gt = torch.eye(4, dtype=F64).repeat(3, 1, 1)
+    for k in (1, 2):
+        gt[k, :3, :3] = axis_angle_to_rotmat(torch.randn(3, generator=g, dtype=F64) * 0.3)
+        gt[k, :3, 3] = torch.randn(3, generator=g, dtype=F64)
+    depth_scale = torch.tensor([1.0, 1.7, 0.6], dtype=F64)  # each view's raw depth unit
+    n = 3
+    scale = torch.ones(1, n, n, dtype=F64)
+    R = torch.eye(3, dtype=F64).repeat(1, n, n, 1, 1)
+    t = torch.zeros(1, n, n, 3, dtype=F64)
+    for a in range(n):
+        for b in range(n):
+            rel = gt[a] @ invert_pose(gt[b])  # cam_a_from_cam_b in world units
+            scale[0, a, b] = depth_scale[a] / depth_scale[b]
+            R[0, a, b] = rel[:3, :3]
+            t[0, a, b] = rel[:3, 3] * depth_scale[b]  # in b's raw unit
+    t[0, 2, 0] += 10.0  # a wrong direct fit that the tree must not use
+    weight = torch.tensor([[[0.0, 50.0, 1.0], [50.0, 0.0, 60.0], [1.0, 60.0, 0.0]]], dtype=F64)
+    T, view_scale, parent = chain_poses(scale, R, t, weight)
+    assert parent.tolist() == [[-1, 0, 1]]
+    assert torch.allclose(T[0], gt, atol=1e-9) and torch.allclose(view_scale[0], depth_scale, atol=1e-12)
+
+
+def test_soft_correspondences_are_sub_cell_and_mutual() -> None:
+    rc, uv = _cell_grid(3, 4, 8, dtype=torch.float32, device=torch.device("cpu"))
+    assert uv[0].tolist() == [3.5, 3.5] and uv[5].tolist() == [11.5, 11.5]
+    p = 12
+    logits = torch.full((1, 2, 2, p, p), -30.0)
+    for q in range(p):  # view 0 cell q matches view 1 cell q, and back; cell 5 splits with cell 6
+        logits[0, 0, 1, q, q] = logits[0, 1, 0, q, q] = 10.0
+    logits[0, 0, 1, 5, 6] = 10.0
+    logits[0, 1, 0, 3, 3] = -30.0
+    logits[0, 1, 0, 3, 11] = 10.0  # view 1 cell 3 points far away: not mutual for view 0 cell 3
+    m_uv, weight = soft_correspondences(logits, rc, uv)
+    assert torch.allclose(m_uv[0, 0, 1, 5], (uv[5] + uv[6]) / 2, atol=1e-4)  # between the two cells
+    assert torch.allclose(m_uv[0, 0, 1, 2], uv[2], atol=1e-4)
+    assert float(weight[0, 0, 1, 3]) == 0.0 and float(weight[0, 0, 1, 2]) > 0.99
+
+
+def test_model_cameras_come_from_the_solver() -> None:
+    # the same image twice: the cells of view 1 match view 0 at (nearly) their own place, so the
+    # solved pose is close to the identity even with random weights (only view 0's own tokens and
+    # the sub-cell soft matches differ), while a regression head would output anything
+    torch.manual_seed(0)
+    model = SGTiny(SGTinyConfig.preset("micro")).eval()
+    image = torch.rand(1, 1, 3, 96, 128)
+    with torch.no_grad():
+        pred = model(image.expand(1, 2, 3, 96, 128))
+    T = pred.cam_from_world[0, 1].double()
+    assert math.degrees(float(geodesic_angle_rad(T[:3, :3], torch.eye(3, dtype=F64)))) < 1.0
+    assert float(T[:3, 3].norm()) < 0.02
+    assert float(pred.match_weight[0, 1, 0].mean()) > 0.2 and float(pred.match_weight[0, 0, 0].max()) == 0.0
