@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from selfgeom.errors import ConfigError, ShapeError
-from selfgeom.geometry.camera import intrinsics_from_params
+from selfgeom.geometry.camera import intrinsics_from_params, unproject_pixels
 from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3
 from selfgeom.schemas.config import StageConfig
 
@@ -398,10 +398,7 @@ class SGTiny(nn.Module):
                 .exp()
                 .to(f64)
             )
-            uv64 = uv.to(f64)
-            x = (uv64[..., 0] - K_view[..., 0, 2, None]) / K_view[..., 0, 0, None]
-            y = (uv64[..., 1] - K_view[..., 1, 2, None]) / K_view[..., 1, 1, None]
-            return torch.stack([x * z, y * z, z], dim=-1)
+            return unproject_pixels(uv.to(f64), z, K_view)
 
         own = lift(cell_uv.expand(b, n, p, 2), log_depth, K)  # (B, N, P, 3)
         # the matches of view i's cells in view j, grouped by j to sample j's depth
