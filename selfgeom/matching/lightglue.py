@@ -41,7 +41,6 @@ SIFT inputs follow kornia's convention for the ``sift`` weights (trained on COLM
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -62,6 +61,7 @@ from selfgeom.matching.base import (
     to_original_px,
 )
 from selfgeom.matching.sift import detect_sift
+from selfgeom.models.loading import file_sha256
 
 logger = logging.getLogger(__name__)
 
@@ -123,14 +123,6 @@ def find_weight_files(features: FeatureType, weights_dir: str | Path | None) -> 
             "($TORCH_HOME/hub/checkpoints); an original cvg 'disk_lightglue.pth' may keep its name",
         )
     return found
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _load_checkpoint(path: Path) -> dict[str, torch.Tensor]:
@@ -287,7 +279,7 @@ class LightGlueMatcher(Matcher):
         self.weight_ids = (
             {"random_init": f"seed={seed}"}
             if files is None
-            else {role: f"{path.name}:{_sha256(path)[:16]}" for role, path in files.items()}
+            else {role: f"{path.name}:{file_sha256(path)[:16]}" for role, path in files.items()}
         )
         self.lightglue.to(self.device).eval()
         if self.extractor is not None:

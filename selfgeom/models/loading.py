@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import logging
 import pickle
@@ -34,6 +35,7 @@ __all__ = [
     "LoadReport",
     "build_network",
     "check_weights_choice",
+    "file_sha256",
     "load_state_dict_strict",
     "meta_device_init",
     "read_checkpoint",
@@ -70,6 +72,15 @@ class LoadReport:
     loaded: int
     allowed_missing: tuple[str, ...]
     ignored_unexpected: tuple[str, ...]
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks (weights files can be GBs)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def sniff_format(path: Path) -> str:

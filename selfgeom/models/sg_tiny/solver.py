@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import torch
 
+from selfgeom.geometry.sim3 import apply_sim3_to_points
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, skew
 
 __all__ = ["chain_poses", "refine_pair_reprojection", "robust_pair_sim3", "weighted_sim3"]
@@ -80,8 +81,7 @@ def robust_pair_sim3(
     s, R, t = weighted_sim3(src, dst, weight)
     w = weight
     for _ in range(iterations):
-        fit = s[..., None, None] * (src @ R.transpose(-1, -2)) + t[..., None, :]
-        r = (dst - fit).norm(dim=-1) / dst[..., 2].abs().clamp_min(1e-6)
+        r = (dst - apply_sim3_to_points(src, s, R, t)).norm(dim=-1) / dst[..., 2].abs().clamp_min(1e-6)
         w = weight / (1.0 + (r / sigma) ** 2)
         s, R, t = weighted_sim3(src, dst, w)
     return s, R, t, w

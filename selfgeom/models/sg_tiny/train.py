@@ -36,7 +36,6 @@ Validation (checkpoint selection) uses ``VAL_SEEDS``; the model card's held-out 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -58,6 +57,7 @@ from selfgeom.eval.pose import evaluate_poses, mean_over_scenes
 from selfgeom.eval.scene import GroundTruthScene, PredictedScene, evaluate_scene
 from selfgeom.geometry.camera import invert_pose
 from selfgeom.models.base import resolve_target_modules
+from selfgeom.models.loading import file_sha256, read_checkpoint
 from selfgeom.models.sg_tiny.adapter import SGTinyAdapter, save_weights
 from selfgeom.models.sg_tiny.data import (
     FOV_RANGE_DEG,
@@ -453,18 +453,18 @@ def _warm_pool(seeds: list[int], pool_dir: str, width: int, height: int, n_views
 # --------------------------------------------------------------------------------------- training
 
 
-def _warm_start(model: SGTiny, path: Path) -> None:
-    """Load the tensors of ``path`` whose name and shape fit ``model`` (see ``init_from``)."""
-    if not path.is_file():
-        raise BadInputError(
-            "sg-tiny init_from weights not found",
-            path=path,
-            fix="pass an existing sg-tiny safetensors file, or init_from='' to train from scratch",
-        )
-    given = load_file(str(path))
+def _fitting_tensors(model: SGTiny, path: Path) -> dict[str, torch.Tensor]:
+    """The tensors of the safetensors file ``path`` whose name and shape fit ``model`` (``init_from``)."""
+    given = read_checkpoint(path, require_safetensors=True).state_dict
     own = model.state_dict()
-    fits = {k: v for k, v in given.items() if k in own and own[k].shape == v.shape}
+    return {k: v for k, v in given.items() if k in own and own[k].shape == v.shape}
+
+
+def _warm_start(model: SGTiny, path: Path) -> None:
+    """Load :func:`_fitting_tensors` into ``model``; the rest keeps its fresh initialisation."""
+    fits = _fitting_tensors(model, path)
     model.load_state_dict(fits, strict=False)
+    own = model.state_dict()
     logger.info(
         "sg-tiny warm start from %s: %d of %d tensors loaded, fresh: %s",
         path,
@@ -690,14 +690,12 @@ def _init_record(cfg: TrainTinyConfig) -> dict[str, Any] | None:
     if not cfg.init_from:
         return None
     path = Path(cfg.init_from)
-    given = load_file(str(path))
-    own = SGTiny(cfg.model).state_dict()
-    loaded = sum(1 for k, v in given.items() if k in own and own[k].shape == v.shape)
+    model = SGTiny(cfg.model)
     return {
         "file": path.name,
-        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-        "loaded": loaded,
-        "total": len(own),
+        "sha256": file_sha256(path),
+        "loaded": len(_fitting_tensors(model, path)),
+        "total": len(model.state_dict()),
     }
 
 
@@ -707,6 +705,7 @@ def _fmt(value: Any) -> str:
 
 def _markdown(card: dict[str, Any]) -> str:
     tr, syn, base = card["training"], card["heldout_synthetic"], card["heldout_synthetic_random_init"]
+    wide = card["heldout_synthetic_wide"]
     lines = [
         "# sg-tiny model card",
         "",
@@ -755,18 +754,13 @@ def _markdown(card: dict[str, Any]) -> str:
         "|---|" + "---|" * len(_CARD_METRICS),
         "| sg-tiny | " + " | ".join(_fmt(syn["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
         "| random init | " + " | ".join(_fmt(base["mean"].get(k, "n/a")) for k in _CARD_METRICS) + " |",
-        *(
-            [
-                f"| sg-tiny, view stride {card['heldout_synthetic_wide']['stride']} | "
-                + " | ".join(_fmt(card["heldout_synthetic_wide"]["mean"].get(k, "n/a")) for k in _CARD_METRICS)
-                + " |"
-            ]
-            if "heldout_synthetic_wide" in card
-            else []
-        ),
+        f"| sg-tiny, view stride {wide['stride']} | "
+        + " | ".join(_fmt(wide["mean"].get(k, "n/a")) for k in _CARD_METRICS)
+        + " |",
         "",
-        "The view-stride row takes every second trajectory view of the same scenes (about twice the",
-        "baseline and rotation between neighbours, as in the 12-view benchmark scenes and the sample scene).",
+        f"The view-stride row takes trajectory views 0, s, 2s, ... (s = {wide['stride']}) of the same scenes;",
+        "s = 2 gives about twice the baseline and rotation between neighbours, as in the 12-view",
+        "benchmark scenes and the sample scene.",
         "",
         "`abs_rel` is scaled by the Sim(3) of the pose alignment (DA3 protocol); `abs_rel_median_scaled`",
         "uses one median scale per view. Per-scene values are in `model_card.json`.",
