@@ -26,6 +26,7 @@ from selfgeom.stages.adapt import HISTORY_SCHEMA
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import LOOP_COLUMNS, FileCheckpoint, predict_all_views, run_tta
 from selfgeom.tta.objectives import MatchPair, SelfGeometry, TTAScene
+from tests.tta.crash import CheckpointCrash, crashing_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -193,19 +194,8 @@ def test_guard_split_never_trains_on_holdout(synth) -> None:
 def test_in_process_resume_equals_uninterrupted(synth, tmp_path, monkeypatch) -> None:
     full, _ = _run(synth, _config())
 
-    class Crash(RuntimeError):
-        pass
-
-    ckpt = FileCheckpoint(tmp_path)
-    real_save = ckpt.save
-
-    def save_then_crash(state):
-        real_save(state)
-        raise Crash
-
-    monkeypatch.setattr(ckpt, "save", save_then_crash)
-    with pytest.raises(Crash):
-        _run(synth, _config(), checkpoint=ckpt)
+    with pytest.raises(CheckpointCrash):
+        _run(synth, _config(), checkpoint=crashing_checkpoint(tmp_path, monkeypatch))
     assert (tmp_path / "checkpoint.json").is_file() and len(list(tmp_path.glob("checkpoint-*.safetensors"))) == 1
     resumed, _ = _run(synth, _config(), checkpoint=FileCheckpoint(tmp_path))
     _same_rows(full.history, resumed.history)

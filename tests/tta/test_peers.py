@@ -41,6 +41,7 @@ from selfgeom.tta.peers.free_geometry import (
     sample_views,
 )
 from selfgeom.tta.peers.tco import TCO, depth_prior, intrinsics_prior, pose_priors, tco_photometric
+from tests.tta.crash import CheckpointCrash, crashing_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -290,19 +291,8 @@ def test_runs_are_deterministic(synth, kind):
 def test_resume_after_a_crash_equals_the_uninterrupted_run(synth, kind, tmp_path, monkeypatch):
     full, _ = _run(synth, kind, 4)
 
-    class Crash(RuntimeError):
-        pass
-
-    ckpt = FileCheckpoint(tmp_path)
-    real_save = ckpt.save
-
-    def save_then_crash(state):
-        real_save(state)
-        raise Crash
-
-    monkeypatch.setattr(ckpt, "save", save_then_crash)
-    with pytest.raises(Crash):
-        _run(synth, kind, 4, checkpoint=ckpt)
+    with pytest.raises(CheckpointCrash):
+        _run(synth, kind, 4, checkpoint=crashing_checkpoint(tmp_path, monkeypatch))
     resumed, _ = _run(synth, kind, 4, checkpoint=FileCheckpoint(tmp_path))
     assert _plain(full.history) == _plain(resumed.history)
     assert all(torch.equal(full.lora_state[k], resumed.lora_state[k]) for k in full.lora_state)
