@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from selfgeom.geometry.camera import invert_pose
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, geodesic_angle_rad
-from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, _cell_grid, soft_correspondences
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid, soft_correspondences
 from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3, weighted_sim3
 
 F64 = torch.float64
@@ -106,8 +106,8 @@ def test_chain_composes_pair_fits_along_the_best_overlap() -> None:
 
 
 def test_soft_correspondences_are_sub_cell_and_mutual() -> None:
-    rc, uv = _cell_grid(3, 4, 8, dtype=torch.float32, device=torch.device("cpu"))
-    assert uv[0].tolist() == [3.5, 3.5] and uv[5].tolist() == [11.5, 11.5]
+    rc, uv = cell_grid(3, 4, 8, dtype=torch.float32, device=torch.device("cpu"))
+    assert uv[0].tolist() == [4.0, 4.0] and uv[5].tolist() == [12.0, 12.0]
     p = 12
     logits = torch.full((1, 2, 2, p, p), -30.0)
     for q in range(p):  # view 0 cell q matches view 1 cell q, and back; cell 5 splits with cell 6

@@ -31,6 +31,7 @@ from selfgeom.datasets.synthetic import GENERATOR_VERSION, SyntheticSceneConfig,
 from selfgeom.errors import ArtifactError, ConfigError
 from selfgeom.geometry.camera import invert_pose
 from selfgeom.geometry.epipolar import reproject_pixels
+from selfgeom.models.sg_tiny.model import cell_grid
 
 logger = logging.getLogger(__name__)
 
@@ -182,7 +183,7 @@ def pair_cell_labels(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """GT correspondences between every ordered pair of views on a grid of ``cell``-pixel cells.
 
-    The pixel ``(cell * c + cell / 2, cell * r + cell / 2)`` of each cell stands for it.
+    Each cell stands for its representative pixel (:func:`~.model.cell_grid`).
 
     Args:
         depth: ``(N, H, W)`` z-depth (0 = invalid), any unit consistent with ``cam_from_world``.
@@ -196,10 +197,10 @@ def pair_cell_labels(
     """
     n, h, w = depth.shape
     gh, gw = h // cell, w // cell
-    vv, uu = torch.meshgrid(torch.arange(gh) * cell + cell // 2, torch.arange(gw) * cell + cell // 2, indexing="ij")
-    vv, uu = vv.reshape(-1), uu.reshape(-1)
+    _, cell_uv = cell_grid(gh, gw, cell, dtype=torch.int64, device=depth.device)
+    uu, vv = cell_uv.unbind(-1)
     p = vv.numel()
-    uv = torch.stack([uu, vv], -1).to(torch.float64).expand(n, n, p, 2)
+    uv = cell_uv.to(torch.float64).expand(n, n, p, 2)
     z = depth[:, vv, uu].to(torch.float64)[:, None].expand(n, n, p)
     T = cam_from_world.to(torch.float64)
     K64 = K.to(torch.float64).expand(n, n, 3, 3)

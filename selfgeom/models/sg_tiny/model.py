@@ -55,7 +55,15 @@ from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["QKV_TARGET_REGEX", "SGTiny", "SGTinyConfig", "SGTinyPrediction", "intrinsics_from_focal"]
+__all__ = [
+    "QKV_TARGET_REGEX",
+    "SGTiny",
+    "SGTinyConfig",
+    "SGTinyPrediction",
+    "cell_grid",
+    "intrinsics_from_focal",
+    "soft_correspondences",
+]
 
 QKV_TARGET_REGEX = r"^(frame_blocks|global_blocks)\.\d+\.attn\.qkv$"
 """Anchored regex of the fused attention QKV linears over ``SGTiny.named_modules()``."""
@@ -208,14 +216,19 @@ def sincos_position_codes(
     return codes.to(dtype=dtype, device=device)
 
 
-def _cell_grid(
+def cell_grid(
     gh: int, gw: int, cell: int, *, dtype: torch.dtype, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(P, 2)`` integer ``(row, col)`` and ``(P, 2)`` centre-origin pixel centres ``(u, v)`` of a
-    ``gh x gw`` grid of ``cell``-pixel cells, row-major."""
+    """``(P, 2)`` integer ``(row, col)`` and ``(P, 2)`` representative pixels ``(u, v)`` of a
+    ``gh x gw`` grid of ``cell``-pixel cells, row-major.
+
+    A cell stands for its pixel ``(cell * col + cell // 2, cell * row + cell // 2)``: an integer
+    pixel, so the GT depth and correspondences of training (:func:`~.data.pair_cell_labels`)
+    refer to exactly the point the solver lifts and matches.
+    """
     rows, cols = torch.meshgrid(torch.arange(gh, device=device), torch.arange(gw, device=device), indexing="ij")
     rc = torch.stack([rows.reshape(-1), cols.reshape(-1)], dim=-1)
-    uv = (rc.flip(-1).to(dtype) + 0.5) * cell - 0.5
+    uv = (rc.flip(-1) * cell + cell // 2).to(dtype)
     return rc, uv
 
 
@@ -349,7 +362,7 @@ class SGTiny(nn.Module):
         desc = desc.reshape(b, n, c.match_dim, -1).transpose(-1, -2)  # (B, N, P, M)
         match_logits = self.match_log_scale.exp() * torch.einsum("bipm,bjqm->bijpq", desc, desc)
         cell = c.patch_size // 2
-        cell_rc, cell_uv = _cell_grid(2 * gh, 2 * gw, cell, dtype=desc.dtype, device=desc.device)
+        cell_rc, cell_uv = cell_grid(2 * gh, 2 * gw, cell, dtype=desc.dtype, device=desc.device)
         match_uv, match_weight = soft_correspondences(match_logits, cell_rc, cell_uv)
         eye_n = torch.eye(n, dtype=torch.bool, device=desc.device)
         match_weight = match_weight.masked_fill(eye_n[None, :, :, None], 0.0)
