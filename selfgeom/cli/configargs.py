@@ -19,7 +19,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from selfgeom.errors import ConfigError
 from selfgeom.schemas.config import StageConfig
 
-__all__ = ["add_config_arguments", "config_from_args"]
+__all__ = ["add_config_arguments", "config_from_args", "config_to_args"]
 
 _UNSET = object()
 
@@ -113,3 +113,33 @@ def config_from_args(args: argparse.Namespace, cls: type[StageConfig]) -> StageC
             continue
         _set_nested(overrides, dest, value)
     return cls.from_dict(_merge(data, overrides))
+
+
+def config_to_args(config: StageConfig, base: StageConfig, *, skip: frozenset[str] = frozenset()) -> list[str]:
+    """The options that turn ``base`` into ``config`` (inverse of :func:`config_from_args`).
+
+    Only fields that differ are listed, nested configs as ``--outer.inner``; ``skip`` names
+    top-level fields to leave out (for example paths that do not change a result).
+    """
+    if type(config) is not type(base):
+        raise ConfigError(f"config_to_args: {type(config).__name__} against a {type(base).__name__}")
+    out: list[str] = []
+
+    def walk(cfg: StageConfig, ref: StageConfig, prefix: str) -> None:
+        for f in dataclasses.fields(cfg):
+            if not prefix and f.name in skip:
+                continue
+            value, other = getattr(cfg, f.name), getattr(ref, f.name)
+            if value == other:
+                continue
+            if isinstance(value, StageConfig):
+                walk(value, other, prefix + f.name + ".")
+            elif isinstance(value, bool):
+                out.append(_flag(prefix, f.name) if value else "--no-" + _flag(prefix, f.name)[2:])
+            elif isinstance(value, tuple):
+                out.extend([_flag(prefix, f.name), *(str(v) for v in value)])
+            else:
+                out.extend([_flag(prefix, f.name), "none" if value is None else str(value)])
+
+    walk(config, base, "")
+    return out

@@ -10,7 +10,7 @@ from typing import Literal
 import pytest
 
 from selfgeom.cli import build_parser, main
-from selfgeom.cli.configargs import add_config_arguments, config_from_args
+from selfgeom.cli.configargs import add_config_arguments, config_from_args, config_to_args
 from selfgeom.errors import ConfigError
 from selfgeom.schemas.config import StageConfig
 
@@ -53,6 +53,22 @@ def test_every_field_reaches_the_config() -> None:
 def test_optional_none_and_negated_bool() -> None:
     cfg = parse(["--limit", "none", "--no-flag"])
     assert cfg.limit is None and cfg.flag is False
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        Outer.preset("fast"),
+        Outer(name="x", mode="b", flag=True, sizes=(3, 4, 5), limit=7, inner=Inner(lr=5e-5, steps=3)),
+        Outer(limit=None, inner=Inner(lr=0.25)),
+    ],
+)
+def test_config_to_args_round_trips(cfg: Outer) -> None:
+    base = Outer.preset("fast", flag=True, limit=3)  # every kind of field, a negated bool included
+    assert parse(["--preset", "fast", "--flag", "--limit", "3", *config_to_args(cfg, base)]) == cfg
+    assert config_to_args(cfg, cfg) == []
+    skipped = config_to_args(cfg, base, skip=frozenset({"limit"}))
+    assert "--limit" not in skipped and ("--no-flag" in skipped) == (not cfg.flag)
 
 
 def test_preset_then_overrides() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import math
 from pathlib import Path
 
@@ -31,7 +32,9 @@ from selfgeom.models.sg_tiny.data import (
     pair_cell_labels,
     scene_config,
 )
-from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig
+from selfgeom.cli import build_parser
+from selfgeom.cli.configargs import config_from_args
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid
 from selfgeom.models.sg_tiny.train import CHECKPOINT_FILE, TrainTinyConfig, sg_tiny_losses, train_tiny
 
 REPO = Path(__file__).resolve().parents[2]
@@ -248,6 +251,9 @@ def test_pair_cell_labels(pool_dir: Path) -> None:
         v, u = torch.meshgrid(torch.arange(12) * 8 + 4, torch.arange(16) * 8 + 4, indexing="ij")
         pix = torch.stack([u.reshape(-1), v.reshape(-1)], -1).float()
         assert torch.allclose(uv[i, j][valid], pix[valid], atol=1e-3)
+    # the labels refer to exactly the pixels the model lifts and matches for its cells
+    _, cell_uv = cell_grid(12, 16, 8, dtype=torch.float32, device=torch.device("cpu"))
+    assert torch.equal(cell_uv, pix)
     assert bool((labels.diagonal(dim1=0, dim2=1) == -1).all())  # no view matches itself
     moved = labels[2, 0]
     assert 0 < int((moved >= 0).sum()) < 192 and int(moved.max()) < 192
@@ -328,7 +334,15 @@ def test_shipped_model_card_matches_weights() -> None:
     assert card["n_params"] == sum(p.numel() for p in SGTiny(SGTinyConfig()).parameters())
     assert SGTinyConfig.from_dict(card["architecture"]) == SGTinyConfig()
     trained = TrainTinyConfig.from_dict(card["training"]["config"])
-    assert dataclasses.replace(trained, init_from="") == TrainTinyConfig.preset("full")
+    # the recorded command line rebuilds the training trajectory (the warm start by file name)
+    argv = shlex.split(card["training"]["command"])
+    assert argv[:4] == ["selfgeom", "train-tiny", "--preset", "full"]
+    args = build_parser().parse_args(argv[1:])
+    del args.verbose
+    rebuilt = config_from_args(args, TrainTinyConfig)
+    assert isinstance(rebuilt, TrainTinyConfig)
+    named = dataclasses.replace(trained, init_from=Path(trained.init_from).name) if trained.init_from else trained
+    assert rebuilt.trajectory_key() == named.trajectory_key()
     if trained.init_from:  # a warm start is recorded by its digest (the file itself is not shipped)
         init = card["training"]["init_from"]
         assert init["file"] == Path(trained.init_from).name and len(init["sha256"]) == 64

@@ -52,6 +52,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, safe_open, save_file
 
+from selfgeom.cli.configargs import config_to_args
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.eval.pose import evaluate_poses, mean_over_scenes
 from selfgeom.eval.scene import GroundTruthScene, PredictedScene, evaluate_scene
@@ -678,11 +679,11 @@ def _plot_curves(meta: dict[str, Any], path: Path) -> None:
 
 
 def _train_command(cfg: TrainTinyConfig) -> str:
-    if dataclasses.replace(cfg, init_from="") != TrainTinyConfig.preset("full"):
-        return "train_tiny(config)"
-    if not cfg.init_from:
-        return "selfgeom train-tiny --preset full"
-    return f"selfgeom train-tiny --preset full --init-from {Path(cfg.init_from).name}"
+    """The command line that reproduces ``cfg``'s weights: the ``full`` preset plus the options that
+    change the trajectory (the warm-start file by its name: the card records its sha256)."""
+    named = dataclasses.replace(cfg, init_from=Path(cfg.init_from).name) if cfg.init_from else cfg
+    options = config_to_args(named, TrainTinyConfig.preset("full"), skip=frozenset(_NOT_TRAJECTORY))
+    return " ".join(["selfgeom train-tiny --preset full", *options])
 
 
 def _init_record(cfg: TrainTinyConfig) -> dict[str, Any] | None:
