@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shlex
 import math
@@ -390,6 +391,22 @@ def test_smoke_training_lowers_the_loss_and_writes_a_card(tmp_path: Path, pool_d
         before = sg_tiny_losses(initial(batch.images), batch, cfg)["total"]
         after = sg_tiny_losses(trained(batch.images), batch, cfg)["total"]
     assert float(after) < float(before)
+
+
+def test_warm_start_records_the_file_and_its_lineage(tmp_path: Path, pool_dir: Path) -> None:
+    first = train_tiny(_smoke(tmp_path / "a", pool_dir))
+    cfg = _smoke(tmp_path / "b", pool_dir, init_from=str(first), steps=4, warmup_steps=1)
+    train_tiny(cfg)
+    card = json.loads((tmp_path / "b" / "out" / "model_card.json").read_text(encoding="utf-8"))
+    init = card["training"]["init_from"]
+    assert init["file"] == "sg_tiny.safetensors" and init["loaded"] == init["total"] > 0
+    assert init["sha256"] == hashlib.sha256(first.read_bytes()).hexdigest()
+    # the warm-start file's own recipe, read from its metadata, and this run's command line
+    assert init["trained_with"].startswith("selfgeom train-tiny --preset full ") and init["trained_step"] > 0
+    assert "--init-from" not in init["trained_with"] and "--steps 8" in init["trained_with"]
+    assert "--init-from sg_tiny.safetensors" in card["training"]["command"]
+    assert "--steps 4" in card["training"]["command"] and "--run-dir" not in card["training"]["command"]
+    assert "trained with `selfgeom train-tiny" in (tmp_path / "b" / "out" / "model_card.md").read_text(encoding="utf-8")
 
 
 def _checkpoint_meta(path: Path) -> dict:

@@ -692,12 +692,18 @@ def _init_record(cfg: TrainTinyConfig) -> dict[str, Any] | None:
         return None
     path = Path(cfg.init_from)
     model = SGTiny(cfg.model)
-    return {
+    record: dict[str, Any] = {
         "file": path.name,
         "sha256": file_sha256(path),
         "loaded": len(_fitting_tensors(model, path)),
         "total": len(model.state_dict()),
     }
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata() or {}
+    if "train_config" in metadata:  # sg-tiny weights exported by this trainer: record their lineage
+        record["trained_with"] = _train_command(TrainTinyConfig.from_json(metadata["train_config"]))
+        record["trained_step"] = int(metadata.get("train_step", "0"))
+    return record
 
 
 def _fmt(value: Any) -> str:
@@ -733,6 +739,12 @@ def _markdown(card: dict[str, Any]) -> str:
                 (
                     f"- warm start: `{tr['init_from']['file']}` (sha256 `{tr['init_from']['sha256'][:16]}…`): "
                     f"{tr['init_from']['loaded']} of {tr['init_from']['total']} tensors loaded (name and shape fit)"
+                    + (
+                        f"; that file was trained with `{tr['init_from']['trained_with']}`"
+                        f" (step {tr['init_from']['trained_step']})"
+                        if "trained_with" in tr["init_from"]
+                        else ""
+                    )
                 )
             ]
             if tr.get("init_from")
