@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -344,6 +345,22 @@ def test_cli_generate_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[s
 # --------------------------------------------------------------------------- shipped sample and SIFT
 
 
+def _assert_same_json(fresh: object, shipped: object, where: str = "manifest") -> None:
+    if isinstance(fresh, float) or isinstance(shipped, float):
+        assert isinstance(fresh, int | float) and isinstance(shipped, int | float), where
+        assert math.isclose(fresh, shipped, rel_tol=1e-12, abs_tol=1e-12), (where, fresh, shipped)
+    elif isinstance(fresh, dict):
+        assert isinstance(shipped, dict) and fresh.keys() == shipped.keys(), where
+        for k in fresh:
+            _assert_same_json(fresh[k], shipped[k], f"{where}.{k}")
+    elif isinstance(fresh, list):
+        assert isinstance(shipped, list) and len(fresh) == len(shipped), where
+        for i, (x, y) in enumerate(zip(fresh, shipped, strict=True)):
+            _assert_same_json(x, y, f"{where}[{i}]")
+    else:
+        assert fresh == shipped, (where, fresh, shipped)
+
+
 def test_shipped_sample_is_current_and_small(sample_dir: Path) -> None:
     if not SAMPLE.is_dir():
         pytest.fail("data/sample_scene is missing: run `python -m selfgeom.datasets.synthetic sample`")
@@ -354,7 +371,11 @@ def test_shipped_sample_is_current_and_small(sample_dir: Path) -> None:
         sorted(p.relative_to(SAMPLE) for p in SAMPLE.rglob("*") if p.is_file()),
     )
     assert fresh == shipped
-    assert (sample_dir / "manifest.json").read_text() == (SAMPLE / "manifest.json").read_text()
+    # the poses are products of float64 matrices: the last bit depends on the CPU's BLAS kernels
+    # (seen between an Intel and an AMD machine), so numbers compare to 1e-12, everything else exactly
+    _assert_same_json(
+        json.loads((sample_dir / "manifest.json").read_text()), json.loads((SAMPLE / "manifest.json").read_text())
+    )
     for rel in fresh:
         if rel.suffix == ".png":  # compare pixels: PNG bytes depend on the zlib build
             assert np.array_equal(np.array(Image.open(sample_dir / rel)), np.array(Image.open(SAMPLE / rel))), rel
