@@ -115,7 +115,17 @@ def machine_record() -> dict[str, Any]:
         "cuda": list(env.gpus) if env.cuda_available else None,
         "packages": env.packages,
         "git": _git(),
+        "sg_tiny_weights_sha256": sg_tiny_weights_sha256(),
     }
+
+
+def sg_tiny_weights_sha256() -> str | None:
+    """Digest of the shipped sg-tiny weights (None when missing): which model the numbers are of."""
+    from selfgeom.models.loading import file_sha256
+    from selfgeom.models.sg_tiny.adapter import default_weights_path
+
+    path = default_weights_path()
+    return file_sha256(path) if path.is_file() else None
 
 
 def now_utc() -> str:

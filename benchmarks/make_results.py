@@ -11,8 +11,10 @@ Usage: ``python benchmarks/make_results.py [--results DIR] [--out FILE]``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import subprocess
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -49,6 +51,36 @@ def _machine_line(d: Mapping[str, Any]) -> str:
         f"git {str((m.get('git') or {}).get('commit') or m.get('git_head') or '?')[:10]}",
     ]
     return "; ".join(p for p in parts if p)
+
+
+def _weights_digest(d: Mapping[str, Any]) -> str | None:
+    """The sg-tiny weights a result was measured with: recorded, or (older results) those of the
+    recorded commit."""
+    m = d.get("machine") or {}
+    if m.get("sg_tiny_weights_sha256"):
+        return str(m["sg_tiny_weights_sha256"])
+    commit = (m.get("git") or {}).get("commit")
+    if not commit:
+        return None
+    try:
+        blob = subprocess.run(
+            ["git", "show", f"{commit}:data/sg_tiny/sg_tiny.safetensors"], cwd=C.REPO, capture_output=True, timeout=30
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return hashlib.sha256(blob.stdout).hexdigest() if blob.returncode == 0 else None
+
+
+def stale_note(d: Mapping[str, Any], shipped: str | None) -> list[str]:
+    """A warning when a result was measured with other sg-tiny weights than the shipped ones."""
+    digest = _weights_digest(d)
+    if shipped is None or digest is None or digest == shipped:
+        return []
+    return [
+        f"**Stale:** measured with other sg-tiny weights (sha256 `{digest[:12]}`) than the shipped ones "
+        f"(`{shipped[:12]}`); rerun this benchmark for the current model.",
+        "",
+    ]
 
 
 def _versions(data: Mapping[str, Mapping[str, Any]]) -> str:
@@ -522,9 +554,11 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         ("bench_tta_cost", cost_section),
         ("bench_pipeline", pipeline_section),
     )
+    shipped = C.sg_tiny_weights_sha256()
     for name, fn in sections:
         if name in data:
-            lines += fn(data[name])
+            section = fn(data[name])
+            lines += section[:2] + stale_note(data[name], shipped) + section[2:]
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
     lines += gpu_section(data.get("bench_gpu_adapt"))

@@ -151,11 +151,12 @@ def test_make_results_renders_every_section(
         "suites": {"synthetic": {"scenes": [quality["scene"]], "summary": quality["summary"]}},
         "da3_small_timing": None,
     }
+    assert machine["sg_tiny_weights_sha256"] == C.sg_tiny_weights_sha256() is not None
     a = {
         "benchmark": "bench_ablations",
         "seeds": [TINY["seed"]],
         "wall_s": 1.0,
-        "machine": machine,
+        "machine": {**machine, "sg_tiny_weights_sha256": "0" * 64},  # measured with other weights
         "config": {"iterations": 1, "preset_iterations": 50, "eval_modes": list(C.FAST_MODES)},
         "paper_reference": "VGGT on ETH3D",
         "paper_columns": [k for k, _ in bench_ablations.PAPER_COLUMNS],
@@ -192,3 +193,6 @@ def test_make_results_renders_every_section(
     ):
         assert heading in text, heading
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
+    # only the section measured with other weights says so, right under its heading
+    assert text.count("**Stale:**") == 1
+    assert text.split("## Ablations (bench_ablations)\n\n", 1)[1].startswith("**Stale:** measured with other sg-tiny")
