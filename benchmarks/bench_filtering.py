@@ -41,7 +41,8 @@ reprojection error (MVC), floors ``min_px`` 1 / 2 px. The ablation rows use
 ``FilterConfig.preset(...)``, i.e. the current defaults; the sweep runs EC+MVC with one ``k`` for
 both filters (and the full ``k_ec x k_mvc`` grid, in the JSON). The chosen ``k`` maximises, on the
 ``all`` set, the mean pooled F1 of the two noisy-GT sources: sg-tiny's cameras are too far off
-(held-out AUC@30 0.08 on its own protocol, 0.015 on these wider-baseline scenes) to rank
+(when the choice was made: the first release, held-out AUC@30 0.08 on its own protocol, 0.015 on
+these wider-baseline scenes; the JSON's ``sg_tiny_quality_mean`` has the run's figure) to rank
 thresholds, and exact GT is not what the filter ever gets (its F1 hardly depends on ``k``: the px
 floors decide).
 
