@@ -750,7 +750,15 @@ def _markdown(card: dict[str, Any]) -> str:
             if tr.get("init_from")
             else []
         ),
-        f"- steps: {tr['steps_done']} of {tr['steps']} (best validation checkpoint: step {tr['best_step']})",
+        (
+            f"- steps: {tr['steps_done']} of {tr['steps']} (best validation checkpoint: step {tr['best_step']})"
+            + (
+                "; stopped before the end of its learning-rate schedule (rerunning the command in the same"
+                " run directory resumes it)"
+                if tr["steps_done"] < tr["steps"]
+                else ""
+            )
+        ),
         (
             f"- wall time: {tr['wall_s'] / 60:.1f} min of training on {tr['threads']} CPU thread(s)"
             f" (+{tr['card_s']:.0f} s model card)"
