@@ -2,17 +2,18 @@
 shipped sg-tiny on the shipped synthetic sample scene (data/sample_scene: 12 views of an indoor
 orbit at 192x144, exact GT), ``sg-tiny`` TTA preset, then GT evaluation.
 
-What this asserts, and why (numbers measured with the weights shipped on 2026-12-14, the
-second release: cameras solved from learned matches):
+What this asserts, and why (numbers measured with the weights shipped on 2026-12-21, the
+third release, on this project's AMD EPYC CI-kind machine):
 
-- the method improves the model against GT: with the guard off, pose AUC@30 0.061 -> 0.299,
-  median relative rotation error 39 -> 15 deg, depth AbsRel (Sim(3)-aligned, DA3 protocol)
-  0.479 -> 0.379. AUC@3 is 0 before and after. The bounds: AUC@30 at least doubled, AbsRel at
-  most 0.85x the baseline's; the repeated view subsets' EC falls (7.9 -> 1.9 px);
-- the no-regression guard is wired in: it compares held-out pairs and, when it rejects (as it does
-  here: held-out median EC 4.53 -> 5.86 px while MVC 11.51 -> 11.34 px, on raw matches that are
-  mostly outliers at this 360-degree orbit's wide baselines), the written predictions are the
-  baseline's, bit for bit;
+- the method improves the model against GT: with the guard off, pose AUC@30 0.160 -> 0.333,
+  median relative rotation error 28 -> 16 deg, depth AbsRel (Sim(3)-aligned, DA3 protocol)
+  0.401 -> 0.331. AUC@3 is 0 before and after. The bounds: AUC@30 at least 1.5x, AbsRel at
+  most 0.9x the baseline's, with room for the last-bit differences between CPUs that the
+  adaptation amplifies (the second release: 4.9x on an Intel machine, 1.4x on this one after the
+  half-pixel cell fix); the repeated view subsets' EC falls (9.7 -> 2.4 px);
+- the no-regression guard is wired in: it compares held-out pairs (here it accepts: held-out
+  median MVC 4.42 -> 2.69 px, EC 1.58 -> 0.93 px) and the written predictions are bit for bit
+  those of its choice (the adapted or, when it rejects, the baseline's);
 - breaking the method is caught: with a zero objective every gradient is 0, LoRA's B stays 0, the
   adapted model *is* the baseline (tests/tta/test_loop.py shows zero-B LoRA reproduces it bit for
   bit), so the iterations that repeat a view subset repeat its EC exactly and every GT bound fails.
@@ -46,10 +47,10 @@ from selfgeom.stages.select_views import SelectViewsConfig, run_select_views
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-ABS_REL_RATIO = 0.85
-"""Adapted AbsRel must be at most this share of the baseline's (measured 0.379 / 0.479 = 0.79)."""
-AUC30_GAIN = 2.0
-"""Adapted AUC@30 must be at least this multiple of the baseline's (measured 0.299 / 0.061 = 4.9)."""
+ABS_REL_RATIO = 0.9
+"""Adapted AbsRel must be at most this share of the baseline's (measured 0.331 / 0.401 = 0.83)."""
+AUC30_GAIN = 1.5
+"""Adapted AUC@30 must be at least this multiple of the baseline's (measured 0.333 / 0.160 = 2.1)."""
 
 
 def _prepare(root: Path) -> tuple[RunLayout, str]:
