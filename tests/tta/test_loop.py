@@ -270,11 +270,12 @@ def test_chunked_forward_is_exact_for_a_set_independent_model(synth) -> None:
 def test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views() -> None:
     """sg-tiny solves its cameras over a spanning tree of the views it is given, so a chunk
     ``[0] + group`` can only place its views through view 0 and each other. Measured with the
-    shipped weights on the first 5 views of a 24-view orbit (one forward: AUC@30 0.59): with
-    chunks of 3 the first chunk ``[0, 1, 2]`` agrees with one forward within 1.4 deg and 0.1 % in
-    depth, while the views of later chunks, cut off from their neighbours, are off by ~63 deg and
-    the AUC@30 falls to 0.21 (chunks of 2: 0.06). The bounds are about 2x those; the default
-    ``chunk_size`` (64) keeps every benchmark and demo scene in one forward."""
+    shipped weights (third release) on the first 5 views of a 24-view orbit (one forward: AUC@30
+    0.58): with chunks of 3 the first chunk ``[0, 1, 2]`` agrees with one forward within 0.7 deg
+    and 1.2 % in depth, while the views of later chunks, cut off from their neighbours, are off by
+    ~13 deg and the AUC@30 falls to 0.47 (chunks of 2: 0.12). The bounds are about 2x those (the
+    second release: 1.4 deg, 0.1 %); the default ``chunk_size`` (64) keeps every benchmark and demo
+    scene in one forward."""
     cfg = SyntheticSceneConfig(trajectory="orbit", n_views=24, width=128, height=96, seed=200010, n_objects=6)
     scene = generate_scene(cfg)
     adapter = get_adapter("sg-tiny")
@@ -290,7 +291,7 @@ def test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views() -> No
     )
     ratio = (part.depth / full.depth).flatten(1).median(dim=1).values
     assert float(rot[:3].max()) < 3.0, rot
-    assert float((ratio[:3] - 1).abs().max()) < 0.01, ratio
+    assert float((ratio[:3] - 1).abs().max()) < 0.025, ratio
     for chunk in (2, 3):
         chunked = predict_all_views(adapter, inputs, chunk_size=chunk)
         assert evaluate_poses(chunked.cam_from_world.double().numpy(), gt).auc["auc30"] < auc_full
