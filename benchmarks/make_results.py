@@ -546,7 +546,14 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         f"Versions: {_versions(data)}.",
         "",
     ]
-    lines += differences_section(data)
+    shipped = C.sg_tiny_weights_sha256()
+    differences = differences_section(data)
+    stale = [name for name, d in sorted(data.items()) if stale_note(d, shipped)]
+    if stale:  # the summary mixes figures of every section: say which ones are of other weights
+        differences.insert(
+            -1, f"- Stale (measured with other sg-tiny weights than the shipped ones): {', '.join(stale)}."
+        )
+    lines += differences
     sections = (
         ("bench_quality", quality_section),
         ("bench_ablations", ablation_section),
@@ -554,7 +561,6 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         ("bench_tta_cost", cost_section),
         ("bench_pipeline", pipeline_section),
     )
-    shipped = C.sg_tiny_weights_sha256()
     for name, fn in sections:
         if name in data:
             section = fn(data[name])

@@ -194,5 +194,5 @@ def test_make_results_renders_every_section(
         assert heading in text, heading
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
     # only the section measured with other weights says so, right under its heading
-    assert text.count("**Stale:**") == 1
+    assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
     assert text.split("## Ablations (bench_ablations)\n\n", 1)[1].startswith("**Stale:** measured with other sg-tiny")
