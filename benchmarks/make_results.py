@@ -547,8 +547,9 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "",
     ]
     shipped = C.sg_tiny_weights_sha256()
+    notes = {name: stale_note(d, shipped) for name, d in data.items()}
     differences = differences_section(data)
-    stale = [name for name, d in sorted(data.items()) if stale_note(d, shipped)]
+    stale = sorted(name for name, note in notes.items() if note)
     if stale:  # the summary mixes figures of every section: say which ones are of other weights
         differences.insert(
             -1, f"- Stale (measured with other sg-tiny weights than the shipped ones): {', '.join(stale)}."
@@ -564,7 +565,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
     for name, fn in sections:
         if name in data:
             section = fn(data[name])
-            lines += section[:2] + stale_note(data[name], shipped) + section[2:]
+            lines += section[:2] + notes[name] + section[2:]
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
     lines += gpu_section(data.get("bench_gpu_adapt"))

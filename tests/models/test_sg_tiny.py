@@ -36,7 +36,7 @@ from selfgeom.models.sg_tiny.data import (
 from selfgeom.cli import build_parser
 from selfgeom.cli.configargs import config_from_args
 from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid
-from selfgeom.models.sg_tiny.train import CHECKPOINT_FILE, TrainTinyConfig, sg_tiny_losses, train_tiny
+from selfgeom.models.sg_tiny.train import CHECKPOINT_FILE, TrainTinyConfig, _init_record, sg_tiny_losses, train_tiny
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE_SCENE = REPO / "data" / "sample_scene"
@@ -407,6 +407,15 @@ def test_warm_start_records_the_file_and_its_lineage(tmp_path: Path, pool_dir: P
     assert "--init-from sg_tiny.safetensors" in card["training"]["command"]
     assert "--steps 4" in card["training"]["command"] and "--run-dir" not in card["training"]["command"]
     assert "trained with `selfgeom train-tiny" in (tmp_path / "b" / "out" / "model_card.md").read_text(encoding="utf-8")
+
+
+def test_warm_start_lineage_of_an_older_trainer_is_kept_verbatim(tmp_path: Path) -> None:
+    # weights whose recorded training config has a field this trainer no longer knows
+    path = tmp_path / "old.safetensors"
+    micro = SGTinyConfig.preset("micro")
+    save_weights(SGTiny(micro), path, extra_metadata={"train_config": '{"gone": 1}', "train_step": "7"})
+    record = _init_record(TrainTinyConfig.preset("smoke", model=micro.to_dict(), init_from=str(path)))
+    assert record is not None and record["trained_with"] == 'train_tiny({"gone": 1})' and record["trained_step"] == 7
 
 
 def _checkpoint_meta(path: Path) -> dict:

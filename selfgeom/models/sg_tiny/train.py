@@ -701,7 +701,10 @@ def _init_record(cfg: TrainTinyConfig) -> dict[str, Any] | None:
     with safe_open(str(path), framework="pt") as f:
         metadata = f.metadata() or {}
     if "train_config" in metadata:  # sg-tiny weights exported by this trainer: record their lineage
-        record["trained_with"] = _train_command(TrainTinyConfig.from_json(metadata["train_config"]))
+        try:
+            record["trained_with"] = _train_command(TrainTinyConfig.from_json(metadata["train_config"]))
+        except ConfigError:  # written by a trainer whose config had other fields: keep it verbatim
+            record["trained_with"] = f"train_tiny({metadata['train_config']})"
         record["trained_step"] = int(metadata.get("train_step", "0"))
     return record
 
