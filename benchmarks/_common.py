@@ -30,6 +30,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CACHE = REPO / ".cache" / "benchmarks"
+SG_TINY_WEIGHTS = REPO / "data" / "sg_tiny" / "sg_tiny.safetensors"
+"""The shipped sg-tiny weights (``selfgeom.models.sg_tiny.adapter.default_weights_path`` in a source checkout)."""
 REAL_ROOT = REPO.parent / "shared" / "data" / "real"
 
 
@@ -122,10 +124,8 @@ def machine_record() -> dict[str, Any]:
 def sg_tiny_weights_sha256() -> str | None:
     """Digest of the shipped sg-tiny weights (None when missing): which model the numbers are of."""
     from selfgeom.models.loading import file_sha256
-    from selfgeom.models.sg_tiny.adapter import default_weights_path
 
-    path = default_weights_path()
-    return file_sha256(path) if path.is_file() else None
+    return file_sha256(SG_TINY_WEIGHTS) if SG_TINY_WEIGHTS.is_file() else None
 
 
 def now_utc() -> str:

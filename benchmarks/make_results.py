@@ -64,7 +64,10 @@ def _weights_digest(d: Mapping[str, Any]) -> str | None:
         return None
     try:
         blob = subprocess.run(
-            ["git", "show", f"{commit}:data/sg_tiny/sg_tiny.safetensors"], cwd=C.REPO, capture_output=True, timeout=30
+            ["git", "show", f"{commit}:{C.SG_TINY_WEIGHTS.relative_to(C.REPO).as_posix()}"],
+            cwd=C.REPO,
+            capture_output=True,
+            timeout=30,
         )
     except (OSError, subprocess.SubprocessError):
         return None

@@ -151,7 +151,8 @@ def test_make_results_renders_every_section(
         "suites": {"synthetic": {"scenes": [quality["scene"]], "summary": quality["summary"]}},
         "da3_small_timing": None,
     }
-    assert machine["sg_tiny_weights_sha256"] == C.sg_tiny_weights_sha256() is not None
+    shipped = C.sg_tiny_weights_sha256()
+    assert shipped is not None and machine["sg_tiny_weights_sha256"] == shipped
     a = {
         "benchmark": "bench_ablations",
         "seeds": [TINY["seed"]],
@@ -195,4 +196,5 @@ def test_make_results_renders_every_section(
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
     # only the section measured with other weights says so, right under its heading
     assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
-    assert text.split("## Ablations (bench_ablations)\n\n", 1)[1].startswith("**Stale:** measured with other sg-tiny")
+    ablations_section = text.split("## Ablations (bench_ablations)\n\n", 1)[1]
+    assert ablations_section.startswith("**Stale:** measured with other sg-tiny")
