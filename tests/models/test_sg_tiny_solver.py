@@ -11,7 +11,13 @@ from hypothesis import strategies as st
 from selfgeom.geometry.camera import invert_pose
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, geodesic_angle_rad
 from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid, soft_correspondences
-from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3, weighted_sim3
+from selfgeom.models.sg_tiny.solver import (
+    chain_poses,
+    refine_pair_reprojection,
+    robust_pair_sim3,
+    symmetrize_pair_fits,
+    weighted_sim3,
+)
 
 F64 = torch.float64
 
@@ -134,3 +140,65 @@ def test_model_cameras_come_from_the_solver() -> None:
     assert math.degrees(float(geodesic_angle_rad(T[:3, :3], torch.eye(3, dtype=F64)))) < 1.0
     assert float(T[:3, 3].norm()) < 0.02
     assert float(pred.match_weight[0, 1, 0].mean()) > 0.2 and float(pred.match_weight[0, 0, 0].max()) == 0.0
+
+
+def _pair_fits(g: torch.Generator, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random (not mutually consistent) fits ``(1, n, n)`` in :func:`chain_poses`' convention."""
+    scale = torch.empty(1, n, n, dtype=F64).uniform_(0.5, 2.0, generator=g)
+    R = axis_angle_to_rotmat(torch.randn(1, n, n, 3, generator=g, dtype=F64) * 0.8)
+    t = torch.randn(1, n, n, 3, generator=g, dtype=F64)
+    return scale, R, t
+
+
+def _inverse_fit(scale: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The fit of ``(b, a)`` implied by each ``(a, b)``, at index ``[a, b]``."""
+    R_inv = R.transpose(-1, -2)
+    return 1.0 / scale, R_inv, -scale[..., None] * (R_inv @ t[..., None])[..., 0]
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_symmetrized_fits_are_mutually_inverse_and_keep_consistent_fits(seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    n = 4
+    scale, R, t = _pair_fits(g, n)
+    support = torch.rand(1, n, n, generator=g, dtype=F64) * 10
+    s2, R2, t2 = symmetrize_pair_fits(scale, R, t, support)
+    s_inv, R_inv, t_inv = _inverse_fit(s2, R2, t2)
+    off = ~torch.eye(n, dtype=torch.bool)
+    # the new (b, a) fit is the exact inverse of the new (a, b) fit; self-fits stay as they were
+    assert torch.allclose(s2.transpose(1, 2)[:, off], s_inv[:, off], atol=1e-9)
+    assert float(geodesic_angle_rad(R2.transpose(1, 2), R_inv)[:, off].max()) < 1e-7
+    assert torch.allclose(t2.transpose(1, 2)[:, off], t_inv[:, off], atol=1e-9)
+    assert torch.equal(s2[:, ~off], scale[:, ~off]) and torch.equal(R2[:, ~off], R[:, ~off])
+    # already consistent fits are left as they are
+    s3, R3, t3 = symmetrize_pair_fits(s2, R2, t2, support)
+    assert torch.allclose(s3, s2, atol=1e-9) and torch.allclose(R3, R2, atol=1e-7) and torch.allclose(t3, t2, atol=1e-9)
+
+
+def test_symmetrized_fit_follows_the_better_supported_direction() -> None:
+    g = torch.Generator().manual_seed(4)
+    scale, R, t = _pair_fits(g, 2)
+    s_inv, R_inv, t_inv = _inverse_fit(scale, R, t)
+    one_sided = torch.tensor([[[0.0, 5.0], [0.0, 0.0]]], dtype=F64)  # only (0, 1) has support
+    s2, R2, t2 = symmetrize_pair_fits(scale, R, t, one_sided)
+    assert torch.allclose(R2[0, 0, 1], R[0, 0, 1], atol=1e-9) and torch.allclose(t2[0, 0, 1], t[0, 0, 1], atol=1e-9)
+    assert torch.allclose(R2[0, 1, 0], R_inv[0, 0, 1], atol=1e-7) and math.isclose(float(s2[0, 1, 0]), float(s_inv[0, 0, 1]))
+    equal = torch.tensor([[[0.0, 5.0], [5.0, 0.0]]], dtype=F64)  # equal support: the geodesic midpoint
+    _, R3, t3 = symmetrize_pair_fits(scale, R, t, equal)
+    reverse_as_ab = R_inv[0, 1, 0]  # (1, 0)'s fit inverted into the (0, 1) direction
+    to_ab = float(geodesic_angle_rad(R3[0, 0, 1], R[0, 0, 1]))
+    to_ba = float(geodesic_angle_rad(R3[0, 0, 1], reverse_as_ab))
+    assert math.isclose(to_ab, to_ba, rel_tol=1e-6) and to_ab > 1e-3
+    assert torch.allclose(t3[0, 0, 1], (t[0, 0, 1] + t_inv[0, 1, 0]) / 2, atol=1e-9)
+
+
+def test_symmetrized_fits_have_finite_gradients_at_identities() -> None:
+    # exactly agreeing fits (zero geodesic step) and identity self-fits on the diagonal
+    n = 3
+    scale = torch.ones(1, n, n, dtype=F64, requires_grad=True)
+    aa = torch.zeros(1, n, n, 3, dtype=F64, requires_grad=True)
+    t = torch.zeros(1, n, n, 3, dtype=F64, requires_grad=True)
+    s2, R2, t2 = symmetrize_pair_fits(scale, axis_angle_to_rotmat(aa), t, torch.ones(1, n, n, dtype=F64))
+    (s2.sum() + R2.sum() + t2.sum()).backward()
+    assert all(torch.isfinite(x.grad).all() for x in (scale, aa, t))

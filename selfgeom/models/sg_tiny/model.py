@@ -19,7 +19,8 @@ Architecture (shapes for ``B`` clips of ``N`` views, input ``H x W``, patch ``p`
 - Cameras are solved, not regressed (:mod:`selfgeom.models.sg_tiny.solver`): per view pair a
   robust weighted Sim(3) between the cells lifted with their depth and their matches lifted
   with the other view's depth, refined by a robust PnP (Gauss-Newton on the reprojection
-  error), then chained from view 0 over a maximum spanning tree of the match support. Every step
+  error), averaged with the inverse of the reverse pair's fit, then chained from view 0 over a
+  maximum spanning tree of the match support. Every step
   is differentiable, so pose losses (in training) and test-time adaptation reach the depth
   head, the descriptors and the attention (LoRA) through the geometry. The solver's per-view
   scale makes the views' depth maps mutually consistent: ``depth`` is divided by it.
@@ -50,7 +51,12 @@ from torch import nn
 
 from selfgeom.errors import ConfigError, ShapeError
 from selfgeom.geometry.camera import intrinsics_from_params, unproject_pixels
-from selfgeom.models.sg_tiny.solver import chain_poses, refine_pair_reprojection, robust_pair_sim3
+from selfgeom.models.sg_tiny.solver import (
+    chain_poses,
+    refine_pair_reprojection,
+    robust_pair_sim3,
+    symmetrize_pair_fits,
+)
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
@@ -428,7 +434,8 @@ class SGTiny(nn.Module):
             t / s[..., None],
             w_3d,
         )
-        T, view_scale, _ = chain_poses(s, R, t, w_final.sum(dim=-1))
+        support = w_final.sum(dim=-1)
+        T, view_scale, _ = chain_poses(*symmetrize_pair_fits(s, R, t, support), support)
         return T, view_scale
 
     def intrinsics(self, pred: SGTinyPrediction, height: int, width: int) -> torch.Tensor:

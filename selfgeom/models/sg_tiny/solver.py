@@ -8,7 +8,10 @@ than from a regression head (as pointmap models recover cameras by alignment):
    Sim(3) ``dst ≈ c R src + t`` (:func:`weighted_sim3`), refined by iteratively reweighted least
    squares with a Cauchy kernel on depth-relative residuals (:func:`robust_pair_sim3`). ``c``
    absorbs the per-view depth scale error.
-2. A maximum spanning tree of the pair weights grown from view 0 (Prim) picks, for each view,
+2. The fits of ``(a, b)`` and ``(b, a)`` come from different correspondences (``a``'s cells
+   matched into ``b`` and ``b``'s into ``a``) and are two estimates of one relative pose; each is
+   replaced by their support-weighted mean (:func:`symmetrize_pair_fits`).
+3. A maximum spanning tree of the pair weights grown from view 0 (Prim) picks, for each view,
    the already placed view it overlaps most, and the poses are composed along it
    (:func:`chain_poses`); views far from the reference are reached through their neighbours.
    The tree is a discrete choice (no gradient); the composition is differentiable.
@@ -21,9 +24,9 @@ from __future__ import annotations
 import torch
 
 from selfgeom.geometry.sim3 import apply_sim3_to_points
-from selfgeom.geometry.so3 import axis_angle_to_rotmat, skew
+from selfgeom.geometry.so3 import axis_angle_to_rotmat, rotmat_to_axis_angle, skew
 
-__all__ = ["chain_poses", "refine_pair_reprojection", "robust_pair_sim3", "weighted_sim3"]
+__all__ = ["chain_poses", "refine_pair_reprojection", "robust_pair_sim3", "symmetrize_pair_fits", "weighted_sim3"]
 
 
 def weighted_sim3(
@@ -143,6 +146,53 @@ def refine_pair_reprojection(
         R = dR @ R
         t = (dR @ t[..., None])[..., 0] + delta[..., 3:]
     return R, t, w
+
+
+def _inverse_fits(
+    scale: torch.Tensor, R: torch.Tensor, t: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """At ``[a, b]``: the ``(a, b)`` fit implied by inverting the ``(b, a)`` fit (``(*B, N, N)`` fits).
+
+    ``X_b / s_ba = R_ba X_a + t_ba`` inverts to ``s = 1 / s_ba``, ``R = R_ba^T``, ``t = -s_ba R_ba^T t_ba``.
+    """
+    R_inv = R.transpose(-4, -3).transpose(-1, -2)
+    s_rev = scale.transpose(-2, -1)
+    return 1.0 / s_rev, R_inv, -s_rev[..., None] * (R_inv @ t.transpose(-3, -2)[..., None])[..., 0]
+
+
+def symmetrize_pair_fits(
+    scale: torch.Tensor, R: torch.Tensor, t: torch.Tensor, support: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Average each pair fit with the inverse of the reverse pair's fit, weighted by their support.
+
+    Fits use :func:`chain_poses`' convention ``X_a / s_ab ≈ R_ab X_b + t_ab``. For ``a < b`` the
+    mean moves ``u = w_ba / (w_ab + w_ba)`` of the way from the ``(a, b)`` fit to the inverted
+    ``(b, a)`` fit: along the geodesic for the rotation (log / exp maps, smooth at the identity,
+    so it stays differentiable where the two agree), linearly for the translation, geometrically
+    for the scale. The ``(b, a)`` entry becomes its exact inverse, so the result does not depend
+    on which direction a later step reads; the diagonal (self-fits) is left as it is.
+
+    Args:
+        scale: ``(*B, N, N)``; R: ``(*B, N, N, 3, 3)``; t: ``(*B, N, N, 3)``;
+            support: ``(*B, N, N)`` (>= 0; a pair and its reverse both at 0 weigh equally).
+
+    Returns:
+        ``scale, R, t`` of the same shapes.
+    """
+    s_inv, R_inv, t_inv = _inverse_fits(scale, R, t)
+    w_rev = support.transpose(-2, -1)
+    u = (w_rev + 1e-12) / (support + w_rev + 2e-12)
+    R_mean = R @ axis_angle_to_rotmat(rotmat_to_axis_angle(R.transpose(-1, -2) @ R_inv) * u[..., None])
+    t_mean = t + u[..., None] * (t_inv - t)
+    s_mean = scale * torch.exp(u * torch.log(s_inv / scale))
+    s_back, R_back, t_back = _inverse_fits(s_mean, R_mean, t_mean)
+    n = scale.shape[-1]
+    upper = torch.ones(n, n, dtype=torch.bool, device=scale.device).triu(1)
+    lower = upper.T
+    s_out = torch.where(upper, s_mean, torch.where(lower, s_back, scale))
+    R_out = torch.where(upper[..., None, None], R_mean, torch.where(lower[..., None, None], R_back, R))
+    t_out = torch.where(upper[..., None], t_mean, torch.where(lower[..., None], t_back, t))
+    return s_out, R_out, t_out
 
 
 def _maximum_spanning_tree(pair_weight: torch.Tensor) -> list[tuple[int, int]]:
