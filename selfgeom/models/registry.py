@@ -17,7 +17,7 @@ import torch
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMAdapter
 
-__all__ = ["DEFAULT_MODEL", "get_adapter", "list_models"]
+__all__ = ["DEFAULT_MODEL", "get_adapter", "list_models", "model_code_version"]
 
 logger = logging.getLogger(__name__)
 
@@ -26,9 +26,26 @@ _DA3 = ("da3-small", "da3-base", "da3-large", "da3-giant")
 _MODELS = (DEFAULT_MODEL, *_DA3, "vggt", "pi3", "pi3x")
 
 
+_CODE_VERSIONS = {DEFAULT_MODEL: "2"}
+"""Bumped when a model's forward gives other outputs for the same weights (sg-tiny 2: symmetric
+pair fits in its camera solver); models not listed are at "1"."""
+
+
 def list_models() -> tuple[str, ...]:
     """Every registered model name, the default first."""
     return _MODELS
+
+
+def model_code_version(name: str) -> str:
+    """``name-version`` of the model code, part of the cache key of every stage that runs the model.
+
+    Stage keys cover the weights file's fingerprint but not the code that turns weights into
+    outputs; with this in the baseline key (which the adapt and predict keys include), artifacts
+    made by an older forward are recomputed instead of reused.
+    """
+    if name not in _MODELS:
+        raise ConfigError(f"unknown model {name!r}; known: {', '.join(_MODELS)}")
+    return f"{name}-{_CODE_VERSIONS.get(name, '1')}"
 
 
 def _sg_tiny(

@@ -31,6 +31,7 @@ import torch
 from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import SchemaError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.registry import model_code_version
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.lock import SceneLock, scene_lock
 from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable, upstream_key
@@ -224,7 +225,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
             return run_adapt(config, layout, scene, lock=held)
     weights = weights_path(config.model, config.weights)
     key = make_stage_key(
-        "adapt", CODE_VERSION, config,
+        "adapt", f"{CODE_VERSION}+{model_code_version(config.model)}", config,
         upstream_keys=[upstream_key(layout, scene, s) for s in ("ingest", "baseline", "filter", "select_views")],
         raw_inputs=[] if weights is None else [weights],
     )  # fmt: skip

@@ -2,7 +2,8 @@
 
 Output: ``<scene>/baseline/predictions.zarr`` (schema ``view_predictions``): z-depth, confidence,
 ``K`` (pixels of the model input) and ``cam_from_world`` (OpenCV) per view, at the model's input
-resolution. The key covers the model name, the weights file's fingerprint and the ingested manifest.
+resolution. The key covers the model name and its code version, the weights file's fingerprint and the ingested
+manifest.
 """
 
 from __future__ import annotations
@@ -62,12 +63,13 @@ def _weights_path(config: BaselineConfig) -> Path | None:
 
 def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> StageResult:
     """Run the frozen model on all views of the ingested ``scene`` and store its predictions."""
-    from selfgeom.models.registry import get_adapter
+    from selfgeom.models.registry import get_adapter, model_code_version
 
     manifest = read_manifest(layout, scene)
     weights = _weights_path(config)
     key = make_stage_key(
-        "baseline", CODE_VERSION, config, upstream_keys=[upstream_key(layout, scene, "ingest")],
+        "baseline", f"{CODE_VERSION}+{model_code_version(config.model)}", config,
+        upstream_keys=[upstream_key(layout, scene, "ingest")],
         raw_inputs=[] if weights is None else [weights],
     )
 

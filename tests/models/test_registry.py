@@ -9,7 +9,7 @@ import torch
 
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMAdapter
-from selfgeom.models.registry import DEFAULT_MODEL, get_adapter, list_models
+from selfgeom.models.registry import DEFAULT_MODEL, get_adapter, list_models, model_code_version
 
 HAVE_DA3 = importlib.util.find_spec("depth_anything_3") is not None
 
@@ -66,3 +66,9 @@ def test_sg_tiny_default_uses_the_shipped_weights() -> None:
     reference = tiny.SGTinyAdapter(weights=tiny.default_weights_path())
     a, b = adapter.module.state_dict(), reference.module.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_every_model_has_a_code_version_and_unknown_names_fail() -> None:
+    assert all(model_code_version(name).startswith(f"{name}-") for name in list_models())
+    with pytest.raises(ConfigError, match="unknown model 'sg-huge'"):
+        model_code_version("sg-huge")

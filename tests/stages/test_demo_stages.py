@@ -88,3 +88,15 @@ def test_edited_manifest_reingests(tmp_path, scene_dir) -> None:
     )
     assert not ingest(IngestConfig(), layout, edited).skipped
     assert read_manifest(layout, manifest.scene_id).views[0].gt.K[0][0] == pytest.approx(K[0][0])
+
+
+def test_new_model_code_recomputes_the_model_stages(tmp_path, scene_dir, weights, monkeypatch) -> None:
+    # the same weights through a changed forward: cached predictions of the older code are not reused
+    from selfgeom.models import registry
+
+    cfg = _config(tmp_path / "run", scene_dir, weights)
+    run_demo_stages(cfg)
+    assert registry.model_code_version("sg-tiny") == "sg-tiny-2" and registry.model_code_version("vggt") == "vggt-1"
+    monkeypatch.setitem(registry._CODE_VERSIONS, "sg-tiny", "3")
+    _, log = run_demo_stages(cfg)
+    assert log.states() == {"ingest": "skipped", "baseline": "done", "match": "skipped", "evaluate": "done"}
