@@ -20,10 +20,10 @@ Architecture (shapes for ``B`` clips of ``N`` views, input ``H x W``, patch ``p`
   robust weighted Sim(3) between the cells lifted with their depth and their matches lifted
   with the other view's depth, refined by a robust PnP (Gauss-Newton on the reprojection
   error), averaged with the inverse of the reverse pair's fit, then chained from view 0 over a
-  maximum spanning tree of the match support. Every step
-  is differentiable, so pose losses (in training) and test-time adaptation reach the depth
-  head, the descriptors and the attention (LoRA) through the geometry. The solver's per-view
-  scale makes the views' depth maps mutually consistent: ``depth`` is divided by it.
+  maximum spanning tree of the match support. Every step is differentiable, so pose losses (in
+  training) and test-time adaptation reach the depth head, the descriptors and the attention
+  (LoRA) through the geometry. The solver's per-view scale makes the views' depth maps mutually
+  consistent: ``depth`` is divided by it.
 - A focal head (MLP on each view's final camera token) gives ``log(fx / W)``. Depth head: a
   U-Net style decoder from the patch tokens back to ``H x W``, with ``depth = exp(.)`` and
   ``conf = 1 + exp(.)``.
