@@ -40,7 +40,7 @@ def model_code_version(name: str) -> str:
     """``name-version`` of the model code, part of the cache key of every stage that runs the model.
 
     Stage keys cover the weights file's fingerprint but not the code that turns weights into
-    outputs; with this in the baseline key (which the adapt and predict keys include), artifacts
+    outputs; with this in the baseline and adapt keys (the predict key includes both), artifacts
     made by an older forward are recomputed instead of reused.
     """
     if name not in _MODELS:

@@ -2,8 +2,8 @@
 
 Output: ``<scene>/baseline/predictions.zarr`` (schema ``view_predictions``): z-depth, confidence,
 ``K`` (pixels of the model input) and ``cam_from_world`` (OpenCV) per view, at the model's input
-resolution. The key covers the model name and its code version, the weights file's fingerprint and the ingested
-manifest.
+resolution. The key covers the model name and its code version, the weights file's fingerprint and
+the ingested manifest.
 """
 
 from __future__ import annotations
