@@ -96,7 +96,8 @@ def test_new_model_code_recomputes_the_model_stages(tmp_path, scene_dir, weights
 
     cfg = _config(tmp_path / "run", scene_dir, weights)
     run_demo_stages(cfg)
-    assert registry.model_code_version("sg-tiny") == "sg-tiny-2" and registry.model_code_version("vggt") == "vggt-1"
-    monkeypatch.setitem(registry._CODE_VERSIONS, "sg-tiny", "3")
+    before = registry.model_code_version("sg-tiny")
+    monkeypatch.setitem(registry._CODE_VERSIONS, "sg-tiny", registry._CODE_VERSIONS["sg-tiny"] + ".1")
+    assert registry.model_code_version("sg-tiny") != before
     _, log = run_demo_stages(cfg)
     assert log.states() == {"ingest": "skipped", "baseline": "done", "match": "skipped", "evaluate": "done"}
