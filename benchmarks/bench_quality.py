@@ -26,7 +26,9 @@ paper's values):
    (the adapted model as trained, i.e. on the ~80 % of usable pairs the guard's split leaves for
    training — the paper trains on all pairs), and *COLMAP*;
 2. ``predict`` and ``evaluate`` again with ``predict.guard = true``: row *+SG + guard* (the
-   baseline's predictions whenever the guard rejects; its decision is recorded).
+   baseline's predictions whenever the guard rejects; its decision is recorded). The guard's
+   GT-free decisions are then scored against GT AUC@30 (:func:`guard_vs_gt`: gains kept, losses
+   dropped, and the GT-picked better of baseline and +SG per scene, the bound for any guard).
 
 The DA3-small row is timing only: random weights (no checkpoint is available offline), the same
 TTA loop (:func:`selfgeom.tta.loop.run_tta`, preset ``paper`` with the re-filter and the photometric
@@ -243,7 +245,44 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     decided = [s["guard"] for s in scenes if s.get("guard") and s["guard"].get("checked")]
     out["guard_accepted"] = sum(bool(g["accepted"]) for g in decided)
     out["guard_checked"] = len(decided)
+    out["guard_vs_gt"] = guard_vs_gt(scenes)
     return out
+
+
+def guard_vs_gt(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") -> dict[str, Any]:
+    """How the guard's GT-free decisions compare with GT ``key`` (higher is better) on the checked scenes.
+
+    ``accepted_gain`` / ``accepted_loss`` / ``rejected_gain`` / ``rejected_loss`` / ``ties``: scene counts
+    by decision and by the sign of (+Self-Geometry - baseline); ``right``: accepted gains plus rejected
+    losses; ``oracle``: the mean over these scenes of the better of the two (GT picks: the bound for any
+    guard), next to the means of ``baseline``, ``self-geometry`` and ``guard``.
+    """
+    counts = dict.fromkeys(("accepted_gain", "accepted_loss", "rejected_gain", "rejected_loss", "ties"), 0)
+    base, adapted, guarded, oracle = [], [], [], []
+    for s in scenes:
+        g, m = s.get("guard") or {}, s["metrics"]
+        b, a = (m.get("baseline") or {}).get(key), (m.get("self-geometry") or {}).get(key)
+        if not g.get("checked") or b is None or a is None:
+            continue
+        decision = "accepted" if g["accepted"] else "rejected"
+        if a == b:
+            counts["ties"] += 1
+        else:
+            counts[f"{decision}_{'gain' if a > b else 'loss'}"] += 1
+        base.append(b)
+        adapted.append(a)
+        guarded.append(a if g["accepted"] else b)
+        oracle.append(max(a, b))
+    return {
+        "metric": key,
+        "n_scenes": len(base),
+        **counts,
+        "right": counts["accepted_gain"] + counts["rejected_loss"],
+        "baseline": C.mean(base),
+        "self-geometry": C.mean(adapted),
+        "guard": C.mean(guarded),
+        "oracle": C.mean(oracle),
+    }
 
 
 def table_rows(summary: Mapping[str, Any], da3: Mapping[str, Any] | None = None) -> list[list[str]]:
@@ -265,6 +304,20 @@ def table_rows(summary: Mapping[str, Any], da3: Mapping[str, Any] | None = None)
             ]
         )
     return rows
+
+
+def guard_vs_gt_line(v: Mapping[str, Any]) -> str:
+    """One sentence of :func:`guard_vs_gt`'s record."""
+    if not v["n_scenes"]:
+        return "guard vs GT: no checked scene has both rows"
+    return (
+        f"guard vs GT {v['metric']} on {v['n_scenes']} checked scenes: right on {v['right']} "
+        f"(kept {v['accepted_gain']} gains, dropped {v['rejected_loss']} losses), wrong on "
+        f"{v['accepted_loss'] + v['rejected_gain']} (kept {v['accepted_loss']} losses, dropped "
+        f"{v['rejected_gain']} gains), {v['ties']} ties; mean baseline {C.fmt(v['baseline'])}, "
+        f"+SG {C.fmt(v['self-geometry'])}, guard {C.fmt(v['guard'])}, GT-picked best of the two "
+        f"{C.fmt(v['oracle'])}"
+    )
 
 
 HEADERS = ["method", "scenes", *[c[0] for c in C.METRIC_COLUMNS], "time/scene s"]
@@ -374,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         s = suite["summary"]
         print(f"  guard kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} checked scenes")
+        print(f"  {guard_vs_gt_line(s['guard_vs_gt'])}")
     result = {
         "benchmark": "bench_quality",
         "small": args.small,

@@ -23,6 +23,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
+import bench_quality
 
 # Paper (DA3-Small rows of the main tables, "Mean" column): the change of Self-Geometry vs the baseline.
 PAPER_DA3S_MEAN_DELTA = {"AUC@3": 15.6, "AUC@30": 2.6, "F1 w/o p.": 13.9, "F1 w/ p.": 2.7}
@@ -159,6 +160,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             "scenes it checked (else the baseline's predictions are the output)."
         )
         out.append("")
+        out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
         per = []
         for sc in suite["scenes"]:
             m = sc["metrics"]

@@ -69,6 +69,37 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     assert summary["baseline"]["time_s"] > 0
 
 
+def _guard_scene(base: float | None, adapted: float | None, accepted: bool, checked: bool = True) -> dict[str, Any]:
+    return {
+        "metrics": {
+            "baseline": None if base is None else {"pose/auc30": base},
+            "self-geometry": None if adapted is None else {"pose/auc30": adapted},
+        },
+        "guard": {"checked": checked, "accepted": accepted},
+    }
+
+
+def test_guard_vs_gt_counts_each_decision() -> None:
+    scenes = [
+        _guard_scene(0.2, 0.4, True),  # kept a gain
+        _guard_scene(0.5, 0.1, True),  # kept a loss
+        _guard_scene(0.3, 0.6, False),  # dropped a gain
+        _guard_scene(0.4, 0.2, False),  # dropped a loss
+        _guard_scene(0.3, 0.3, True),  # tie
+        _guard_scene(0.9, 0.0, True, checked=False),  # not checked: left out
+        _guard_scene(None, 0.5, False),  # no baseline metrics: left out
+    ]
+    v = bench_quality.guard_vs_gt(scenes)
+    assert v["n_scenes"] == 5 and v["ties"] == 1 and v["right"] == 2
+    assert [v[k] for k in ("accepted_gain", "accepted_loss", "rejected_gain", "rejected_loss")] == [1, 1, 1, 1]
+    assert v["baseline"] == pytest.approx((0.2 + 0.5 + 0.3 + 0.4 + 0.3) / 5)
+    assert v["guard"] == pytest.approx((0.4 + 0.1 + 0.3 + 0.4 + 0.3) / 5)
+    assert v["oracle"] == pytest.approx((0.4 + 0.5 + 0.6 + 0.4 + 0.3) / 5)
+    line = bench_quality.guard_vs_gt_line(v)
+    assert "right on 2" in line and "wrong on 2" in line and "1 ties" in line
+    assert bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt([])).endswith("no checked scene has both rows")
+
+
 @pytest.fixture(scope="module")
 def ablations(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     variants = bench_ablations.variant_specs(["ours", "filter-raw"])
@@ -194,6 +225,7 @@ def test_make_results_renders_every_section(
     ):
         assert heading in text, heading
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
+    assert "guard vs GT pose/auc30 on 1 checked scenes" in text or "guard vs GT: no checked scene" in text
     # only the section measured with other weights says so, right under its heading
     assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
     ablations_section = text.split("## Ablations (bench_ablations)\n\n", 1)[1]
