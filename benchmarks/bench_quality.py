@@ -29,6 +29,9 @@ paper's values):
    baseline's predictions whenever the guard rejects; its decision is recorded). The guard's
    GT-free decisions are then scored against GT AUC@30 (:func:`guard_vs_gt`: gains kept, losses
    dropped, and the GT-picked better of baseline and +SG per scene, the bound for any guard).
+3. ``adapt``, ``predict`` (guard off) and ``evaluate`` again with the paper's LoRA rank 64 /
+   alpha 64 and lr 5e-5 in place of the preset's r 16 / lr 3e-3, all else equal: row *+SG, paper
+   lr / r*, the measurement behind that deviation (``--no-paper-hp`` skips it).
 
 The DA3-small row is timing only: random weights (no checkpoint is available offline), the same
 TTA loop (:func:`selfgeom.tta.loop.run_tta`, preset ``paper`` with the re-filter and the photometric
@@ -66,13 +69,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
 
-ROWS = ("baseline", "self-geometry", "self-geometry+guard", "colmap")
+ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "colmap")
 ROW_LABELS = {
     "baseline": "sg-tiny (baseline)",
     "self-geometry": "+Self-Geometry",
     "self-geometry+guard": "+SG + guard",
+    "self-geometry-paper-hp": "+SG, paper lr 5e-5 / r 64",
     "colmap": "COLMAP",
 }
+PAPER_HP = {"lora": {"r": 64, "alpha": 64.0}, "optim": {"lr": 5e-5}}
+"""The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (row *paper lr / r*)."""
 PIPELINE_STAGES = (
     "ingest",
     "baseline",
@@ -119,8 +125,12 @@ def base_config(
     return RunConfig.preset("demo").replace(**changes)
 
 
-def run_scene_rows(config: Any, manifest: Any) -> dict[str, Any]:
-    """Both passes on one scene; metrics per row, stage times, guard decision, adapt timings."""
+def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict[str, Any]:
+    """The passes on one scene; metrics per row, stage times, guard decision, adapt timings.
+
+    Pass 3 (``paper_hp``) adapts again with :data:`PAPER_HP` in the same work dir, so the adapt and
+    predict outputs left on disk are that pass's (a rerun recomputes pass 1's adapt).
+    """
     from selfgeom.stages.adapt import read_adapt_result
 
     layout = config.layout()
@@ -151,6 +161,17 @@ def run_scene_rows(config: Any, manifest: Any) -> dict[str, Any]:
         }
     except OSError:
         adapt_info = None
+    m3: dict[str, Any] = {}
+    run3: dict[str, Any] = {"stages": {}}
+    paper_s: dict[str, float | None] = {}
+    if paper_hp:
+        paper = unguarded.replace(
+            adapt={"tta": config.adapt.tta.replace(**PAPER_HP).to_dict()}, evaluate={"sources": ["predict"]}
+        )
+        run3 = C.run_pipeline(paper, manifest, ("adapt", "predict", "evaluate"))
+        if run3["stages"].get("evaluate", {}).get("state") in ("done", "skipped"):
+            m3 = C.scene_metrics(layout, scene)
+        paper_s = {st: C.stage_compute_s(layout, scene, st) for st in SG_STAGES}
 
     def secs(names: Sequence[str]) -> float | None:
         vals = [compute_s.get(n) for n in names]
@@ -163,20 +184,26 @@ def run_scene_rows(config: Any, manifest: Any) -> dict[str, Any]:
             "baseline": m1.get("baseline"),
             "self-geometry": m1.get("self-geometry"),
             "self-geometry+guard": m2.get("self-geometry"),
+            "self-geometry-paper-hp": m3.get("self-geometry"),
             "colmap": m1.get("colmap"),
         },
         "time_s": {
             "baseline": secs(["baseline"]),
             "self-geometry": secs(SG_STAGES),
             "self-geometry+guard": secs(SG_STAGES),
+            "self-geometry-paper-hp": (
+                float(sum(paper_s.values())) if paper_hp and None not in paper_s.values() else None
+            ),
             "colmap": secs(["colmap_reference"]),
             "evaluate": secs(["evaluate"]),
         },
         "guard": guard,
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
-        "stages": {"pass1": run1["stages"], "pass2": run2["stages"]},
-        "failed": [n for n, r in {**run1["stages"], **run2["stages"]}.items() if r["state"] == "failed"],
+        "stages": {"pass1": run1["stages"], "pass2": run2["stages"], "pass3": run3["stages"]},
+        "failed": sorted(
+            {n for run in (run1, run2, run3) for n, r in run["stages"].items() if r["state"] == "failed"}
+        ),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -336,6 +363,7 @@ def run(
     da3_iterations: int,
     num_sample_points: int,
     recon: bool = False,
+    paper_hp: bool = True,
 ) -> dict[str, Any]:
     """Run every suite; returns the JSON payload (without the machine record)."""
     from selfgeom.datasets.registry import load_from_config, scene_names
@@ -345,7 +373,7 @@ def run(
     cfg = base_config(work / "synthetic", iterations=iterations, num_sample_points=num_sample_points, recon=recon)
     for spec in specs:
         manifest = C.synthetic_manifest(spec)
-        res = run_scene_rows(cfg, manifest)
+        res = run_scene_rows(cfg, manifest, paper_hp=paper_hp)
         res["spec"] = dict(spec)
         suites.setdefault("synthetic", []).append(res)
     sources = [(p, None, "real", True) for p in real] + [(p, k, f"dataset:{p.name}", False) for p, k in datasets]
@@ -360,7 +388,7 @@ def run(
         )
         for name in scene_names(dcfg):
             manifest = load_from_config(dcfg, name)
-            res = run_scene_rows(rcfg, manifest)
+            res = run_scene_rows(rcfg, manifest, paper_hp=paper_hp)
             res["source"] = C.record_path(path)
             suites.setdefault(suite, []).append(res)
     da3_row = None
@@ -394,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--da3-iterations", type=int, default=3)
     parser.add_argument("--num-sample-points", type=int, default=100_000)
     parser.add_argument("--recon", action="store_true", help="also F1 (TSDF fusion: minutes per scene on 2 cores)")
+    parser.add_argument("--no-paper-hp", action="store_true", help="skip the paper lr / rank row (pass 3)")
     parser.add_argument("--work", type=Path, default=C.CACHE / "quality")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -417,6 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         da3_iterations=args.da3_iterations,
         num_sample_points=args.num_sample_points,
         recon=args.recon,
+        paper_hp=not args.no_paper_hp,
     )
     wall = time.perf_counter() - t0
     for name, suite in payload["suites"].items():
@@ -435,6 +465,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": {
             "run_config_preset": "demo",
             "tta_preset": "sg-tiny",
+            "paper_hp": PAPER_HP if not args.no_paper_hp else None,
             "iterations": base_config(args.work, iterations=iterations).adapt.tta.optim.iterations,
             "views": args.views,
             "synthetic_hw": [specs[0]["height"], specs[0]["width"]] if specs else None,

@@ -104,6 +104,7 @@ ROW_LABELS = {
     "baseline": "sg-tiny (baseline)",
     "self-geometry": "+Self-Geometry",
     "self-geometry+guard": "+SG + guard",
+    "self-geometry-paper-hp": "+SG, paper lr 5e-5 / r 64",
     "colmap": "COLMAP",
 }
 
@@ -128,9 +129,9 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         s = suite["summary"]
         base = s["baseline"]["metrics"]
         rows = []
-        for key in ("baseline", "self-geometry", "self-geometry+guard", "colmap"):
-            r = s[key]
-            if r["n_scenes"]:
+        for key in ROW_LABELS:
+            r = s.get(key)  # records from before a row existed lack it
+            if r and r["n_scenes"]:
                 rows.append(
                     [
                         ROW_LABELS[key],

@@ -64,8 +64,11 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     guarded = scene["metrics"]["self-geometry+guard"]
     expected = scene["metrics"]["self-geometry"] if scene["guard"]["source"] == "adapted" else base
     assert guarded["pose/auc30"] == pytest.approx(expected["pose/auc30"])
+    assert scene["stages"]["pass3"]["adapt"]["state"] == "done"  # the paper's lr / rank: a new adapt key
+    assert 0.0 <= scene["metrics"]["self-geometry-paper-hp"]["pose/auc30"] <= 1.0
     rows = bench_quality.table_rows(summary)
     assert rows[0][0] == bench_quality.ROW_LABELS["baseline"] and len(rows[0]) == len(bench_quality.HEADERS)
+    assert bench_quality.ROW_LABELS["self-geometry-paper-hp"] in [r[0] for r in rows]
     assert summary["baseline"]["time_s"] > 0
 
 
