@@ -46,10 +46,10 @@ with the change in % vs the baseline; means are unweighted over scenes (per suit
 colmap_reference stage), each stage's compute time from its marker (``duration_s``: the run that
 made the current output, also when this run reused it). torch runs on 1 thread.
 
-Runtime (2 shared cores, scenes cached): about 4 min for the 10 synthetic and 2 real scenes and
-the DA3 row; ``--recon`` adds F1 (two TSDF fusions per prediction set and mode: minutes per scene
-here, not in the recorded run); ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA
-iterations) about 2 min.
+Runtime (2 shared cores, scenes, matches and baselines cached): the recorded run (``--recon``, all
+three passes, so both adaptations and three evaluations with TSDF fusion per scene) took 24 min for
+the 10 synthetic and 2 real scenes and the DA3 row; without ``--recon`` and ``--no-paper-hp`` a few
+minutes; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) about 2 min.
 
 Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
 tables and writes ``benchmarks/results/bench_quality.json``.

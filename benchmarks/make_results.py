@@ -487,14 +487,14 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
             paper_row = s.get("self-geometry-paper-hp")
             if paper_row and paper_row["n_scenes"]:
                 measured.append(
-                    f"{name} AUC@30 {C.fmt(s['self-geometry']['metrics'].get('pose/auc30'))} with the preset vs "
-                    f"{C.fmt(paper_row['metrics'].get('pose/auc30'))} with the paper's values (baseline "
-                    f"{C.fmt(s['baseline']['metrics'].get('pose/auc30'))})"
+                    f"{name}: baseline {C.fmt(s['baseline']['metrics'].get('pose/auc30'))}, the preset "
+                    f"{C.fmt(s['self-geometry']['metrics'].get('pose/auc30'))}, the paper's values "
+                    f"{C.fmt(paper_row['metrics'].get('pose/auc30'))}"
                 )
         out.append(
             f"- Matcher: SIFT (CPU) instead of LightGlue; TTA preset `{cfg['tta_preset']}` (lr 3e-3, LoRA r 16) "
             "instead of the paper's lr 5e-5, r 64"
-            + (f" ({'; '.join(measured)})" if measured else "")
+            + (f" (measured AUC@30, {'; '.join(measured)})" if measured else "")
             + "; the +Self-Geometry row trains on the pairs the guard's hold-out leaves (~80 %)."
         )
         if "recon_unposed" not in (cfg.get("eval_modes") or []):

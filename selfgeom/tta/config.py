@@ -128,21 +128,23 @@ class GuardConfig(StageConfig):
 
 _SG_TINY: dict[str, Any] = {
     # Deviations from the paper for sg-tiny: LoRA rank 16 (alpha 16) and a 60x larger learning rate.
-    # Measured on held-out synthetic scenes 200000..200002 (the first 8 views of 24-view indoor
-    # orbits at 256x192, SIFT, 50 iterations, guard off): the paper's lr 5e-5 barely moves the
-    # 4.7M-parameter model (pose AUC@30 changes by <= 0.0012, AbsRel by <= 0.026, held-out
-    # medians by < 0.05 px); with r 16 / lr 3e-3 the training EC residual of the sampled matches
-    # falls 14-60 % and the model does change: mean AUC@30 0.047 -> 0.063 and mean AbsRel (Sim(3)
-    # scale) 1.46 -> 1.12, but the per-view median-scaled AbsRel rises 0.345 -> 0.395 and the
-    # no-regression guard rejects all three scenes. No setting we tried (lr 1e-3..1e-2, r 16/64,
-    # views_per_bin 1/4, bins 5/15 deg, no MVC) improved every GT metric on these scenes.
+    # Chosen with the first sg-tiny release (4.7M parameters, scenes 200000..200002, 8 views, 50
+    # iterations, guard off), where the paper's lr 5e-5 barely moved the model (pose AUC@30 changed by
+    # <= 0.0012). Re-measured with the fourth release (bench_quality, row "+SG, paper lr 5e-5 / r 64":
+    # 10 synthetic scenes, 12 views, 50 iterations, guard off): baseline AUC@30 0.216, this preset
+    # 0.224 with AbsRel +25 %, the paper's values 0.223 with AbsRel -4 % (real scenes: 0.048, 0.023,
+    # 0.046). This preset with TTAConfig.seed 1 gives 0.196 on the same scenes, so such differences
+    # are within seed noise. At 50 iterations the deviation no longer buys pose accuracy on this
+    # model. It stays because the short runs were measured with it (the 25-iteration demo, the
+    # 10-iteration ablations, the end-to-end test's depth gain on the sample scene) and lr 5e-5 moves
+    # the model less per step; they were not re-measured with the paper's values.
     "lora": {"r": 16, "alpha": 16.0},
     "optim": {"lr": 3e-3},
     # Not in the preset: FANConfig.min_source_matches = 16 (sample only sources sharing matches with
-    # the target). On seed 200000 (8 views of an orbit, 160x120) sg-tiny's rotations put far views
-    # next to the target and 29 of 50 iterations draw a source without matches (skipped); with the
-    # rule none is skipped and the training metric falls 39 -> 23, but the held-out median EC
-    # rises 8.95 -> 9.91 px (the baseline's: 8.95), so the guard would reject it.
+    # the target). Measured with the first release on seed 200000 (8 views of an orbit, 160x120): 29
+    # of 50 iterations drew a source without matches (skipped); with the rule none was skipped and the
+    # training metric fell 39 -> 23, but the held-out median EC rose 8.95 -> 9.91 px (the baseline's:
+    # 8.95), so the guard would have rejected it.
 }
 
 

@@ -229,7 +229,7 @@ def test_make_results_renders_every_section(
         assert heading in text, heading
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
     assert "guard vs GT pose/auc30 on 1 checked scenes" in text or "guard vs GT: no checked scene" in text
-    assert "with the preset vs" in text and "with the paper's values" in text
+    assert "(measured AUC@30, synthetic: baseline" in text and "the paper's values" in text
     # only the section measured with other weights says so, right under its heading
     assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
     ablations_section = text.split("## Ablations (bench_ablations)\n\n", 1)[1]
