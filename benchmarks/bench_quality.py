@@ -31,7 +31,7 @@ paper's values):
    dropped, and the GT-picked better of baseline and +SG per scene, the bound for any guard).
 3. ``adapt``, ``predict`` (guard off) and ``evaluate`` again with the paper's LoRA rank 64 /
    alpha 64 and lr 5e-5 in place of the preset's r 16 / lr 3e-3, all else equal: row *+SG, paper
-   lr / r*, the measurement behind that deviation (``--no-paper-hp`` skips it).
+   lr 5e-5 / r 64*, the measurement behind that deviation (``--no-paper-hp`` skips it).
 
 The DA3-small row is timing only: random weights (no checkpoint is available offline), the same
 TTA loop (:func:`selfgeom.tta.loop.run_tta`, preset ``paper`` with the re-filter and the photometric
@@ -78,7 +78,7 @@ ROW_LABELS = {
     "colmap": "COLMAP",
 }
 PAPER_HP = {"lora": {"r": 64, "alpha": 64.0}, "optim": {"lr": 5e-5}}
-"""The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (row *paper lr / r*)."""
+"""The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (pass 3's row)."""
 PIPELINE_STAGES = (
     "ingest",
     "baseline",
