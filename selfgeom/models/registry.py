@@ -26,9 +26,9 @@ _DA3 = ("da3-small", "da3-base", "da3-large", "da3-giant")
 _MODELS = (DEFAULT_MODEL, *_DA3, "vggt", "pi3", "pi3x")
 
 
-_CODE_VERSIONS = {DEFAULT_MODEL: "2"}
+_CODE_VERSIONS = {DEFAULT_MODEL: "3"}
 """Bumped when a model's forward gives other outputs for the same weights (sg-tiny 2: symmetric
-pair fits in its camera solver); models not listed are at "1"."""
+pair fits in its camera solver; 3: the local match refinement); models not listed are at "1"."""
 
 
 def list_models() -> tuple[str, ...]:

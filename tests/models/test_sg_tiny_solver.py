@@ -1,16 +1,18 @@
-"""sg-tiny's camera solver: weighted Sim(3), robust PnP refinement and the spanning-tree chain."""
+"""sg-tiny's correspondences and camera solver: soft and refined matches, weighted Sim(3), robust PnP
+refinement, symmetric pair fits and the spanning-tree chain."""
 
 from __future__ import annotations
 
 import math
 
 import torch
+import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfgeom.geometry.camera import invert_pose
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, geodesic_angle_rad
-from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid, soft_correspondences
+from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, cell_grid, refine_matches, soft_correspondences
 from selfgeom.models.sg_tiny.solver import (
     chain_poses,
     refine_pair_reprojection,
@@ -125,6 +127,65 @@ def test_soft_correspondences_are_sub_cell_and_mutual() -> None:
     assert torch.allclose(m_uv[0, 0, 1, 5], (uv[5] + uv[6]) / 2, atol=1e-4)  # between the two cells
     assert torch.allclose(m_uv[0, 0, 1, 2], uv[2], atol=1e-4)
     assert float(weight[0, 0, 1, 3]) == 0.0 and float(weight[0, 0, 1, 2]) > 0.99
+
+
+def _fine_grid_positions(h: int, w: int, stride: float) -> torch.Tensor:
+    vs = (torch.arange(h) + 0.5) * stride - 0.5
+    us = (torch.arange(w) + 0.5) * stride - 0.5
+    return torch.stack(torch.meshgrid(us, vs, indexing="xy"), dim=-1).reshape(-1, 2)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), sigma=st.floats(2.0, 8.0), log_scale=st.floats(0.0, 3.0))
+def test_refined_matches_are_the_soft_argmax_under_a_gaussian_prior(seed: int, sigma: float, log_scale: float) -> None:
+    # the one-product implementation equals the direct formula: softmax over every position of
+    # view j of (scale * cosine - |pos - coarse|^2 / (2 sigma^2)), then the mean position
+    g = torch.Generator().manual_seed(seed)
+    b, n, c, h, w = 1, 3, 6, 12, 16
+    fine = torch.randn(b, n, c, h, w, generator=g)
+    _, cell_uv = cell_grid(6, 8, 8, dtype=torch.float32, device=torch.device("cpu"))
+    coarse = torch.rand(b, n, n, cell_uv.shape[0], 2, generator=g) * torch.tensor([63.0, 47.0])
+    ls = torch.tensor(log_scale)
+    out = refine_matches(fine, cell_uv, coarse, ls, sigma_px=sigma, height=48, width=64)
+    maps = F.normalize(fine, dim=2)
+    grid = ((cell_uv + 0.5) * torch.tensor([2 / 64, 2 / 48]) - 1).expand(b * n, -1, 2)[:, :, None]
+    query = F.grid_sample(maps.reshape(b * n, c, h, w), grid, align_corners=False)[..., 0]
+    query = F.normalize(query, dim=1).reshape(b, n, c, -1)
+    pos = _fine_grid_positions(h, w, 4.0)
+    logits = ls.exp() * torch.einsum("bicp,bjcq->bijpq", query, maps.flatten(3))
+    d2 = ((coarse[..., None, :] - pos) ** 2).sum(-1)
+    expected = (logits - d2 / (2 * sigma**2)).softmax(-1) @ pos
+    assert torch.allclose(out, expected, atol=2e-3)
+
+
+def test_refined_matches_stay_put_on_uninformative_descriptors() -> None:
+    # what a fresh head (nearly constant descriptors) does: the prior's mean, the coarse match
+    _, cell_uv = cell_grid(12, 16, 8, dtype=torch.float32, device=torch.device("cpu"))
+    coarse = 20.0 + torch.rand(1, 2, 2, cell_uv.shape[0], 2, generator=torch.Generator().manual_seed(0)) * 50.0
+    out = refine_matches(
+        torch.ones(1, 2, 4, 24, 32), cell_uv, coarse, torch.tensor(3.0), sigma_px=4.0, height=96, width=128
+    )
+    assert torch.allclose(out, coarse, atol=1e-3)
+
+
+def test_refined_matches_find_the_true_shift_and_pass_gradients() -> None:
+    # view 1 is view 0 moved 8 px to the right: the true match of every cell is 8 px right of
+    # it; coarse matches 3.6 px off are pulled to within about a pixel (the candidates lie on the
+    # 4 px grid of the maps, the cells' pixels between its nodes)
+    g = torch.Generator().manual_seed(3)
+    field = F.interpolate(torch.randn(1, 16, 12, 20, generator=g), size=(48, 80), mode="bilinear")
+    fine = torch.stack([field[..., 8:32, 8:40], field[..., 8:32, 6:38]], dim=1)  # (1, 2, 16, 24, 32)
+    _, cell_uv = cell_grid(12, 16, 8, dtype=torch.float32, device=torch.device("cpu"))
+    true = (cell_uv + torch.tensor([8.0, 0.0])).expand(1, 2, 2, -1, 2)
+    coarse = (true + torch.tensor([3.0, -2.0])).requires_grad_(True)
+    fine.requires_grad_(True)
+    out = refine_matches(fine, cell_uv, coarse, torch.tensor(math.log(50.0)), sigma_px=4.0, height=96, width=128)
+    inner = (cell_uv[:, 0] >= 8) & (cell_uv[:, 0] <= 108) & (cell_uv[:, 1] >= 8) & (cell_uv[:, 1] <= 84)
+    err = (out[0, 0, 1] - true[0, 0, 1]).detach().norm(dim=-1)[inner]
+    assert float(err.median()) < 1.5 and float(err.max()) < 3.2  # every cell closer than the coarse 3.6 px
+    out[0, 0, 1].sum().backward()
+    assert coarse.grad is not None and float(coarse.grad.abs().sum()) > 0
+    assert fine.grad is not None and float(fine.grad.abs().sum()) > 0
 
 
 def test_model_cameras_come_from_the_solver() -> None:

@@ -15,7 +15,11 @@ Architecture (shapes for ``B`` clips of ``N`` views, input ``H x W``, patch ``p`
   cells (the stem's stride ``p / 2`` map fused with the upsampled patch tokens, so they see both
   local texture and the other views) are correlated into ``match_logits``, supervised with GT
   correspondences in training; a local soft-argmax gives sub-cell matches, weighted by their
-  peak probability mass and a mutual check (:func:`soft_correspondences`).
+  peak probability mass and a mutual check (:func:`soft_correspondences`). Each match is then
+  refined (:func:`refine_matches`): descriptors at stride ``p / 4`` (the stem's stride ``p / 4``
+  map fused with the upsampled coarse descriptors) are correlated under a Gaussian prior around
+  the coarse match, and their soft-argmax moves it (coarse cells of ``p / 2`` pixels alone left
+  a median match error of 4 px between neighbouring views at 128 x 96).
 - Cameras are solved, not regressed (:mod:`selfgeom.models.sg_tiny.solver`): per view pair a
   robust weighted Sim(3) between the cells lifted with their depth and their matches lifted
   with the other view's depth, refined by a robust PnP (Gauss-Newton on the reprojection
@@ -68,6 +72,7 @@ __all__ = [
     "SGTinyPrediction",
     "cell_grid",
     "intrinsics_from_focal",
+    "refine_matches",
     "soft_correspondences",
 ]
 
@@ -95,6 +100,7 @@ class SGTinyConfig(StageConfig):
             "stem_channels": (8, 16, 16),
             "decoder_out": 8,
             "match_dim": 16,
+            "fine_dim": 8,
         },
     }
 
@@ -114,7 +120,11 @@ class SGTinyConfig(StageConfig):
     decoder_out: int = 16
     """Channels of the depth head's last full-resolution layer."""
     match_dim: int = 64
-    """Width of the patch descriptors correlated with the reference view (camera head input)."""
+    """Width of the cell descriptors correlated between every pair of views."""
+    fine_dim: int = 32
+    """Width of the stride ``patch_size / 4`` descriptors of the local match refinement (0: no refinement)."""
+    fine_sigma_cells: float = 0.5
+    """Width (standard deviation, in ``patch_size / 2`` cells) of the refinement's prior around each coarse match."""
 
     def validate(self) -> None:
         p = self.patch_size
@@ -136,6 +146,8 @@ class SGTinyConfig(StageConfig):
             raise ConfigError(
                 "SGTinyConfig: depth >= 1, n_registers >= 0, mlp_ratio > 0 and decoder_out >= 1 are required"
             )
+        if self.fine_dim < 0 or self.fine_sigma_cells <= 0:
+            raise ConfigError("SGTinyConfig: fine_dim >= 0 (0 disables the refinement) and fine_sigma_cells > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,6 +278,65 @@ def soft_correspondences(
     return uv, mass * mutual
 
 
+def refine_matches(
+    fine: torch.Tensor,
+    cell_uv: torch.Tensor,
+    match_uv: torch.Tensor,
+    log_scale: torch.Tensor,
+    *,
+    sigma_px: float,
+    height: int,
+    width: int,
+) -> torch.Tensor:
+    """Move each coarse match to the soft-argmax of a finer correlation around it.
+
+    Cell ``p`` of view ``i`` is described by ``fine[i]`` sampled (bilinearly) at its pixel and
+    correlated with every position of ``fine[j]``; a Gaussian prior of ``sigma_px`` around the
+    coarse match ``match_uv[i, j, p]`` is added to the logits, and the match becomes the
+    probability-weighted mean position. With uninformative (near-constant) descriptors the mean is
+    the coarse match itself, so a freshly initialised head starts as (nearly) the identity, and the
+    prior keeps the result differentiable in the coarse match.
+
+    Args:
+        fine: ``(B, N, C, h, w)`` descriptor maps covering the ``height x width`` image on a
+            regular grid (stride ``height / h``). cell_uv: ``(P, 2)`` the cells' pixels;
+            match_uv: ``(B, N, N, P, 2)`` coarse matches; log_scale: scalar log temperature.
+
+    Returns:
+        ``(B, N, N, P, 2)`` refined matched pixels (centre-origin).
+    """
+    b, n, c, h, w = fine.shape
+    p = cell_uv.shape[0]
+    maps = F.normalize(fine, dim=2)
+    grid = (cell_uv + 0.5) * torch.tensor([2.0 / width, 2.0 / height], dtype=cell_uv.dtype, device=cell_uv.device) - 1
+    query = F.grid_sample(
+        maps.reshape(b * n, c, h, w), grid.to(maps.dtype).expand(b * n, p, 2)[:, :, None], align_corners=False
+    )  # (B*N, C, P, 1)
+    query = F.normalize(query[..., 0], dim=1).reshape(b, n, c, p)
+    stride_v, stride_u = height / h, width / w
+    vs = (torch.arange(h, dtype=match_uv.dtype, device=match_uv.device) + 0.5) * stride_v - 0.5
+    us = (torch.arange(w, dtype=match_uv.dtype, device=match_uv.device) + 0.5) * stride_u - 0.5
+    pos = torch.stack(torch.meshgrid(us, vs, indexing="xy"), dim=-1).reshape(-1, 2)  # (Q, 2) row-major (u, v)
+    # logits - |pos - match|^2 / (2 sigma^2) up to a per-row constant, as one product of augmented
+    # vectors: [scale q, match / sigma^2, 1] . [f, pos, -|pos|^2 / (2 sigma^2)]
+    inv_var = 1.0 / sigma_px**2
+    q_aug = torch.cat(
+        [
+            (log_scale.exp() * query).transpose(-1, -2)[:, :, None].expand(b, n, n, p, c),
+            match_uv.to(query.dtype) * inv_var,
+            torch.ones_like(match_uv[..., :1], dtype=query.dtype),
+        ],
+        dim=-1,
+    )  # (B, N, N, P, C + 3)
+    pos = pos.to(query.dtype)
+    k_aug = torch.cat(
+        [maps.flatten(3), pos.T.expand(b, n, 2, h * w), (-0.5 * inv_var * (pos**2).sum(-1)).expand(b, n, 1, h * w)],
+        dim=2,
+    )  # (B, N, C + 3, Q)
+    logits = q_aug @ k_aug[:, None]  # (B, N, N, P, Q)
+    return logits.softmax(dim=-1) @ pos
+
+
 class SGTiny(nn.Module):
     """The sg-tiny network; :meth:`forward` maps ``(B, N, 3, H, W)`` RGB in [0, 1] to a prediction."""
 
@@ -289,6 +360,12 @@ class SGTiny(nn.Module):
             nn.Conv2d(c.stem_channels[-1] + c.dim, c.dim, 1), nn.GELU(), nn.Conv2d(c.dim, c.match_dim, 1)
         )
         self.match_log_scale = nn.Parameter(torch.tensor(math.log(20.0)))
+        if c.fine_dim:
+            fine_in = (3, *c.stem_channels)[-2] + c.match_dim
+            self.fine_head = nn.Sequential(
+                nn.Conv2d(fine_in, 2 * c.fine_dim, 3, padding=1), nn.GELU(), nn.Conv2d(2 * c.fine_dim, c.fine_dim, 1)
+            )
+            self.fine_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
         self.focal_head = nn.Sequential(nn.Linear(c.dim, c.dim), nn.GELU(), nn.Linear(c.dim, 1))
         # depth decoder: from the token grid up through the stem levels down to 1/4 resolution,
         # then a learned 4x4 sub-pixel layer (pixel shuffle) to full resolution
@@ -319,6 +396,13 @@ class SGTiny(nn.Module):
         assert isinstance(out, nn.Conv2d)
         nn.init.normal_(out.weight, std=1e-3)
         nn.init.zeros_(out.bias)
+        if self.config.fine_dim:
+            # nearly constant descriptors: near-uniform correlations, so a fresh refinement (e.g.
+            # in a warm start) barely moves the matches, yet the gradient is not zero
+            fine_out = self.fine_head[-1]
+            assert isinstance(fine_out, nn.Conv2d)
+            nn.init.normal_(fine_out.weight, std=1e-3)
+            nn.init.normal_(fine_out.bias, std=1.0)
 
     def forward(self, images: torch.Tensor) -> SGTinyPrediction:
         """Predict poses, focal lengths, depth and confidence.
@@ -364,12 +448,25 @@ class SGTiny(nn.Module):
         fused = torch.cat(
             [fine, F.interpolate(patch_tokens.transpose(1, 2).reshape(b * n, c.dim, gh, gw), scale_factor=2.0)], 1
         )
-        desc = F.normalize(self.match_head(fused).flatten(2), dim=1)  # (B*N, M, P)
+        coarse = self.match_head(fused)  # (B*N, M, 2 gh, 2 gw)
+        desc = F.normalize(coarse.flatten(2), dim=1)  # (B*N, M, P)
         desc = desc.reshape(b, n, c.match_dim, -1).transpose(-1, -2)  # (B, N, P, M)
         match_logits = self.match_log_scale.exp() * torch.einsum("bipm,bjqm->bijpq", desc, desc)
         cell = c.patch_size // 2
         cell_rc, cell_uv = cell_grid(2 * gh, 2 * gw, cell, dtype=desc.dtype, device=desc.device)
         match_uv, match_weight = soft_correspondences(match_logits, cell_rc, cell_uv)
+        if c.fine_dim:
+            fine_skip = skips[-2]  # stride p / 4 (the stem has >= 2 levels)
+            fine = self.fine_head(torch.cat([fine_skip, F.interpolate(coarse, size=fine_skip.shape[-2:])], 1))
+            match_uv = refine_matches(
+                fine.reshape(b, n, *fine.shape[1:]),
+                cell_uv,
+                match_uv,
+                self.fine_log_scale,
+                sigma_px=c.fine_sigma_cells * cell,
+                height=h,
+                width=w,
+            )
         eye_n = torch.eye(n, dtype=torch.bool, device=desc.device)
         match_weight = match_weight.masked_fill(eye_n[None, :, :, None], 0.0)
 

@@ -24,7 +24,7 @@ Losses (``B`` clips of ``N`` views, targets in the model convention of
 - field of view: ``|log(fx/W) - log(fx*/W)|``;
 - correspondence: for every ordered view pair, cross-entropy of each cell's match logits against
   the GT cell (:func:`~selfgeom.models.sg_tiny.data.pair_cell_labels`), and a smooth L1 (in
-  cells) of the sub-cell soft match against the exact GT pixel where it lands within 1.5 cells.
+  cells) of the final (refined) match against the exact GT pixel where it lands within 1.5 cells.
 
 The cameras are solved from depth and matches (:mod:`selfgeom.models.sg_tiny.solver`), so the
 pose losses train the depth head and the descriptors through the solver as well.
@@ -84,6 +84,7 @@ __all__ = [
     "TrainTinyConfig",
     "evaluate_heldout",
     "evaluate_real_scenes",
+    "param_groups",
     "sg_tiny_losses",
     "train_tiny",
 ]
@@ -120,6 +121,7 @@ class TrainTinyConfig(StageConfig):
                 "n_registers": 1,
                 "stem_channels": (8, 16, 16),
                 "decoder_out": 8,
+                "fine_dim": 8,
             },
             "run_dir": "runs/train-tiny-smoke",
             "out_dir": "runs/train-tiny-smoke/export",
@@ -146,6 +148,9 @@ class TrainTinyConfig(StageConfig):
     init_from: str = ""
     """Warm start: a safetensors file of sg-tiny weights; tensors whose name and shape fit the
     current architecture are loaded, the rest stay freshly initialised (empty: from scratch)."""
+    fresh_lr_scale: float = 1.0
+    """In a warm start, the parameters not loaded from ``init_from`` (new modules) train at
+    ``lr * fresh_lr_scale``, so they catch up with the trained ones."""
     threads: int = 1
     device: str = "cpu"
     """Where the network trains (``cuda`` on a GPU machine; batches are drawn on the CPU). Results
@@ -220,6 +225,7 @@ class TrainTinyConfig(StageConfig):
         )
         need(self.max_stride >= 1 and 0 <= self.warmup_steps < self.steps, "max_stride >= 1, warmup_steps < steps")
         need(self.lr > 0 and 0 < self.min_lr_ratio <= 1 and self.grad_clip > 0, "lr, min_lr_ratio, grad_clip")
+        need(self.fresh_lr_scale > 0, "fresh_lr_scale must be > 0")
         need(self.val_every >= 1 and self.checkpoint_every >= 1, "val_every and checkpoint_every >= 1")
 
     def trajectory_key(self) -> str:
@@ -461,8 +467,9 @@ def _fitting_tensors(model: SGTiny, path: Path) -> dict[str, torch.Tensor]:
     return {k: v for k, v in given.items() if k in own and own[k].shape == v.shape}
 
 
-def _warm_start(model: SGTiny, path: Path) -> None:
-    """Load :func:`_fitting_tensors` into ``model``; the rest keeps its fresh initialisation."""
+def _warm_start(model: SGTiny, path: Path) -> set[str]:
+    """Load :func:`_fitting_tensors` into ``model`` and return their names; the rest keeps its
+    fresh initialisation."""
     fits = _fitting_tensors(model, path)
     model.load_state_dict(fits, strict=False)
     own = model.state_dict()
@@ -473,6 +480,20 @@ def _warm_start(model: SGTiny, path: Path) -> None:
         len(own),
         sorted(k for k in own if k not in fits),
     )
+    return set(fits)
+
+
+def param_groups(model: SGTiny, loaded: set[str] | None, fresh_lr_scale: float) -> list[dict[str, Any]]:
+    """Optimizer groups with an ``lr_scale``: one group, or after a warm start that left some
+    parameters fresh (``loaded``: the names it loaded), the loaded ones at 1 and the fresh ones at
+    ``fresh_lr_scale``."""
+    named = list(model.named_parameters())
+    if loaded is None or all(k in loaded for k, _ in named):
+        return [{"params": [p for _, p in named], "lr_scale": 1.0}]
+    return [
+        {"params": [p for k, p in named if k in loaded], "lr_scale": 1.0},
+        {"params": [p for k, p in named if k not in loaded], "lr_scale": fresh_lr_scale},
+    ]
 
 
 def _param_count(model: torch.nn.Module) -> int:
@@ -524,11 +545,12 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
 
     torch.manual_seed(cfg.seed)
     model = SGTiny(cfg.model)
-    if cfg.init_from:
-        _warm_start(model, Path(cfg.init_from))
+    loaded = _warm_start(model, Path(cfg.init_from)) if cfg.init_from else None
     model = model.to(torch.device(cfg.device))
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(
+        param_groups(model, loaded, cfg.fresh_lr_scale), lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
     gen = torch.Generator().manual_seed(cfg.seed)
     ckpt = run_dir / CHECKPOINT_FILE
     meta: dict[str, Any] = {
@@ -579,7 +601,7 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
             patch_size=cfg.model.patch_size,
         )
         for group in opt.param_groups:
-            group["lr"] = cfg.lr_at(step)
+            group["lr"] = cfg.lr_at(step) * group["lr_scale"]
         if cfg.device != "cpu":
             batch = Clip(**{f.name: getattr(batch, f.name).to(cfg.device) for f in dataclasses.fields(Clip)})
         losses = sg_tiny_losses(model(batch.images), batch, cfg)
@@ -713,6 +735,21 @@ def _fmt(value: Any) -> str:
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
+def _matching_memory_note(mc: SGTinyConfig, n_views: int = 24) -> str:
+    """The card's line on the all-pairs logits' float32 memory at the training resolution."""
+    cell = mc.patch_size // 2
+    p = (mc.image_height // cell) * (mc.image_width // cell)
+    n2 = n_views * n_views
+    text = f"all-pairs matching holds N^2 P^2 logits (P = {p} cells at {mc.image_width}x{mc.image_height})"
+    if not mc.fine_dim:
+        return f"{text}: about {n2 * p * p * 4 / 1e6:.0f} MB at {n_views} views"
+    q = (mc.image_height * 4 // mc.patch_size) * (mc.image_width * 4 // mc.patch_size)
+    return (
+        f"{text} and N^2 P Q refinement logits (Q = {q} positions): about {n2 * p * p * 4 / 1e6:.0f} + "
+        f"{n2 * p * q * 4 / 1e6:.0f} MB at {n_views} views"
+    )
+
+
 def _markdown(card: dict[str, Any]) -> str:
     tr, syn, base = card["training"], card["heldout_synthetic"], card["heldout_synthetic_random_init"]
     wide = card["heldout_synthetic_wide"]
@@ -721,8 +758,8 @@ def _markdown(card: dict[str, Any]) -> str:
         "",
         "selfgeom's own small multi-view geometry model (VGGT-style: camera token per view, alternating",
         "frame / global attention with fused `qkv` linears, depth + confidence head, focal head; cameras",
-        "solved from all-pairs learned correspondences by a differentiable robust Sim(3) + PnP, each pair",
-        "averaged with its reverse, chained over a spanning tree of the views).",
+        "solved from all-pairs learned correspondences, refined on a finer grid, by a differentiable robust",
+        "Sim(3) + PnP, each pair averaged with its reverse, chained over a spanning tree of the views).",
         "Trained only on procedural synthetic scenes; a real but imperfect model meant as the CPU default",
         "and as the starting point for test-time adaptation.",
         "",
@@ -906,7 +943,7 @@ def write_model_card(
                 "poses are solved from predicted depth and matches: a view that shares no content with any "
                 "other view cannot be placed, and a wrong match cluster can flip a pair's pose"
             ),
-            "all-pairs matching holds N^2 P^2 logits (P = 192 cells at 128x96): about 85 MB at 24 views",
+            _matching_memory_note(cfg.model),
             "input 128 px long side: fine structure below ~2 px at that scale is not resolved",
         ],
     }
