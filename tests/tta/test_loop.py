@@ -270,13 +270,13 @@ def test_chunked_forward_is_exact_for_a_set_independent_model(synth) -> None:
 def test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views() -> None:
     """sg-tiny solves its cameras over a spanning tree of the views it is given, so a chunk
     ``[0] + group`` can only place its views through view 0 and each other: a set-dependent model.
-    Measured with the shipped weights (fourth release) on the first 5 views of a 24-view orbit:
-    one forward gives AUC@30 0.34; with chunks of 3 the first chunk ``[0, 1, 2]`` agrees with it
-    within 1.0 deg and 1.0 % in depth, while the views of the later chunk, cut off from their
-    neighbours, move by ~10 deg (AUC@30 0.31). Chunks of 2 place every view straight from view 0,
-    which on this short arc happens to beat the tree (0.44), so chunking is not always worse and
-    the test does not claim it. The bounds are about 2.5x the measured first-chunk agreement (the
-    third release: 0.7 deg, 1.2 %); the default ``chunk_size`` (64) keeps every benchmark and demo
+    Measured with the shipped weights (fifth release) on the first 5 views of a 24-view orbit:
+    one forward gives AUC@30 0.54; with chunks of 3 the first chunk ``[0, 1, 2]`` agrees with it
+    within 2.0 deg and 0.8 % in depth, while the views of the later chunk, cut off from their
+    neighbours, move by 7-10 deg (AUC@30 0.47). Chunks of 2 place every view straight from view 0
+    (0.36 with this release; with the fourth, 0.44 beat the tree's 0.34), so the test makes no
+    claim about which is better. The bounds are 2x (rotation) and 3x (depth) the measured first-chunk agreement (the
+    fourth release: 1.0 deg, 1.0 %); the default ``chunk_size`` (64) keeps every benchmark and demo
     scene in one forward."""
     cfg = SyntheticSceneConfig(trajectory="orbit", n_views=24, width=128, height=96, seed=200010, n_objects=6)
     scene = generate_scene(cfg)
@@ -291,7 +291,7 @@ def test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views() -> No
         geodesic_angle_rad(part.cam_from_world[:, :3, :3].double(), full.cam_from_world[:, :3, :3].double())
     )
     ratio = (part.depth / full.depth).flatten(1).median(dim=1).values
-    assert float(rot[:3].max()) < 2.5, rot
+    assert float(rot[:3].max()) < 4.0, rot
     assert float((ratio[:3] - 1).abs().max()) < 0.025, ratio
     assert float(rot[3:].min()) > 2 * float(rot[:3].max()), rot  # the later chunk sees other views
 
