@@ -457,9 +457,9 @@ class SGTiny(nn.Module):
         match_uv, match_weight = soft_correspondences(match_logits, cell_rc, cell_uv)
         if c.fine_dim:
             fine_skip = skips[-2]  # stride p / 4 (the stem has >= 2 levels)
-            fine = self.fine_head(torch.cat([fine_skip, F.interpolate(coarse, size=fine_skip.shape[-2:])], 1))
+            fine_desc = self.fine_head(torch.cat([fine_skip, F.interpolate(coarse, size=fine_skip.shape[-2:])], 1))
             match_uv = refine_matches(
-                fine.reshape(b, n, *fine.shape[1:]),
+                fine_desc.reshape(b, n, *fine_desc.shape[1:]),
                 cell_uv,
                 match_uv,
                 self.fine_log_scale,
