@@ -186,7 +186,13 @@ def run_demo(config: DemoConfig) -> int:
             notes = [*notes, f"F1 uses {points:,} sampled surface points (protocol: 1,000,000) to keep the demo fast"]
         guard = _guard_line(layout, scene)
         print_summary(rows, console, baseline_method="baseline", notes=[*notes, *([guard] if guard else [])])
-    outputs = [("COLMAP model + PLY", layout.export_dir(scene)), ("LoRA", layout.lora_dir(scene))]
+    from selfgeom.stages.export import EXPORT_FILES, model_dir
+
+    outputs = [
+        ("COLMAP model (pycolmap.Reconstruction opens it)", model_dir(layout, scene)),
+        ("fused point cloud", layout.export_dir(scene) / EXPORT_FILES["ply"]),
+        ("LoRA", layout.lora_dir(scene)),
+    ]
     if config.report and "evaluate" in report.stages:
         from selfgeom.report import build_scene_report
 

@@ -61,7 +61,7 @@ def test_demo_runs_every_stage_and_prints_the_table(tmp_path, scene_dir, capsys,
 
     # The work-directory commands on the demo's output.
     work = cfg.work_dir
-    assert main(["export", work, "--export.run-ba"]) == 0  # same config: the export is current
+    assert main(["export", work, "--export.colmap.refine"]) == 0  # same config: the export is current
     assert "cached" in capsys.readouterr().out
     assert main(["eval", work, "--evaluate.num-sample-points", "5000", "--evaluate.modes", "pose"]) == 0
     out = capsys.readouterr().out

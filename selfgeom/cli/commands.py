@@ -25,6 +25,7 @@ from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import BatchReport, Observer, SceneRunReport, StageEvent, run_batch, run_scene
 from selfgeom.pipeline.stages import STAGE_ORDER
 from selfgeom.pipeline.status import SceneStatus, work_dir_status
+from selfgeom.pipeline.store import read_stage_warnings
 from selfgeom.report import ReportConfig
 from selfgeom.schemas.config import StageConfig
 from selfgeom.stages.evaluate import EvaluateConfig
@@ -49,6 +50,7 @@ logger = logging.getLogger(__name__)
 
 _STYLE = {
     "done": "[green]done",
+    "warned": "[yellow]done (warn)",
     "skipped": "[green]cached",
     "failed": "[bold red]FAILED",
     "blocked": "[yellow]blocked",
@@ -108,14 +110,24 @@ def _print_failures(console: Console, failures: Sequence[tuple[str, str, str | N
             console.print(f"    fix: {fix}")
 
 
+def _print_warnings(console: Console, warned: Sequence[tuple[str, str, Sequence[str]]]) -> None:
+    for scene, stage, warnings in warned:
+        for warning in warnings:
+            console.print(f"[yellow]{scene} / {stage}[/yellow]: warning: {warning}")
+
+
 def print_status(console: Console, layout: RunLayout, statuses: Sequence[SceneStatus]) -> None:
-    """The status table of a work directory, then every failure with its reason."""
-    rows = [(s.scene, {k: v.state for k, v in s.stages.items()}) for s in statuses]
+    """The status table of a work directory, then every failure with its reason and every warning."""
+    rows = [
+        (s.scene, {k: "warned" if v.state == "done" and v.warnings else v.state for k, v in s.stages.items()})
+        for s in statuses
+    ]
     console.print(_state_table(f"status of {layout.root}", rows))
     _print_failures(
         console,
         [(s.scene, f.stage, f.error_type, f.message, f.fix) for s in statuses for f in s.failed],
     )
+    _print_warnings(console, [(s.scene, w.stage, w.warnings) for s in statuses for w in s.warned])
     blocked = [(s.scene, b.stage, b.blocked_by) for s in statuses for b in s.stages.values() if b.state == "blocked"]
     for scene, stage, by in blocked:
         console.print(f"[yellow]{scene} / {stage}[/yellow]: blocked by failed {', '.join(by)}")
@@ -129,6 +141,14 @@ def print_batch(console: Console, config: RunConfig, report: BatchReport) -> Non
         console,
         [(s.scene, r.stage, r.error_type, r.message, r.fix) for s in report.scenes for r in s.failed()],
     )
+    layout = config.layout()
+    warned = [
+        (s.scene, r.stage, read_stage_warnings(layout, s.scene, r.stage))  # type: ignore[arg-type]
+        for s in report.scenes
+        for r in s.stages.values()
+        if r.state in ("done", "skipped")
+    ]
+    _print_warnings(console, [w for w in warned if w[2]])
     n_bad = len(report.failed_scenes())
     console.print(
         f"{len(report.scenes) - n_bad} of {len(report.scenes)} scenes complete; outputs under {config.work_dir}"
@@ -229,10 +249,12 @@ def run_export_command(config: StageConfig) -> int:
     reports = _run_one_stage(
         RunConfig(work_dir=config.work_dir, stages=("export",), export=config.export), config.scenes
     )
+    from selfgeom.stages.export import model_dir
+
     layout = RunLayout(Path(config.work_dir))
     for r in reports:
         if r.ok:
-            Console().print(f"{r.scene}: {layout.export_dir(r.scene)}")
+            Console().print(f"{r.scene}: COLMAP model {model_dir(layout, r.scene)}")
     return 0 if all(r.ok for r in reports) else 1
 
 

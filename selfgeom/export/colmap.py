@@ -1,275 +1,362 @@
-"""A COLMAP model (pycolmap 4.x) from per-view predictions and multi-view feature tracks.
+"""A COLMAP model (pycolmap 4.x) of a prediction set: its cameras, refined on the filtered matches.
 
-Cameras: one ``PINHOLE`` camera per view (camera id = image id = view index + 1) at the ORIGINAL
-image size; the predicted ``K`` (model-input pixels) is rescaled with the centre-origin rule of
-:func:`selfgeom.geometry.camera.scale_intrinsics` and COLMAP's principal point is ``c + 0.5``
-(skew, which COLMAP cannot hold, is dropped). Images: ``cam_from_world`` as a trivial frame;
-``points2D`` are all keypoints of the view, ``+ 0.5`` (COLMAP's first pixel centre is (0.5, 0.5)).
+Inputs: the per-view intrinsics and ``cam_from_world`` of a prediction set (the "output cameras"),
+the match stage's keypoints and the filter stage's kept matches. :func:`build_model`:
 
-3D points, one per track (:mod:`selfgeom.export.tracks`), from the predicted depth:
+1. **Cameras** at the ORIGINAL image size: ``K`` (centre-origin, original pixels) with COLMAP's
+   principal point ``c + 0.5`` (its first pixel centre is (0.5, 0.5)); skew is dropped.
+   ``camera_sharing="auto"`` makes one camera for all views when they share one image size (one
+   capture device; its parameters are the median of the views'), else one per view.
+   ``SIMPLE_PINHOLE`` when ``fx`` and ``fy`` agree within :data:`SQUARE_PIXEL_TOL`, else ``PINHOLE``.
+2. **Tracks**: the kept matches form a ``pycolmap.CorrespondenceGraph``; pycolmap's
+   ``IncrementalTriangulator`` triangulates them with the cameras (RANSAC over each track's
+   observations, angular errors, track completion and merging), as COLMAP's point triangulator.
+3. **Refinement in rounds**, coarse to fine (COLMAP's iterative global refinement with shrinking
+   limits): triangulate, bundle-adjust poses, points and focal lengths (principal points fixed)
+   under a robust loss of scale a third of the round's limit, then remove observations over the
+   round's reprojection limit or behind their camera and points under the triangulation angle.
+   Limits go geometrically from the start values to the final ones, so that cameras far from the
+   truth (a feed-forward model's, tens of degrees and pixels off) still get tracks in round one.
+   Images with fewer than :data:`MIN_BA_OBSERVATIONS` observations keep their pose.
+4. **A GT-free check** of the refined cameras: ``epipolar support``, the share of kept matches
+   whose Sampson distance under the cameras is within the final limit, before and after.
+   Refinement is rejected when it diverged (a camera with bogus focal length by COLMAP's rule,
+   non-finite poses, an unusable Ceres solution) or lowered the support (by more than 1 % of the
+   matches); the model is then the
+   output cameras with points triangulated at the final limits (``ExportedModel.predicted``).
 
-1. every observation with a finite, positive depth (bilinear at the keypoint, model resolution)
-   is back-projected to a world point;
-2. the point is the coordinate-wise median of those world points;
-3. observations that reproject farther than ``max_reproj_px`` (original pixels) from their
-   keypoint are dropped, and the median is taken again over the remaining observations;
-4. observations are checked once more against the final point (error and positive depth); the
-   track is kept if at least ``min_track_length`` observations pass.
+Pixel limits are given at a long side of :data:`REFERENCE_LONG_SIDE_PX` and grow with larger
+images (``limit * long_side / 1000``; model errors scale with the image); smaller images use them
+as given (keypoint noise does not shrink below a pixel). Angular limits need no scaling.
 
-Colour: the mean RGB of the kept observations' nearest original-image pixels.
+A model with fewer than ``min_points`` points raises :class:`ExportDegenerateError`, naming a
+zero baseline when the views barely move (matched keypoints do not move, or the cameras see them
+under a median angle below the minimum triangulation angle). Non-fatal problems (rejected
+refinement, images left without points) are returned as ``warnings``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import pycolmap
 import torch
 
-from selfgeom.datasets.colmap import COLMAP_PIXEL_OFFSET
-from selfgeom.errors import BadInputError, GeometryError, ShapeError
-from selfgeom.export.tracks import Tracks
-from selfgeom.geometry.camera import (
-    invert_pose,
-    project_points,
-    scale_intrinsics,
-    to_homogeneous_pose,
-    transform_points,
-    unproject_pixels,
-)
-from selfgeom.matching.filtering import sample_depth
+from selfgeom.datasets.colmap import COLMAP_PIXEL_OFFSET, camera_K
+from selfgeom.errors import BadInputError, ConfigError, ShapeError
+from selfgeom.export.tracks import PairKeypointMatches
+from selfgeom.geometry.camera import scale_intrinsics
+from selfgeom.geometry.epipolar import fundamental_from_poses, sampson_distance
+from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "BundleAdjustmentStats",
+    "MIN_BA_OBSERVATIONS",
+    "REFERENCE_LONG_SIDE_PX",
+    "SQUARE_PIXEL_TOL",
+    "ColmapExportOptions",
+    "ExportDegenerateError",
     "ExportedModel",
-    "build_reconstruction",
-    "mean_reprojection_error",
-    "run_bundle_adjustment",
+    "RoundStats",
+    "build_model",
+    "epipolar_support",
+    "intrinsics_at_original_size",
+    "model_cameras",
+    "quiet_colmap",
     "write_model",
 ]
 
+REFERENCE_LONG_SIDE_PX = 1000
+"""Long side (px) at which the pixel limits of :class:`ColmapExportOptions` are given."""
+SQUARE_PIXEL_TOL = 0.01
+"""Relative ``|fx - fy|`` up to which a camera is ``SIMPLE_PINHOLE`` (one focal length)."""
+MIN_BA_OBSERVATIONS = 10
+"""Images with fewer observations keep their pose in BA (6 DOF from a few points is ill-posed)."""
+_BOGUS_FOCAL_RATIO = (0.1, 10.0)
+"""COLMAP's mapper defaults: focal length / long side outside this range is a diverged camera."""
+_LOSS_FRACTION = 1.0 / 3.0
+_SUPPORT_MARGIN = 0.01
+"""Refined cameras are rejected when their epipolar support is lower by more than this share of the matches."""
+_LOSSES = {"cauchy": "CAUCHY", "soft_l1": "SOFT_L1", "huber": "HUBER"}
+
+
+class ExportDegenerateError(BadInputError):
+    """The export has no usable model: too few points (no overlap, zero baseline, wrong cameras)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ColmapExportOptions(StageConfig):
+    """How the COLMAP model is built; pixel limits are px at a 1000 px long side (larger images scale them)."""
+
+    camera_sharing: Literal["auto", "single", "per_view"] = dataclasses.field(
+        default="auto", metadata={"help": "one camera for all views (auto: when all share one image size) or one each"}
+    )
+    refine: bool = dataclasses.field(
+        default=True, metadata={"help": "bundle-adjust cameras and points (False: the output cameras as they are)"}
+    )
+    refine_focal: bool = dataclasses.field(default=True, metadata={"help": "let BA refine the focal lengths"})
+    rounds: int = dataclasses.field(default=5, metadata={"help": "triangulate / BA / filter rounds, coarse to fine"})
+    max_iterations: int = dataclasses.field(default=50, metadata={"help": "Ceres iterations per BA round"})
+    loss: Literal["cauchy", "soft_l1", "huber"] = dataclasses.field(
+        default="cauchy", metadata={"help": "robust loss of the BA residuals"}
+    )
+    max_reproj_px: float = dataclasses.field(
+        default=4.0, metadata={"help": "final reprojection limit (px at a 1000 px long side; COLMAP's 4 px)"}
+    )
+    start_reproj_px: float = dataclasses.field(
+        default=100.0, metadata={"help": "reprojection limit of the first round (px at a 1000 px long side)"}
+    )
+    max_angle_error_deg: float = dataclasses.field(
+        default=2.0, metadata={"help": "final angular error to create or extend a track (COLMAP's 2 deg)"}
+    )
+    start_angle_error_deg: float = dataclasses.field(
+        default=20.0, metadata={"help": "angular error to create or extend a track in the first round"}
+    )
+    min_tri_angle_deg: float = dataclasses.field(
+        default=1.5, metadata={"help": "smallest triangulation angle of a kept point (COLMAP's 1.5 deg)"}
+    )
+    min_track_length: int = dataclasses.field(default=2, metadata={"help": "fewest views a kept point spans"})
+    min_points: int = dataclasses.field(
+        default=50, metadata={"help": "fewer points fail the export (a degenerate model)"}
+    )
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the triangulator's RANSAC"})
+
+    def validate(self) -> None:
+        if self.rounds < 1 or self.max_iterations < 1:
+            raise ConfigError("ColmapExportOptions: rounds and max_iterations must be >= 1")
+        if not 0.0 < self.max_reproj_px <= self.start_reproj_px:
+            raise ConfigError("ColmapExportOptions: need 0 < max_reproj_px <= start_reproj_px")
+        if not 0.0 < self.max_angle_error_deg <= self.start_angle_error_deg < 90.0:
+            raise ConfigError("ColmapExportOptions: need 0 < max_angle_error_deg <= start_angle_error_deg < 90")
+        if not 0.0 <= self.min_tri_angle_deg < 90.0:
+            raise ConfigError("ColmapExportOptions.min_tri_angle_deg must be in [0, 90)")
+        if self.min_track_length < 2 or self.min_points < 1:
+            raise ConfigError("ColmapExportOptions: min_track_length must be >= 2 and min_points >= 1")
+
+
 @dataclasses.dataclass(frozen=True)
-class ExportedModel:
-    """The model and what was dropped while building it (counts of tracks and observations)."""
+class RoundStats:
+    """One refinement round: its limits (original px, deg), the model after it and the BA's end."""
 
-    reconstruction: pycolmap.Reconstruction
-    num_tracks_in: int
-    num_tracks_dropped: int
-    num_observations_dropped: int
-
-
-@dataclasses.dataclass(frozen=True)
-class BundleAdjustmentStats:
-    """Mean reprojection error (original px) before/after, Ceres costs and termination."""
-
-    mean_reproj_px_before: float
-    mean_reproj_px_after: float
-    initial_cost: float
-    final_cost: float
-    num_iterations: int
+    reproj_limit_px: float
+    angle_limit_deg: float
+    num_points: int
+    num_observations: int
+    mean_reproj_px: float
+    focal_px: tuple[float, ...]
     termination: str
     usable: bool
-    num_observations_filtered: int
-    """Observations removed after BA (reprojection over the threshold, or behind the camera)."""
-    num_points_after: int
-    """3D points left after that filtering."""
 
 
-def _as_hw_list(image_hw: tuple[int, int] | Sequence[tuple[int, int]], n: int) -> list[tuple[int, int]]:
-    if len(image_hw) == 2 and all(isinstance(x, (int, np.integer)) for x in image_hw):
-        return [(int(image_hw[0]), int(image_hw[1]))] * n  # type: ignore[index]
-    hws = [(int(h), int(w)) for h, w in image_hw]  # type: ignore[misc]
-    if len(hws) != n:
-        raise ShapeError(f"image_hw lists {len(hws)} sizes for {n} views")
-    return hws
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExportedModel:
+    """The exported model and how it came about.
 
-
-def _observation_points(
-    tracks: Tracks,
-    keypoints_px: Sequence[np.ndarray],
-    K_model: torch.Tensor,
-    cam_from_world: torch.Tensor,
-    depth: torch.Tensor,
-    scale_xy: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Keypoint pixels ``(M, 2)`` (original) and back-projected world points ``(M, 3)`` of every
-    observation (NaN where the depth at the keypoint is not finite and positive)."""
-    sizes = np.array([len(k) for k in keypoints_px], dtype=np.int64)
-    base = np.concatenate([[0], np.cumsum(sizes)])
-    all_kp = np.concatenate([np.asarray(k, np.float64).reshape(-1, 2) for k in keypoints_px])
-    uv = torch.as_tensor(all_kp[base[tracks.view] + tracks.keypoint])
-    view = torch.as_tensor(tracks.view.astype(np.int64))
-    uv_model = (uv + 0.5) / scale_xy[view] - 0.5
-    world = torch.full((len(view), 3), float("nan"), dtype=torch.float64)
-    world_from_cam = invert_pose(cam_from_world)
-    for v in torch.unique(view).tolist():
-        sel = view == v
-        d = sample_depth(depth[v], uv_model[sel].to(depth.dtype)).to(torch.float64)
-        ok = torch.isfinite(d) & (d > 0)
-        p_cam = unproject_pixels(uv_model[sel][ok], d[ok], K_model[v])
-        rows = torch.nonzero(sel).flatten()[ok]
-        world[rows] = transform_points(world_from_cam[v], p_cam)
-    return uv, world
-
-
-def _reprojection_px(
-    X: torch.Tensor, view: torch.Tensor, uv: torch.Tensor, K_orig: torch.Tensor, cam_from_world: torch.Tensor
-) -> torch.Tensor:
-    """Error (original px) of points ``X (M, 3)`` seen at ``uv (M, 2)`` in ``view (M,)``; inf
-    behind the camera or for a NaN point."""
-    p_cam = transform_points(cam_from_world[view], X[:, None, :])
-    proj, z = project_points(p_cam, K_orig[view])
-    err = torch.linalg.norm(proj[:, 0] - uv, dim=-1)
-    return torch.where((z[:, 0] > 0) & torch.isfinite(err), err, torch.full_like(err, float("inf")))
-
-
-def _segment_median(world: torch.Tensor, track_of: torch.Tensor, mask: torch.Tensor, n_tracks: int) -> torch.Tensor:
-    """Coordinate-wise median (lower median, torch's rule) of the masked world points of each track."""
-    out = torch.full((n_tracks, 3), float("nan"), dtype=world.dtype)
-    valid = mask & torch.isfinite(world).all(-1)
-    idx = torch.nonzero(valid).flatten()
-    if len(idx) == 0:
-        return out
-    tr = track_of[idx]
-    for k in range(3):
-        vals = world[idx, k]
-        order = torch.argsort(vals, stable=True)
-        order = order[torch.argsort(tr[order], stable=True)]  # by track, then by value
-        tr_sorted, vals_sorted = tr[order], vals[order]
-        counts = torch.bincount(tr_sorted, minlength=n_tracks)
-        starts = torch.cumsum(counts, 0) - counts
-        has = counts > 0
-        mid = starts[has] + (counts[has] - 1) // 2
-        out[has, k] = vals_sorted[mid]
-    return out
-
-
-def build_reconstruction(
-    view_names: Sequence[str],
-    image_hw: tuple[int, int] | Sequence[tuple[int, int]],
-    K_model: np.ndarray,
-    input_hw: tuple[int, int],
-    cam_from_world: np.ndarray,
-    depth: np.ndarray,
-    tracks: Tracks,
-    keypoints_px: Sequence[np.ndarray],
-    *,
-    images: Sequence[np.ndarray] | None = None,
-    max_reproj_px: float = 8.0,
-    min_track_length: int = 2,
-) -> ExportedModel:
-    """COLMAP model of N views; see the module docstring for the point rule.
-
-    Args:
-        view_names: N image names (COLMAP ``image.name``).
-        image_hw: original ``(H, W)``, one for all views or one per view.
-        K_model: ``(N, 3, 3)`` at ``input_hw`` (model-input pixels, centre-origin).
-        cam_from_world: ``(N, 4, 4)`` or ``(N, 3, 4)``, OpenCV, the model's world frame.
-        depth: ``(N, h, w)`` z-depth at ``input_hw``.
-        tracks: tracks over the views' keypoints.
-        keypoints_px: per view ``(K_v, 2)`` keypoints, original-image centre-origin pixels.
-        images: optional per-view ``(H, W, 3)`` uint8 originals for point colours (grey 128 without).
+    ``reconstruction``: refined when ``refined`` is True, else the same object as ``predicted``
+    (the output cameras with points triangulated at the final limits). ``rejected``: why a
+    refinement was not kept (None when it was, or when none ran). ``scale``: the factor that
+    turned the options' pixel limits into original pixels.
     """
-    n = len(view_names)
-    K_model_t = torch.as_tensor(np.asarray(K_model, np.float64))
-    T = to_homogeneous_pose(torch.as_tensor(np.asarray(cam_from_world, np.float64)))
-    D = torch.as_tensor(np.asarray(depth, np.float32))
-    if K_model_t.shape != (n, 3, 3) or T.shape[0] != n or T.shape[1:] not in ((4, 4), (3, 4)) or D.ndim != 3:
-        raise ShapeError(
-            f"need K (N,3,3), cam_from_world (N,4,4) and depth (N,h,w) for N={n}; got "
-            f"{tuple(K_model_t.shape)}, {tuple(T.shape)}, {tuple(D.shape)}"
-        )
-    if tuple(D.shape) != (n, *input_hw):
-        raise ShapeError(f"depth {tuple(D.shape)} does not match N={n} views at input_hw={tuple(input_hw)}")
-    if len(keypoints_px) != n:
-        raise ShapeError(f"keypoints_px has {len(keypoints_px)} views, expected {n}")
-    if len(tracks) and int(tracks.view.max()) >= n:
-        raise BadInputError(f"tracks reference view {int(tracks.view.max())} of only {n} views")
-    hws = _as_hw_list(image_hw, n)
-    h, w = input_hw
-    K_orig = torch.stack([scale_intrinsics(K_model_t[v], (h, w), hws[v]) for v in range(n)])
-    scale_xy = torch.tensor([[W / w, H / h] for H, W in hws], dtype=torch.float64)
 
-    rec = pycolmap.Reconstruction()
-    for v, name in enumerate(view_names):
-        H, W = hws[v]
-        K = K_orig[v]
-        if abs(float(K[0, 1])) > 1e-9 * abs(float(K[0, 0])):
-            logger.warning("view %s: skew %.3g dropped (COLMAP PINHOLE has none)", name, float(K[0, 1]))
-        params = [
-            float(K[0, 0]),
-            float(K[1, 1]),
-            float(K[0, 2]) + COLMAP_PIXEL_OFFSET,
-            float(K[1, 2]) + COLMAP_PIXEL_OFFSET,
-        ]
-        rec.add_camera_with_trivial_rig(
-            pycolmap.Camera(model="PINHOLE", width=W, height=H, params=params, camera_id=v + 1)
+    reconstruction: pycolmap.Reconstruction
+    predicted: pycolmap.Reconstruction
+    refined: bool
+    rejected: str | None
+    rounds: tuple[RoundStats, ...]
+    support_predicted: float
+    support_refined: float | None
+    reproj_limit_px: float
+    scale: float
+    warnings: tuple[str, ...]
+
+    def summary(self) -> dict[str, Any]:
+        """Counts, errors and decisions for ``export.json`` (floats may be NaN)."""
+        rec, pred = self.reconstruction, self.predicted
+        return {
+            "num_images": rec.num_images(),
+            "num_images_with_points": _num_images_with_points(rec),
+            "num_cameras": rec.num_cameras(),
+            "num_points": rec.num_points3D(),
+            "num_observations": int(rec.compute_num_observations()),
+            "mean_track_length": _mean_track_length(rec),
+            "mean_reproj_px": mean_reprojection_error(rec),
+            "cameras": [_camera_record(c) for c in sorted(rec.cameras.values(), key=lambda c: c.camera_id)],
+            "refined": self.refined,
+            "refinement_rejected": self.rejected,
+            "epipolar_support_predicted": self.support_predicted,
+            "epipolar_support_refined": self.support_refined,
+            "predicted_cameras": {
+                "num_points": pred.num_points3D(),
+                "mean_track_length": _mean_track_length(pred),
+                "mean_reproj_px": mean_reprojection_error(pred),
+                "cameras": [_camera_record(c) for c in sorted(pred.cameras.values(), key=lambda c: c.camera_id)],
+            },
+            "rounds": [dataclasses.asdict(r) for r in self.rounds],
+            "reproj_limit_px": self.reproj_limit_px,
+            "limit_scale": self.scale,
+            "warnings": list(self.warnings),
+        }
+
+
+@contextlib.contextmanager
+def quiet_colmap() -> Iterator[None]:
+    """COLMAP's glog INFO and WARNING lines (Ceres' per-step notes) off for the block; errors still show."""
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(old, 2)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def intrinsics_at_original_size(
+    K_model: np.ndarray, input_hw: tuple[int, int], image_hw: Sequence[tuple[int, int]]
+) -> np.ndarray:
+    """``(N, 3, 3)`` centre-origin ``K`` at each view's original ``(H, W)`` from ``K`` at the model input."""
+    K = torch.as_tensor(np.asarray(K_model, np.float64))
+    if K.ndim != 3 or K.shape[1:] != (3, 3) or len(image_hw) != len(K):
+        raise ShapeError(f"K_model must be (N, 3, 3) with one image size per view, got {tuple(K.shape)}")
+    return np.stack([scale_intrinsics(K[v], tuple(input_hw), tuple(image_hw[v])).numpy() for v in range(len(K))])
+
+
+def model_cameras(
+    K: np.ndarray, image_hw: Sequence[tuple[int, int]], sharing: Literal["auto", "single", "per_view"]
+) -> tuple[list[pycolmap.Camera], list[int]]:
+    """COLMAP cameras for views with centre-origin ``K (N, 3, 3)`` at ``image_hw``, and each view's camera id."""
+    hws = [(int(h), int(w)) for h, w in image_hw]
+    single = sharing == "single" or (sharing == "auto" and len(set(hws)) == 1)
+    if single and len(set(hws)) != 1:
+        raise BadInputError(
+            f"camera_sharing 'single' needs one image size, the views have {sorted(set(hws))}",
+            fix="use camera_sharing 'auto' or 'per_view'",
         )
+    groups = [list(range(len(hws)))] if single else [[v] for v in range(len(hws))]
+    cameras, camera_of = [], [0] * len(hws)
+    for cid, views in enumerate(groups, start=1):
+        k = np.median(np.asarray(K, np.float64)[views], axis=0)
+        fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+        if abs(float(k[0, 1])) > 1e-9 * abs(fx):
+            logger.warning("camera %d: skew %.3g dropped (COLMAP pinhole cameras have none)", cid, float(k[0, 1]))
+        if not (math.isfinite(fx) and math.isfinite(fy) and fx > 0 and fy > 0):
+            raise BadInputError(f"camera {cid}: focal lengths ({fx}, {fy}) are not finite and positive")
+        H, W = hws[views[0]]
+        pp = [cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET]
+        if abs(fx - fy) <= SQUARE_PIXEL_TOL * 0.5 * (fx + fy):
+            camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=W, height=H, params=[0.5 * (fx + fy), *pp])
+        else:
+            camera = pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[fx, fy, *pp])
+        camera.camera_id = cid
+        cameras.append(camera)
+        for v in views:
+            camera_of[v] = cid
+    return cameras, camera_of
+
+
+def _initial_reconstruction(
+    names: Sequence[str],
+    cameras: Sequence[pycolmap.Camera],
+    camera_of: Sequence[int],
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+) -> pycolmap.Reconstruction:
+    rec = pycolmap.Reconstruction()
+    for camera in cameras:
+        rec.add_camera_with_trivial_rig(camera)
+    for v, name in enumerate(names):
         kp = np.asarray(keypoints_px[v], np.float64).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(
-            name=str(name), camera_id=v + 1, image_id=v + 1,
+            name=str(name), camera_id=camera_of[v], image_id=v + 1,
             points2D=pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in kp]),
         )  # fmt: skip
-        E = T[v, :3, :].numpy()
+        E = np.asarray(cam_from_world[v], np.float64)[:3]
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(E[:, :3]), E[:, 3]))
+    return rec
 
-    n_tracks = len(tracks)
-    if n_tracks == 0:
-        return ExportedModel(rec, 0, 0, 0)
-    track_of = torch.repeat_interleave(torch.arange(n_tracks), torch.as_tensor(tracks.lengths))
-    view = torch.as_tensor(tracks.view.astype(np.int64))
-    uv, world = _observation_points(tracks, keypoints_px, K_model_t, T, D, scale_xy)
-    everything = torch.ones(len(view), dtype=torch.bool)
-    X = _segment_median(world, track_of, everything, n_tracks)
-    ok = _reprojection_px(X[track_of], view, uv, K_orig, T) <= max_reproj_px
-    X = _segment_median(world, track_of, ok, n_tracks)
-    ok = _reprojection_px(X[track_of], view, uv, K_orig, T) <= max_reproj_px
-    kept_per_track = torch.bincount(track_of[ok], minlength=n_tracks)
-    good_track = (kept_per_track >= min_track_length) & torch.isfinite(X).all(-1)
-    ok &= good_track[track_of]
 
-    colours = np.full((len(view), 3), 128.0)
-    if images is not None:
-        for v in range(n):
-            sel = (view == v).numpy()
-            if sel.any():
-                H, W = hws[v]
-                img = np.asarray(images[v])
-                if img.shape[:2] != (H, W):
-                    raise ShapeError(f"image {v} is {img.shape[:2]}, expected {(H, W)}")
-                c = np.clip(np.rint(uv[sel, 0].numpy()), 0, W - 1).astype(int)
-                r = np.clip(np.rint(uv[sel, 1].numpy()), 0, H - 1).astype(int)
-                colours[sel] = img[r, c, :3]
-    ok_np, track_np = ok.numpy(), track_of.numpy()
-    sums = np.stack([np.bincount(track_np[ok_np], weights=colours[ok_np, k], minlength=n_tracks) for k in range(3)], 1)
-    colour = np.rint(sums / np.maximum(kept_per_track.numpy(), 1)[:, None]).clip(0, 255).astype(np.uint8)
+def _correspondence_graph(
+    pairs: Sequence[PairKeypointMatches], num_keypoints: Sequence[int]
+) -> pycolmap.CorrespondenceGraph:
+    graph = pycolmap.CorrespondenceGraph()
+    for v, k in enumerate(num_keypoints):
+        graph.add_image(v + 1, int(k))
+    for p in pairs:
+        if len(p.idx_i) == 0:
+            continue
+        geometry = pycolmap.TwoViewGeometry()
+        geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+        geometry.inlier_matches = np.stack([p.idx_i, p.idx_j], 1).astype(np.uint32)
+        graph.add_two_view_geometry(p.i + 1, p.j + 1, geometry)
+    graph.finalize()
+    return graph
 
-    Xn = X.numpy()
-    for t in np.flatnonzero(good_track.numpy()):
-        a, b = int(tracks.offsets[t]), int(tracks.offsets[t + 1])
-        track = pycolmap.Track()
-        for o in range(a, b):
-            if ok_np[o]:
-                track.add_element(int(tracks.view[o]) + 1, int(tracks.keypoint[o]))
-        rec.add_point3D(Xn[t], track, colour[t])
-    rec.update_point_3d_errors()
-    dropped = int(n_tracks - good_track.sum())
-    obs_dropped = int((~ok[good_track[track_of]]).sum())
-    logger.info(
-        "COLMAP model: %d images, %d points (%d of %d tracks dropped, %d observations dropped)",
-        n,
-        rec.num_points3D(),
-        dropped,
-        n_tracks,
-        obs_dropped,
-    )
-    return ExportedModel(rec, n_tracks, dropped, obs_dropped)
+
+class _Triangulation:
+    """A reconstruction with its correspondence graph, observation manager and triangulator."""
+
+    def __init__(self, rec: pycolmap.Reconstruction, graph: pycolmap.CorrespondenceGraph, seed: int) -> None:
+        self.rec = rec
+        self.graph = graph
+        self.manager = pycolmap.ObservationManager(rec, graph)
+        self.triangulator = pycolmap.IncrementalTriangulator(graph, rec, self.manager)
+        self.seed = seed
+
+    def triangulate(self, angle_deg: float, reproj_px: float, min_tri_angle_deg: float) -> None:
+        o = pycolmap.IncrementalTriangulatorOptions()
+        o.create_max_angle_error = o.continue_max_angle_error = o.re_max_angle_error = angle_deg
+        o.merge_max_reproj_error = o.complete_max_reproj_error = reproj_px
+        o.min_angle = min_tri_angle_deg
+        o.ignore_two_view_tracks = False
+        o.min_focal_length_ratio, o.max_focal_length_ratio = _BOGUS_FOCAL_RATIO
+        o.random_seed = self.seed
+        for image_id in sorted(self.rec.reg_image_ids()):
+            self.triangulator.triangulate_image(o, image_id)
+        self.triangulator.complete_all_tracks(o)
+        self.triangulator.merge_all_tracks(o)
+
+    def filter(self, reproj_px: float, min_tri_angle_deg: float, min_track_length: int) -> None:
+        self.manager.filter_all_points3D(reproj_px, min_tri_angle_deg)
+        if min_track_length > 2:
+            self.manager.filter_points3D_with_short_tracks(min_track_length)
+
+
+def _bundle_adjust(
+    rec: pycolmap.Reconstruction, options: ColmapExportOptions, loss_scale_px: float
+) -> tuple[str, bool]:
+    """One BA of ``rec`` in place (one thread: deterministic); ``(termination, usable)``."""
+    observations = {image_id: 0 for image_id in rec.reg_image_ids()}
+    for point in rec.points3D.values():
+        for el in point.track.elements:
+            observations[el.image_id] += 1
+    config = pycolmap.BundleAdjustmentConfig()
+    adjusted = [i for i in sorted(observations) if observations[i] >= MIN_BA_OBSERVATIONS]
+    if len(adjusted) < 2:
+        return "SKIPPED", False
+    for image_id in adjusted:
+        config.add_image(image_id)
+    if not options.refine_focal:
+        for camera_id in sorted(rec.cameras):
+            config.set_constant_cam_intrinsics(camera_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_focal_length = options.refine_focal
+    ba.refine_principal_point = False
+    ba.refine_extra_params = False
+    ba.ceres.solver_options.num_threads = 1
+    ba.ceres.solver_options.max_num_iterations = options.max_iterations
+    ba.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, _LOSSES[options.loss])
+    ba.ceres.loss_function_scale = loss_scale_px
+    summary = pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+    return str(summary.termination_type.name), bool(summary.is_solution_usable())
 
 
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
@@ -280,69 +367,314 @@ def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
     return float(rec.compute_mean_reprojection_error())
 
 
-def run_bundle_adjustment(
-    rec: pycolmap.Reconstruction,
-    *,
-    refine_focal_length: bool = False,
-    max_num_iterations: int = 100,
-    robust_scale_px: float = 2.0,
-    max_reproj_px: float = 8.0,
-) -> BundleAdjustmentStats:
-    """Refine poses and points of ``rec`` in place with pycolmap's Ceres BA (one thread: deterministic).
+def _mean_track_length(rec: pycolmap.Reconstruction) -> float:
+    return float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0
 
-    Gauge: ``TWO_CAMS_FROM_WORLD`` (the first image's pose is constant and one translation
-    coordinate of a second image fixes the scale). Intrinsics are constant unless
-    ``refine_focal_length``; the principal point is never refined. Residuals pass a Cauchy loss of
-    scale ``robust_scale_px``, and afterwards, as COLMAP's mapper does, observations reprojecting
-    worse than ``max_reproj_px`` or behind their camera are removed (a feed-forward model's points
-    can be far off; plain least squares let one of them drag a point behind a camera, 1e151 px).
-    """
-    if rec.num_points3D() == 0 or rec.num_reg_images() < 2:
-        raise GeometryError(
-            f"bundle adjustment needs >= 2 images and some points, got {rec.num_reg_images()} images, "
-            f"{rec.num_points3D()} points"
+
+def _num_images_with_points(rec: pycolmap.Reconstruction) -> int:
+    return len({el.image_id for p in rec.points3D.values() for el in p.track.elements})
+
+
+def _camera_record(camera: pycolmap.Camera) -> dict[str, Any]:
+    return {
+        "camera_id": int(camera.camera_id),
+        "model": camera.model.name,
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "params": [float(x) for x in camera.params],
+    }
+
+
+def _poses(rec: pycolmap.Reconstruction, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(K (N, 3, 3) centre-origin, cam_from_world (N, 4, 4))`` of images 1..n."""
+    Ks, Ts = [], []
+    for image_id in range(1, n + 1):
+        image = rec.images[image_id]
+        T = np.eye(4)
+        T[:3] = np.asarray(image.cam_from_world().matrix(), np.float64)
+        Ts.append(T)
+        Ks.append(np.asarray(camera_K(rec.cameras[image.camera_id]), np.float64))
+    return np.stack(Ks), np.stack(Ts)
+
+
+def epipolar_support(
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+    pairs: Sequence[PairKeypointMatches],
+    limit_px: float,
+) -> float:
+    """Share of the matches of ``pairs`` whose Sampson distance under the cameras is at most
+    ``limit_px`` (``K (N, 3, 3)`` centre-origin, ``cam_from_world (N, 4, 4)``); NaN without matches."""
+    inside = total = 0
+    for p in pairs:
+        if len(p.idx_i) == 0:
+            continue
+        F = fundamental_from_poses(
+            torch.as_tensor(K[p.i]), torch.as_tensor(cam_from_world[p.i]),
+            torch.as_tensor(K[p.j]), torch.as_tensor(cam_from_world[p.j]),
+        )  # fmt: skip
+        uv_i = torch.as_tensor(np.asarray(keypoints_px[p.i], np.float64)[p.idx_i])
+        uv_j = torch.as_tensor(np.asarray(keypoints_px[p.j], np.float64)[p.idx_j])
+        d = sampson_distance(F, uv_i, uv_j).sqrt()
+        inside += int((d <= limit_px).sum())
+        total += len(d)
+    return inside / total if total else float("nan")
+
+
+def _median_parallax(
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+    pairs: Sequence[PairKeypointMatches],
+    scale: float,
+) -> tuple[float, float]:
+    """``(median keypoint displacement in limit px, median angle in deg between the matched rays in world)``."""
+    moves, angles = [], []
+    for p in pairs:
+        if len(p.idx_i) == 0:
+            continue
+        uv = [np.asarray(keypoints_px[v], np.float64)[idx] for v, idx in ((p.i, p.idx_i), (p.j, p.idx_j))]
+        moves.append(np.linalg.norm(uv[0] - uv[1], axis=1) / scale)
+        rays = []
+        for v, xy in ((p.i, uv[0]), (p.j, uv[1])):
+            cam = np.linalg.solve(K[v], np.concatenate([xy, np.ones((len(xy), 1))], 1).T)
+            world = cam_from_world[v][:3, :3].T @ cam
+            rays.append(world / np.linalg.norm(world, axis=0))
+        angles.append(np.degrees(np.arccos(np.clip((rays[0] * rays[1]).sum(0), -1.0, 1.0))))
+    if not moves:
+        return float("nan"), float("nan")
+    return float(np.median(np.concatenate(moves))), float(np.median(np.concatenate(angles)))
+
+
+def _bogus(rec: pycolmap.Reconstruction) -> str | None:
+    """Why the refined cameras are unusable (COLMAP's bogus-camera rule, non-finite values), or None."""
+    for camera in rec.cameras.values():
+        if camera.has_bogus_params(*_BOGUS_FOCAL_RATIO, 1.0) or not np.all(np.isfinite(camera.params)):
+            side = max(camera.width, camera.height)
+            return (
+                f"camera {camera.camera_id} diverged: focal {camera.mean_focal_length():.0f} px "
+                f"({camera.mean_focal_length() / side:.2f}x its long side)"
+            )
+    for image in rec.images.values():
+        if not np.all(np.isfinite(image.cam_from_world().matrix())):
+            return f"image {image.name} diverged: non-finite pose"
+    return None
+
+
+def _colour_points(rec: pycolmap.Reconstruction, images: Sequence[np.ndarray]) -> None:
+    """Each point's colour: the mean RGB of its observations' nearest original pixels."""
+    for point_id in rec.point3D_ids():
+        point = rec.points3D[point_id]
+        rgb = []
+        for el in point.track.elements:
+            img = images[el.image_id - 1]
+            xy = rec.images[el.image_id].points2D[el.point2D_idx].xy - COLMAP_PIXEL_OFFSET
+            c = int(np.clip(np.rint(xy[0]), 0, img.shape[1] - 1))
+            r = int(np.clip(np.rint(xy[1]), 0, img.shape[0] - 1))
+            rgb.append(img[r, c, :3])
+        point.color = np.rint(np.mean(rgb, axis=0)).clip(0, 255).astype(np.uint8)
+
+
+def _check_inputs(
+    names: Sequence[str],
+    image_hw: Sequence[tuple[int, int]],
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+    pairs: Sequence[PairKeypointMatches],
+) -> None:
+    n = len(names)
+    if np.asarray(K).shape != (n, 3, 3) or np.asarray(cam_from_world).shape not in ((n, 4, 4), (n, 3, 4)):
+        raise ShapeError(
+            f"need K (N, 3, 3) and cam_from_world (N, 4, 4) for N={n}; got "
+            f"{np.asarray(K).shape}, {np.asarray(cam_from_world).shape}"
         )
-    before = mean_reprojection_error(rec)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in sorted(rec.reg_image_ids()):
-        config.add_image(image_id)
-    if not refine_focal_length:
-        for camera_id in sorted(rec.cameras):
-            config.set_constant_cam_intrinsics(camera_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.print_summary = False
-    options.refine_focal_length = refine_focal_length
-    options.refine_principal_point = False
-    options.refine_extra_params = False
-    options.ceres.solver_options.num_threads = 1
-    options.ceres.solver_options.max_num_iterations = max_num_iterations
-    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    options.ceres.loss_function_scale = robust_scale_px
-    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
-    ceres = summary.todict()["ceres_summary"]
-    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_px, 0.0)
-    logger.debug("bundle adjustment: %d observations over %.1f px or behind a camera removed", filtered, max_reproj_px)
-    after = mean_reprojection_error(rec)
-    stats = BundleAdjustmentStats(
-        mean_reproj_px_before=before,
-        mean_reproj_px_after=after,
-        initial_cost=float(ceres["initial_cost"]),
-        final_cost=float(ceres["final_cost"]),
-        num_iterations=int(ceres["num_successful_steps"]) + int(ceres["num_unsuccessful_steps"]),
-        termination=str(summary.termination_type.name),
-        usable=bool(summary.is_solution_usable()),
-        num_observations_filtered=int(filtered),
-        num_points_after=int(rec.num_points3D()),
+    if len(image_hw) != n or len(keypoints_px) != n:
+        raise ShapeError(f"image_hw and keypoints_px must list N={n} views")
+    for p in pairs:
+        if not (0 <= p.i < n and 0 <= p.j < n) or p.i == p.j or len(p.idx_i) != len(p.idx_j):
+            raise BadInputError(f"pair ({p.i}, {p.j}) must name two different views of {n} with equal index arrays")
+        for v, idx in ((p.i, p.idx_i), (p.j, p.idx_j)):
+            if len(idx) and (int(np.min(idx)) < 0 or int(np.max(idx)) >= len(keypoints_px[v])):
+                raise BadInputError(f"pair ({p.i}, {p.j}): keypoint index out of range for view {v}")
+
+
+def _degenerate(
+    rec: pycolmap.Reconstruction,
+    options: ColmapExportOptions,
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+    pairs: Sequence[PairKeypointMatches],
+    scale: float,
+    rejected: str | None,
+    scene: str | None,
+) -> ExportDegenerateError:
+    num_matches = sum(len(p.idx_i) for p in pairs)
+    move, angle = _median_parallax(K, cam_from_world, keypoints_px, pairs, scale)
+    base = f"the COLMAP model has {rec.num_points3D()} points (fewer than {options.min_points})"
+    if num_matches == 0:
+        return ExportDegenerateError(
+            f"{base}: the filter stage kept no matches",
+            scene=scene,
+            fix="check the match and filter stages (overlap, texture)",
+        )
+    if move < 0.5 or angle < options.min_tri_angle_deg:
+        return ExportDegenerateError(
+            f"{base}: zero baseline: the {num_matches} kept matches move a median {move:.2f} px (at a "
+            f"{REFERENCE_LONG_SIDE_PX} px long side) and the cameras see them under a median {angle:.2f} deg, below "
+            f"the {options.min_tri_angle_deg} deg triangulation angle",
+            scene=scene,
+            fix="capture the scene from positions some distance apart (identical images or a pure rotation "
+            "have no depth to triangulate)",
+        )
+    why = f"; refinement was rejected ({rejected})" if rejected else ""
+    return ExportDegenerateError(
+        f"{base} from {num_matches} kept matches in {len(pairs)} pairs{why}: the cameras do not fit the matches",
+        scene=scene,
+        fix="check the predictions (export.source) and the match/filter stages; loosen export.colmap limits",
     )
-    logger.info("bundle adjustment: %.3f -> %.3f px (%s)", before, after, stats.termination)
-    return stats
 
 
-def write_model(rec: pycolmap.Reconstruction, binary_dir: Path, text_dir: Path | None = None) -> None:
-    """Write ``rec`` as a binary model into ``binary_dir`` and, if given, as text into ``text_dir``."""
-    Path(binary_dir).mkdir(parents=True, exist_ok=True)
-    rec.write_binary(str(binary_dir))
-    if text_dir is not None:
-        Path(text_dir).mkdir(parents=True, exist_ok=True)
-        rec.write_text(str(text_dir))
+def build_model(
+    names: Sequence[str],
+    image_hw: Sequence[tuple[int, int]],
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    keypoints_px: Sequence[np.ndarray],
+    pairs: Sequence[PairKeypointMatches],
+    options: ColmapExportOptions | None = None,
+    *,
+    images: Sequence[np.ndarray] | None = None,
+    scene: str | None = None,
+) -> ExportedModel:
+    """COLMAP model of N views from their cameras and matches; see the module docstring.
+
+    Args:
+        names: N image names (COLMAP ``image.name``).
+        image_hw: original ``(H, W)`` per view.
+        K: ``(N, 3, 3)`` centre-origin intrinsics at the original size
+            (:func:`intrinsics_at_original_size`).
+        cam_from_world: ``(N, 4, 4)`` or ``(N, 3, 4)``, OpenCV.
+        keypoints_px: per view ``(K_v, 2)`` keypoints, original-image centre-origin pixels.
+        pairs: kept matches of view pairs (keypoint indices).
+        images: optional per-view ``(H, W, 3)`` uint8 originals for point colours (COLMAP's 0 without).
+        scene: named in errors.
+
+    Raises:
+        ExportDegenerateError: fewer than ``options.min_points`` points.
+    """
+    options = options or ColmapExportOptions()
+    _check_inputs(names, image_hw, K, cam_from_world, keypoints_px, pairs)
+    n = len(names)
+    T = np.asarray(cam_from_world, np.float64)
+    if T.shape[1] == 3:
+        T = np.concatenate([T, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (n, 1, 1))], axis=1)
+    cameras, camera_of = model_cameras(np.asarray(K, np.float64), image_hw, options.camera_sharing)
+    scale = max(1.0, max(max(h, w) for h, w in image_hw) / REFERENCE_LONG_SIDE_PX)
+    final_px = options.max_reproj_px * scale
+    graph = _correspondence_graph(pairs, [len(k) for k in keypoints_px])
+    pycolmap.set_random_seed(options.seed)
+
+    with quiet_colmap():
+        start = functools.partial(_initial_reconstruction, names, cameras, camera_of, T, keypoints_px)
+        predicted = _Triangulation(start(), graph, options.seed)
+        K0, T0 = _poses(predicted.rec, n)
+        predicted.triangulate(options.max_angle_error_deg, final_px, options.min_tri_angle_deg)
+        predicted.filter(final_px, options.min_tri_angle_deg, options.min_track_length)
+        support_predicted = epipolar_support(K0, T0, keypoints_px, pairs, final_px)
+        rounds: list[RoundStats] = []
+        refined_rec, rejected, support_refined = None, None, None
+        if options.refine:
+            work = _Triangulation(start(), graph, options.seed)
+            rejected = _refine(work, options, scale, rounds)
+            K1, T1 = _poses(work.rec, n)
+            if rejected is None:
+                support_refined = epipolar_support(K1, T1, keypoints_px, pairs, final_px)
+                if not support_refined >= support_predicted - _SUPPORT_MARGIN:
+                    rejected = (
+                        f"it lowered the epipolar support of the kept matches from {support_predicted:.3f} "
+                        f"to {support_refined:.3f}"
+                    )
+            if rejected is None:
+                refined_rec = work.rec
+    rec = refined_rec if refined_rec is not None else predicted.rec
+    warnings: list[str] = []
+    if rejected is not None:
+        warnings.append(f"bundle adjustment rejected: {rejected}; the model keeps the output cameras")
+        logger.warning("COLMAP export: %s", warnings[-1])
+    if rec.num_points3D() < options.min_points:
+        raise _degenerate(rec, options, K0, T0, keypoints_px, pairs, scale, rejected, scene)
+    seen = {el.image_id for p in rec.points3D.values() for el in p.track.elements}
+    unseen = [rec.images[i].name for i in range(1, n + 1) if i not in seen]
+    if unseen:
+        warnings.append(
+            f"{len(unseen)} of {n} images have no 3D point (their poses are not refined): {', '.join(unseen[:5])}"
+        )
+        logger.warning("COLMAP export: %s", warnings[-1])
+    if images is not None:
+        if len(images) != n:
+            raise ShapeError(f"images lists {len(images)} views, expected {n}")
+        _colour_points(rec, images)
+        if rec is not predicted.rec:
+            _colour_points(predicted.rec, images)
+    logger.info(
+        "COLMAP model: %d images, %d points (mean track length %.2f, %.3f px); refined %s",
+        n, rec.num_points3D(), _mean_track_length(rec), mean_reprojection_error(rec), refined_rec is not None,
+    )  # fmt: skip
+    return ExportedModel(
+        reconstruction=rec,
+        predicted=predicted.rec,
+        refined=refined_rec is not None,
+        rejected=rejected,
+        rounds=tuple(rounds),
+        support_predicted=support_predicted,
+        support_refined=support_refined,
+        reproj_limit_px=final_px,
+        scale=scale,
+        warnings=tuple(warnings),
+    )
+
+
+def _refine(work: _Triangulation, options: ColmapExportOptions, scale: float, rounds: list[RoundStats]) -> str | None:
+    """The coarse-to-fine rounds on ``work`` (stats appended to ``rounds``); why it diverged, or None."""
+    R = options.rounds
+    for k in range(R):
+        t = k / (R - 1) if R > 1 else 1.0
+        angle = options.start_angle_error_deg * (options.max_angle_error_deg / options.start_angle_error_deg) ** t
+        limit = scale * options.start_reproj_px * (options.max_reproj_px / options.start_reproj_px) ** t
+        work.triangulate(angle, limit, options.min_tri_angle_deg)
+        termination, usable = ("SKIPPED", False)
+        if work.rec.num_points3D():
+            termination, usable = _bundle_adjust(work.rec, options, _LOSS_FRACTION * limit)
+        bogus = _bogus(work.rec)
+        if bogus is None:
+            work.filter(limit, options.min_tri_angle_deg, options.min_track_length)
+        rounds.append(
+            RoundStats(
+                reproj_limit_px=limit,
+                angle_limit_deg=angle,
+                num_points=work.rec.num_points3D(),
+                num_observations=int(work.rec.compute_num_observations()),
+                mean_reproj_px=mean_reprojection_error(work.rec),
+                focal_px=tuple(float(c.mean_focal_length()) for _, c in sorted(work.rec.cameras.items())),
+                termination=termination,
+                usable=usable,
+            )
+        )
+        logger.debug("refinement round %d: %s", k, rounds[-1])
+        if bogus is not None:
+            return bogus
+        if termination != "SKIPPED" and not usable:
+            return f"round {k + 1}: the Ceres solution is not usable ({termination})"
+    if rounds[-1].termination == "SKIPPED":
+        return "too few observations to adjust (fewer than two images with points)"
+    return None
+
+
+def write_model(rec: pycolmap.Reconstruction, model_dir: Path) -> None:
+    """``rec`` into ``model_dir`` as COLMAP binary and text files (pycolmap reads the binary ones)."""
+    Path(model_dir).mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(model_dir))
+    rec.write_text(str(model_dir))

@@ -5,7 +5,7 @@ Read from the stage markers (``_SUCCESS.json``: the truth about outputs) and the
 
 - ``failed`` if the latest record says so (a failed recompute leaves no marker: the store removes
   an outdated output before writing the new one);
-- ``done`` if its marker exists;
+- ``done`` if its marker exists (with the ``warnings`` its output recorded, if any);
 - ``running`` if a live process on this host recorded that it started it, ``interrupted`` if that
   process is gone (a killed run: the next run resumes there);
 - ``blocked`` if the last run did not run it because an upstream failed;
@@ -25,6 +25,7 @@ from typing import Any, Literal
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import read_run_record
 from selfgeom.pipeline.stages import STAGE_ORDER
+from selfgeom.pipeline.store import read_stage_warnings
 
 __all__ = ["SceneStatus", "StageStatus", "StatusState", "scene_status", "work_dir_status"]
 
@@ -40,10 +41,13 @@ class StageStatus:
     fix: str | None = None
     blocked_by: tuple[str, ...] = ()
     seconds: float | None = None
+    warnings: tuple[str, ...] = ()
+    """What a ``done`` output recorded as doubtful (e.g. an export whose bundle adjustment was rejected)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["blocked_by"] = list(self.blocked_by)
+        d["warnings"] = list(self.warnings)
         return d
 
 
@@ -56,6 +60,10 @@ class SceneStatus:
     @property
     def failed(self) -> list[StageStatus]:
         return [s for s in self.stages.values() if s.state == "failed"]
+
+    @property
+    def warned(self) -> list[StageStatus]:
+        return [s for s in self.stages.values() if s.warnings]
 
     @property
     def complete(self) -> bool:
@@ -99,7 +107,7 @@ def scene_status(layout: RunLayout, scene: str) -> SceneStatus:
                 stage, "failed", error_type=rec.get("error_type"), message=rec.get("message"), fix=rec.get("fix"), **kw
             )
         elif marker:
-            st = StageStatus(stage, "done", **kw)
+            st = StageStatus(stage, "done", warnings=read_stage_warnings(layout, scene, stage), **kw)
         elif state == "running":
             alive = _alive(rec.get("pid"), rec.get("host"))
             st = StageStatus(stage, "running" if alive else "interrupted", **kw)

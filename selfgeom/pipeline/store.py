@@ -51,19 +51,24 @@ __all__ = [
     "StageKey",
     "StageMarker",
     "StageResult",
+    "WARNINGS_NAME",
     "fingerprint_inputs",
     "is_complete",
     "make_stage_key",
     "open_resumable",
     "read_marker",
+    "read_stage_warnings",
     "run_stage",
     "stage_key",
     "upstream_key",
+    "write_stage_warnings",
 ]
 
 logger = logging.getLogger(__name__)
 
 MARKER_SCHEMA_VERSION = 1
+WARNINGS_NAME = "_WARNINGS.json"
+"""A stage output's warnings (a JSON list of strings): it is complete, but something in it is doubtful."""
 _WORK_NAME = "_WORK.json"
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 # Leftovers of writes killed inside a resumable directory: zarr's LocalStore temporary files
@@ -466,6 +471,26 @@ def run_stage(
         timings["total_s"] = time.monotonic() - t0
         logger.info("scene %r stage %r written in %.2f s (key %s)", scene, stage, timings["total_s"], digest[:12])
         return StageResult(key=digest, path=out, skipped=False, timings=timings)
+
+
+def write_stage_warnings(out_dir: Path, warnings: Iterable[str]) -> None:
+    """Record the ``warnings`` of the output written in ``out_dir`` (none: no file); ``selfgeom status`` lists them."""
+    warnings = [str(w) for w in warnings]
+    if warnings:
+        atomic_write_bytes(Path(out_dir) / WARNINGS_NAME, json.dumps(warnings, indent=1).encode("utf-8"))
+
+
+def read_stage_warnings(layout: RunLayout, scene: str, stage: StageName) -> tuple[str, ...]:
+    """The warnings a complete output of ``stage`` recorded (empty when none or when it is not complete)."""
+    out = layout.stage_dir(scene, stage)
+    path = out / WARNINGS_NAME
+    if not path.is_file() or not (out / MARKER_NAME).is_file():
+        return ()
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return ("the stage's warnings file is unreadable",)
+    return tuple(str(w) for w in data) if isinstance(data, list) else ()
 
 
 def _remove_stray_files(root: Path) -> int:

@@ -18,20 +18,19 @@ written and the other stages are unaffected).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import os
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import pycolmap
 
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
+from selfgeom.export.colmap import quiet_colmap
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.schemas.artifacts import atomic_write_bytes
@@ -124,17 +123,6 @@ def _image_names(paths: list[Path], scene: str) -> tuple[Path, list[str]]:
     return root, rel
 
 
-@contextlib.contextmanager
-def _quiet_colmap() -> Iterator[None]:
-    """COLMAP's glog INFO output (about 130 lines per small scene) off for the call; errors still show."""
-    old = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = max(old, 2)
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old
-
-
 def _reconstruct(
     config: ColmapReferenceConfig, image_root: Path, names: list[str], work: Path
 ) -> tuple[dict[int, pycolmap.Reconstruction], dict[str, float], int]:
@@ -190,7 +178,7 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
         paths = [manifest.resolve(v.image_path) for v in manifest.views]
         image_root, names = _image_names(paths, scene)
         view_of = dict(zip(names, manifest.view_names, strict=True))
-        with tempfile.TemporaryDirectory(prefix="selfgeom-colmap-") as tmp, _quiet_colmap():
+        with tempfile.TemporaryDirectory(prefix="selfgeom-colmap-") as tmp, quiet_colmap():
             models, timings, verified = _reconstruct(config, image_root, names, Path(tmp))
         if not models:
             raise ReferenceReconstructionError(

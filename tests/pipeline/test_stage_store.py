@@ -372,3 +372,30 @@ def test_a_run_stage_output_supersedes_a_partial(tmp_path: Path) -> None:
         store.run_stage(layout, SCENE, "adapt", key, lambda out: None, lock=lock)
     assert not layout.stage_partial(SCENE, "adapt").exists()
     assert store.is_complete(layout, SCENE, "adapt", key)
+
+
+def test_stage_warnings_travel_with_the_output_and_show_in_status(tmp_path: Path) -> None:
+    from rich.console import Console
+
+    from selfgeom.cli.commands import print_status
+    from selfgeom.pipeline.status import scene_status
+
+    layout = RunLayout(tmp_path)
+
+    def write(out: Path) -> None:
+        (out / "data.txt").write_text("x")
+        store.write_stage_warnings(out, ["bundle adjustment rejected: it diverged"])
+
+    store.run_stage(layout, SCENE, "export", UP_A, write)
+    assert store.read_stage_warnings(layout, SCENE, "export") == ("bundle adjustment rejected: it diverged",)
+    status = scene_status(layout, SCENE)
+    assert status.stages["export"].state == "done" and status.warned == [status.stages["export"]]
+    assert status.to_dict()["stages"]["export"]["warnings"] == ["bundle adjustment rejected: it diverged"]
+    console = Console(record=True, width=200)
+    print_status(console, layout, [status])
+    text = console.export_text()
+    assert "done (warn)" in text and f"{SCENE} / export: warning: bundle adjustment rejected" in text
+    # A recompute without warnings clears them; no warnings write no file.
+    store.run_stage(layout, SCENE, "export", UP_B, lambda out: store.write_stage_warnings(out, []))
+    assert store.read_stage_warnings(layout, SCENE, "export") == ()
+    assert not (layout.stage_dir(SCENE, "export") / store.WARNINGS_NAME).exists()

@@ -4,7 +4,7 @@
 -> filter on the shipped sample scene. The worker then calls ``run_export``; with ``--kill-at``
 it SIGKILLs itself at a point inside the stage's write function:
 
-- ``after-model``: right after the binary + text model is written (BA, PLY, copies still to come);
+- ``after-model``: right after the COLMAP model is written (PLY and copies still to come);
 - ``before-rename``: at the rename of the finished temporary directory into place.
 
 Prints one JSON line ``{"key", "skipped"}`` when it is not killed.
@@ -32,8 +32,7 @@ from selfgeom.stages.filter import FilterStageConfig, run_filter
 from selfgeom.stages.ingest import IngestConfig, ingest
 from selfgeom.stages.match import match
 
-EXPORT_CONFIG = ExportConfig(source="baseline", max_reproj_px=30.0)
-"""sg-tiny reprojects its own tracks with a median error of about 20 px at 192x144, so 8 px keeps almost none."""
+EXPORT_CONFIG = ExportConfig(source="baseline")
 
 
 def prepare_run(root: Path, scene_dir: Path | None = None) -> tuple[RunLayout, str]:

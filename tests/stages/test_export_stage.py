@@ -16,7 +16,15 @@ import pytest
 from selfgeom.errors import ArtifactError
 from selfgeom.export.ply import read_ply
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.stages.export import EXPORT_FILES, ExportConfig, read_export_info, run_export
+from selfgeom.export.colmap import ColmapExportOptions
+from selfgeom.stages.export import (
+    EXPORT_FILES,
+    ExportConfig,
+    model_dir,
+    read_export_info,
+    read_exported_model,
+    run_export,
+)
 from selfgeom.stages.filter import read_filtered
 
 from .export_worker import EXPORT_CONFIG, prepare_run
@@ -26,7 +34,7 @@ KILL_POINTS = ("after-model", "before-rename")
 
 
 def _text_model(export_dir: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted((export_dir / EXPORT_FILES["sparse_txt"]).iterdir())}
+    return {p.name: p.read_bytes() for p in sorted((export_dir / EXPORT_FILES["model"]).iterdir())}
 
 
 @pytest.fixture(scope="module")
@@ -46,33 +54,35 @@ def test_export_writes_a_readable_model(prepared, tmp_path) -> None:
     shutil.copytree(root, work)
     layout = RunLayout(work)
     out = layout.export_dir(scene)
-    names = {p.name for p in out.iterdir()}
-    assert names == {"sparse", "sparse_txt", "sparse_ba", "points.ply", "predictions.zarr", "export.json"}
-    binary = pycolmap.Reconstruction(out / "sparse")
-    text = pycolmap.Reconstruction(out / "sparse_txt")
-    refined = pycolmap.Reconstruction(out / "sparse_ba")
-    for rec in (binary, text, refined):
-        assert rec.num_images() == rec.num_cameras() == 12
-    assert binary.num_points3D() == text.num_points3D() == info["num_points"]
-    assert refined.num_points3D() == info["ba"]["num_points_after"] <= info["num_points"]
-    assert info["num_points"] >= 20, info
-    assert info["num_observations"] == binary.compute_num_observations()
-    assert info["mean_track_length"] == pytest.approx(binary.compute_mean_track_length())
+    assert {p.name for p in out.iterdir()} == {"sparse", "predicted", "points.ply", "predictions.zarr", "export.json"}
+    assert model_dir(layout, scene) == out / "sparse" / "0"
+    rec = pycolmap.Reconstruction(model_dir(layout, scene))  # the path users are given opens as it is
+    predicted = pycolmap.Reconstruction(out / "predicted")
+    assert read_exported_model(layout, scene).num_points3D() == rec.num_points3D()
+    assert rec.num_images() == predicted.num_images() == 12 and rec.num_cameras() == 1
+    assert info["model_dir"] == "sparse/0" and info["refined"] and info["refinement_rejected"] is None
+    assert info["num_points"] == rec.num_points3D() >= 50, info
+    assert info["num_images"] == 12 and info["num_images_with_points"] >= 10
+    assert info["num_observations"] == rec.compute_num_observations()
+    assert info["mean_track_length"] == pytest.approx(rec.compute_mean_track_length())
+    assert info["mean_reproj_px"] == pytest.approx(rec.compute_mean_reprojection_error()) < 1.0
+    assert info["predicted_cameras"]["num_points"] == predicted.num_points3D()
+    assert info["cameras"][0]["params"][0] == pytest.approx(rec.cameras[1].params[0])
+    assert len(info["rounds"]) == ColmapExportOptions().rounds and info["limit_scale"] == 1.0
+    # The focal length moves towards the sample scene's GT (166.3 px) from sg-tiny's prediction.
+    gt_focal = 166.27687752661222
+    predicted_focal = info["predicted_cameras"]["cameras"][0]["params"][0]
+    assert abs(info["cameras"][0]["params"][0] - gt_focal) < abs(predicted_focal - gt_focal)
     kept = sum(int(p.keep.sum()) for p in read_filtered(layout, scene).usable_pairs())
     assert info["num_kept_matches"] == kept
-    assert info["num_tracks"] == (info["num_points"] + info["num_tracks_dropped_reprojection"])
-    ba = info["ba"]
-    assert ba["usable"] and ba["mean_reproj_px_after"] <= ba["mean_reproj_px_before"]
-    assert ba["mean_reproj_px_before"] == pytest.approx(info["mean_reproj_px"])
-    assert refined.compute_mean_reprojection_error() == pytest.approx(ba["mean_reproj_px_after"])
     points, _colours = read_ply(out / "points.ply")
     assert len(points) == info["num_ply_points"] > 1000
     assert info["lora"] is False  # source baseline: nothing to copy
     # Cached: the same key skips; another config recomputes.
     assert run_export(EXPORT_CONFIG, layout, scene).skipped
-    changed = run_export(ExportConfig(source="baseline", max_reproj_px=30.0, run_ba=False), layout, scene)
-    assert not changed.skipped and not (layout.export_dir(scene) / "sparse_ba").exists()
-    assert json.loads((layout.export_dir(scene) / "export.json").read_text())["ba"] is None
+    changed = run_export(ExportConfig(source="baseline", colmap=ColmapExportOptions(refine=False)), layout, scene)
+    assert not changed.skipped and not (layout.export_dir(scene) / "predicted").exists()
+    assert json.loads((layout.export_dir(scene) / "export.json").read_text())["rounds"] == []
     with pytest.raises(ArtifactError):  # no predict stage in this run
         run_export(ExportConfig(source="predict"), layout, scene)
 
