@@ -54,13 +54,29 @@ SUMMARY_COLUMNS: tuple[tuple[str, str, str, bool], ...] = (
 )
 """(label, mode, metric, higher is better) of the summary, in the paper's order."""
 
-DATASET_ORDER: tuple[str, ...] = ("7scenes", "eth3d", "scannetpp", "hiroom", "synthetic")
+DATASET_ORDER: tuple[str, ...] = (
+    "7scenes",
+    "eth3d",
+    "scannetpp",
+    "hiroom",
+    "strecha",
+    "middlebury",
+    "colmap",
+    "folder",
+    "synthetic",
+    "synthetic-outdoor",
+)
 DATASET_LABELS: Mapping[str, str] = {
     "7scenes": "7Scenes",
     "eth3d": "ETH3D",
     "scannetpp": "ScanNet++",
     "hiroom": "HiRoom",
+    "strecha": "Strecha",
+    "middlebury": "Middlebury",
+    "colmap": "COLMAP",
+    "folder": "Folder",
     "synthetic": "Synthetic",
+    "synthetic-outdoor": "Synthetic (outdoor)",
 }
 
 _TABLE_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (

@@ -3,7 +3,7 @@
 A :class:`StageSpec` says how the runners call a stage: ``ingest`` takes the scene manifest, every
 other stage takes ``(config, layout, scene_id)``. ``upstream`` are the stages whose outputs a
 stage reads (a failed or missing upstream blocks it); ``optional_upstream`` are read when
-present (``evaluate`` scores the adapted and COLMAP predictions only when those stages
+present (``evaluate`` scores the adapted, exported and COLMAP predictions only when those stages
 succeeded; its config is narrowed to what is there, see :func:`narrow_config`).
 
 The stage modules are imported when a spec is first resolved, not when this module is imported.
@@ -111,7 +111,7 @@ _SPECS: tuple[StageSpec, ...] = (
         _S + "evaluate:evaluate",
         _S + "evaluate:EvaluateConfig",
         ("ingest", "baseline"),
-        optional_upstream=("predict", "colmap_reference"),
+        optional_upstream=("predict", "export", "colmap_reference"),
     ),
 )
 _BY_NAME = {s.name: s for s in _SPECS}
@@ -160,7 +160,7 @@ def narrow_config(spec: StageSpec, config: StageConfig, usable: Collection[str])
     """``config`` restricted to the optional upstreams that are ``usable`` (done in this run or current).
 
     Only ``evaluate`` has optional upstreams: its ``sources`` (prediction sets to score) drop
-    ``predict`` / ``colmap_reference`` when those stages failed or were not run.
+    ``predict`` / ``export`` / ``colmap_reference`` when those stages failed or were not run.
     """
     if not spec.optional_upstream:
         return config

@@ -1,21 +1,30 @@
 """Evaluate stage: DA3-protocol metrics of the scene's prediction sets against a reference.
 
 Sources (``EvaluateConfig.sources``) and their method names in the metric table: ``baseline``
-(frozen model), ``predict`` (``self-geometry``, the adapted model) and ``colmap_reference``
-(``colmap``, classical SfM). References: ``gt`` (the manifest's GT), ``colmap`` (the
-colmap_reference stage's poses, for scenes without GT) or ``auto`` (GT when the manifest has GT
-poses, else COLMAP).
+(frozen model), ``predict`` (``self-geometry``, the adapted model), ``export`` (``export``, the
+cameras of the exported COLMAP model: the adapted cameras after bundle adjustment) and
+``colmap_reference`` (``colmap``, classical SfM). References: ``gt`` (the manifest's GT),
+``colmap`` (the colmap_reference stage's poses, for scenes without GT) or ``auto`` (GT when the
+manifest has GT poses, else COLMAP).
 
-Pose-only cases (a COLMAP prediction has no depth; a COLMAP reference has no depth or geometry)
-compute ``pose`` and ``sim3`` only, on the views that have poses (the DA3 protocol has no rule for
-unposed views, see :mod:`selfgeom.eval.reference`), and add the share of views used:
-``registration`` (``num_views``, ``num_registered``, ``ratio``) for a COLMAP prediction,
-``reference_coverage`` (``num_views``, ``num_reference_views``, ``ratio``) under a COLMAP
-reference. Against a COLMAP reference the ``colmap`` source is left out (it is the reference).
+The modes follow the GT there is: ``recon_unposed`` / ``recon_posed`` need GT geometry (a mesh or
+points) and ``depth`` GT depth; a mode without its GT is left out with a note, never failing the
+stage. Pose-only cases (a COLMAP model has no depth; a COLMAP reference has no depth or geometry)
+compute ``pose`` and ``sim3`` only.
+
+A reconstruction (``colmap_reference``, ``export``) may leave views unregistered. Its ``pose`` row
+scores every view pair and counts a pair with an unregistered view as failed (the DA3 protocol's
+rule for a missing prediction: its error becomes 1e6 deg); ``pose_registered`` beside it scores the
+registered views only, ``registration`` (``num_views``, ``num_registered``, ``ratio``) says how many
+there are; ``sim3`` uses the registered views. Under a COLMAP reference, predictions are scored on
+the views the reference registered (``reference_coverage``: ``num_views``,
+``num_reference_views``, ``ratio``) and the ``colmap`` source is left out (it is the reference).
 
 Output: ``<scene>/evaluate/metrics.parquet`` (schema ``metrics``, long format) and ``notes.json``
 (how numbers were made; notes of one method only are prefixed ``[method]``). The preset comes
-from the manifest (``SceneGT.eval_preset``) unless the config names one.
+from the manifest (``SceneGT.eval_preset``) unless the config names one; the ``dataset`` column
+is the manifest's preset when it names one (DA3 datasets, outdoor synthetic scenes), else the
+loader's dataset (``strecha``, ``middlebury``, ``folder``, ``colmap``, ...).
 """
 
 from __future__ import annotations
@@ -31,11 +40,15 @@ from typing import Literal
 import numpy as np
 import torch
 
-from selfgeom.errors import ConfigError, GeometryError
-from selfgeom.eval.gt import ground_truth_from_manifest
-from selfgeom.eval.pose import evaluate_poses
+from selfgeom.errors import ArtifactError, BadInputError, ConfigError, GeometryError
+from selfgeom.eval.gt import ground_truth_from_manifest, read_gt_geometry
+from selfgeom.eval.pose import DEFAULT_AUC_THRESHOLDS_DEG, auc_key, evaluate_poses, pose_auc_da3
 from selfgeom.eval.presets import EvalPreset, get_preset
-from selfgeom.eval.reference import ground_truth_from_reconstruction, predictions_from_reconstruction
+from selfgeom.eval.reference import (
+    ReconstructionPoses,
+    ground_truth_from_reconstruction,
+    predictions_from_reconstruction,
+)
 from selfgeom.eval.scene import MODES, GroundTruthScene, PredictedScene, evaluate_scene
 from selfgeom.eval.tables import MetricRow, metric_rows, read_metrics, write_metrics
 from selfgeom.geometry.camera import camera_centers
@@ -46,19 +59,37 @@ from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
 from selfgeom.stages.baseline import read_predictions
 from selfgeom.stages.colmap_reference import read_colmap_reference
+from selfgeom.stages.export import read_exported_model
 from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "METHOD_NAMES", "EvaluateConfig", "evaluate", "read_scene_metrics", "resolve_reference"]
+__all__ = [
+    "CODE_VERSION",
+    "METHOD_NAMES",
+    "EvaluateConfig",
+    "dataset_label",
+    "evaluate",
+    "pose_auc_with_unregistered",
+    "read_scene_metrics",
+    "resolve_reference",
+]
 
-CODE_VERSION = "evaluate-2"
+CODE_VERSION = "evaluate-3"
 
-EvalSource = Literal["baseline", "predict", "colmap_reference"]
-METHOD_NAMES: dict[str, str] = {"baseline": "baseline", "predict": "self-geometry", "colmap_reference": "colmap"}
+EvalSource = Literal["baseline", "predict", "export", "colmap_reference"]
+METHOD_NAMES: dict[str, str] = {
+    "baseline": "baseline",
+    "predict": "self-geometry",
+    "export": "export",
+    "colmap_reference": "colmap",
+}
 """Method name in the metric table of each source stage."""
 
 _POSE_ONLY_MODES = ("pose", "sim3")
+_RECON_MODES = ("recon_unposed", "recon_posed")
+_RECONSTRUCTIONS = ("export", "colmap_reference")
+"""Sources that are COLMAP models (poses only, possibly not of every view)."""
 AUC01_NOTE = "auc01 (AUC@1) is an extension: DA3 reports auc03/05/15/30; same formula, = P(e <= 1 deg)"
 """The note :func:`~selfgeom.eval.scene.evaluate_scene` adds to its pose metrics, added to pose-only ones too."""
 
@@ -71,9 +102,11 @@ class EvaluateConfig(StageConfig):
     num_sample_points: int | None = dataclasses.field(
         default=None, metadata={"help": "points sampled from fused/GT meshes (protocol: 1,000,000)"}
     )
-    modes: tuple[str, ...] = dataclasses.field(default=MODES, metadata={"help": "metric groups to compute"})
+    modes: tuple[str, ...] = dataclasses.field(
+        default=MODES, metadata={"help": "metric groups to compute (those without their GT are left out, noted)"}
+    )
     sources: tuple[EvalSource, ...] = dataclasses.field(
-        default=("baseline", "predict", "colmap_reference"),
+        default=("baseline", "predict", "export", "colmap_reference"),
         metadata={"help": "prediction sets to score (each must have run; the pipeline drops failed ones)"},
     )
     reference: Literal["gt", "colmap", "auto"] = dataclasses.field(
@@ -101,6 +134,31 @@ def _scored_sources(config: EvaluateConfig, reference: str) -> tuple[str, ...]:
     if not sources:
         raise ConfigError("EvaluateConfig: against the COLMAP reference, 'colmap_reference' cannot be scored")
     return sources
+
+
+def _reconstruction_poses(layout: RunLayout, scene: str, source: str, names: tuple[str, ...]) -> ReconstructionPoses:
+    if source == "export":
+        return predictions_from_reconstruction(read_exported_model(layout, scene), names)
+    return predictions_from_reconstruction(read_colmap_reference(layout, scene).reconstruction, names)
+
+
+def pose_auc_with_unregistered(poses: ReconstructionPoses, gt_cam_from_world: np.ndarray) -> dict[str, float]:
+    """AUC over every pair of the N views, a pair with an unregistered view counting as failed.
+
+    The registered pairs' errors are :func:`evaluate_poses`'s; the others are set to 1e6 deg, the
+    DA3 protocol's value for a missing (non-finite) prediction. Equals :func:`evaluate_poses` when
+    every view is registered.
+    """
+    n = len(poses.view_names)
+    if n < 2:
+        raise GeometryError(f"pose AUC needs 2 views, got {n}")
+    num_pairs = n * (n - 1) // 2
+    errors = np.full(num_pairs, 1e6, dtype=np.float32)
+    if poses.num_registered >= 2:
+        gt_registered = np.asarray(gt_cam_from_world)[poses.indices]
+        registered = evaluate_poses(poses.cam_from_world, gt_registered).errors.max_deg
+        errors[: len(registered)] = registered
+    return {auc_key(int(T)): pose_auc_da3(errors, int(T)) for T in DEFAULT_AUC_THRESHOLDS_DEG}
 
 
 def _pose_only_metrics(
@@ -147,31 +205,66 @@ def _score(
         gt_ref, idx = ground_truth_from_reconstruction(
             read_colmap_reference(layout, scene).reconstruction, manifest.view_names
         )
-        pred = read_predictions(layout, scene, source)
-        metrics = _pose_only_metrics(pred.cam_from_world[idx], gt_ref.cam_from_world, modes, notes)
+        if source == "export":
+            poses = _reconstruction_poses(layout, scene, source, manifest.view_names)
+            missing = sorted(set(idx.tolist()) - set(poses.indices.tolist()))
+            if missing:
+                raise ArtifactError(f"scene {scene!r}: the exported model lacks views {missing}; re-run export")
+            cam_from_world = np.empty((n, 4, 4))
+            cam_from_world[poses.indices] = poses.cam_from_world
+        else:
+            cam_from_world = read_predictions(layout, scene, source).cam_from_world
+        metrics = _pose_only_metrics(cam_from_world[idx], gt_ref.cam_from_world, modes, notes)
         metrics["reference_coverage"] = {"num_views": n, "num_reference_views": len(idx), "ratio": len(idx) / n}
         notes.append(f"reference: COLMAP poses; scored on the {len(idx)} of {n} views the reference registered")
         return metrics, notes
-    if source == "colmap_reference":
-        poses = predictions_from_reconstruction(
-            read_colmap_reference(layout, scene).reconstruction, manifest.view_names
-        )
-        metrics = _pose_only_metrics(poses.cam_from_world, manifest_gt().cam_from_world[poses.indices], modes, notes)
+    if source in _RECONSTRUCTIONS:
+        poses = _reconstruction_poses(layout, scene, source, manifest.view_names)
+        gt_poses = manifest_gt().cam_from_world
+        metrics = _pose_only_metrics(poses.cam_from_world, gt_poses[poses.indices], modes, notes)
+        if "pose" in metrics:
+            metrics["pose_registered"] = metrics["pose"]
+        metrics["pose"] = pose_auc_with_unregistered(poses, gt_poses)
         metrics["registration"] = {
             "num_views": n,
             "num_registered": poses.num_registered,
             "ratio": poses.registration_ratio,
         }
         notes.append(
-            f"scored on the {poses.num_registered} of {n} views COLMAP registered (DA3 has no rule for unposed views)"
+            f"pose: all {n} views, a pair with one of the {n - poses.num_registered} unregistered views counts as "
+            f"failed (as DA3 scores a missing prediction); pose_registered and sim3: the {poses.num_registered} "
+            "registered views"
         )
         return metrics, notes
+    gt = manifest_gt()
+    if gt.points is None and gt.mesh is None and any(m in _RECON_MODES for m in modes):
+        notes.append(f"modes {[m for m in modes if m in _RECON_MODES]} not computed: the scene has no GT geometry")
+        modes = tuple(m for m in modes if m not in _RECON_MODES)
     pred = read_predictions(layout, scene, source)
     result = evaluate_scene(
-        PredictedScene(cam_from_world=pred.cam_from_world, K=pred.K, depth=pred.depth), manifest_gt(), preset,
-        modes=modes,
+        PredictedScene(cam_from_world=pred.cam_from_world, K=pred.K, depth=pred.depth), gt, preset, modes=modes,
     )  # fmt: skip
-    return result.metrics, list(result.notes)
+    return result.metrics, [*notes, *result.notes]
+
+
+def dataset_label(manifest: SceneManifest, preset: EvalPreset) -> str:
+    """The ``dataset`` column: the manifest's own evaluation preset, else the loader's dataset."""
+    if manifest.gt is not None and manifest.gt.eval_preset:
+        return manifest.gt.eval_preset
+    return manifest.dataset or preset.dataset
+
+
+def _manifest_gt(manifest: SceneManifest, with_geometry: bool) -> GroundTruthScene:
+    """The manifest's GT; a GT geometry file that cannot be read is logged and left out (no recon modes)."""
+    gt = ground_truth_from_manifest(manifest, with_geometry=False)
+    if not with_geometry:
+        return gt
+    try:
+        points, mesh = read_gt_geometry(manifest)
+    except BadInputError as exc:
+        logger.warning("scene %s: %s; reconstruction metrics left out", manifest.scene_id, exc)
+        return gt
+    return dataclasses.replace(gt, points=points, mesh=mesh)
 
 
 def _merge_notes(per_method: dict[str, list[str]]) -> list[str]:
@@ -199,14 +292,14 @@ def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResu
         name = config.preset or (manifest.gt.eval_preset if manifest.gt else None) or "synthetic"
         overrides = {} if config.num_sample_points is None else {"num_sample_points": config.num_sample_points}
         preset = get_preset(name, **overrides)
-        recon = any(m.startswith("recon") for m in config.modes)
-        manifest_gt = functools.cache(lambda: ground_truth_from_manifest(manifest, with_geometry=recon))
+        recon = any(m in _RECON_MODES for m in config.modes)
+        manifest_gt = functools.cache(functools.partial(_manifest_gt, manifest, recon))
         rows: list[MetricRow] = []
         notes: dict[str, list[str]] = {}
         for source in sources:
             method = METHOD_NAMES[source]
             metrics, notes[method] = _score(config, layout, scene, manifest, source, reference, preset, manifest_gt)
-            rows += metric_rows(preset.dataset, scene, method, metrics)
+            rows += metric_rows(dataset_label(manifest, preset), scene, method, metrics)
         write_metrics(layout.metrics(scene, within=out), rows, stage_key=key.digest, config_json=key.config_json)
         layout.stage_file(scene, "evaluate", "notes.json", within=out).write_text(
             json.dumps(_merge_notes(notes), indent=1), encoding="utf-8"

@@ -71,9 +71,9 @@ def test_plan_orders_and_closes_over_upstreams() -> None:
 def test_narrow_config_drops_unavailable_sources() -> None:
     spec = get_spec("evaluate")
     cfg = RunConfig().evaluate
-    assert set(cfg.sources) == {"baseline", "predict", "colmap_reference"}
+    assert set(cfg.sources) == {"baseline", "predict", "export", "colmap_reference"}
     assert narrow_config(spec, cfg, {"baseline", "predict"}).sources == ("baseline", "predict")
-    assert narrow_config(spec, cfg, {"baseline", "predict", "colmap_reference"}) is cfg
+    assert narrow_config(spec, cfg, {"baseline", "predict", "export", "colmap_reference"}) is cfg
     matcher = RunConfig().matcher
     assert narrow_config(get_spec("match"), matcher, set()) is matcher
 

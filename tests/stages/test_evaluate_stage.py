@@ -1,5 +1,6 @@
-"""Evaluate stage: several sources in one table, against GT and against a COLMAP reference on a
-scene without GT (the shipped sample scene with its GT removed)."""
+"""Evaluate stage: several sources in one table, against GT, on a scene with GT poses and depth but no
+GT geometry (default modes), and against a COLMAP reference on a scene without GT (the shipped sample
+scene with its GT removed)."""
 
 from __future__ import annotations
 
@@ -13,12 +14,12 @@ from selfgeom.datasets.registry import load_synthetic
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.eval.gt import ground_truth_from_manifest
 from selfgeom.eval.pose import evaluate_poses
-from selfgeom.eval.reference import predictions_from_reconstruction
+from selfgeom.eval.reference import ReconstructionPoses, predictions_from_reconstruction
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.resources import sample_scene_dir
 from selfgeom.stages.baseline import BaselineConfig, read_predictions, run_baseline
 from selfgeom.stages.colmap_reference import ColmapReferenceConfig, read_colmap_reference, run_colmap_reference
-from selfgeom.stages.evaluate import EvaluateConfig, evaluate, read_scene_metrics
+from selfgeom.stages.evaluate import EvaluateConfig, evaluate, pose_auc_with_unregistered, read_scene_metrics
 from selfgeom.stages.ingest import IngestConfig, ingest
 
 
@@ -29,35 +30,46 @@ def _value(rows, method: str, mode: str, metric: str) -> float:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """One run root: the sample scene with GT and a copy without, each with baseline and COLMAP."""
+    """One run root: the sample scene with GT, a copy without, each with baseline and COLMAP, and a copy
+    without GT geometry (labelled a Strecha scene) with a baseline only."""
     torch.set_num_threads(1)
     layout = RunLayout(tmp_path_factory.mktemp("eval"))
     with_gt = load_synthetic(sample_scene_dir())
     no_gt = dataclasses.replace(
         with_gt, scene_id="sample-no-gt", gt=None, views=tuple(dataclasses.replace(v, gt=None) for v in with_gt.views)
     )
+    no_mesh = dataclasses.replace(with_gt, scene_id="sample-no-mesh", gt=None, dataset="strecha")
     for manifest in (with_gt, no_gt):
         ingest(IngestConfig(), layout, manifest)
         run_baseline(BaselineConfig(), layout, manifest.scene_id)
         run_colmap_reference(ColmapReferenceConfig.preset("small-images"), layout, manifest.scene_id)
-    return layout, with_gt, no_gt
+    ingest(IngestConfig(), layout, no_mesh)
+    run_baseline(BaselineConfig(), layout, no_mesh.scene_id)
+    return layout, with_gt, no_gt, no_mesh
 
 
 def test_against_gt_scores_baseline_and_colmap(run) -> None:
-    layout, manifest, _ = run
+    layout, manifest, _, _ = run
     scene = manifest.scene_id
     config = EvaluateConfig(modes=("pose", "sim3", "depth"), sources=("baseline", "colmap_reference"))
     assert not evaluate(config, layout, scene).skipped
     rows, notes = read_scene_metrics(layout, scene)
     assert {r["method"] for r in rows} == {"baseline", "colmap"}
     assert {r["mode"] for r in rows if r["method"] == "baseline"} == {"pose", "sim3", "depth"}
-    assert {r["mode"] for r in rows if r["method"] == "colmap"} == {"pose", "sim3", "registration"}
+    assert {r["mode"] for r in rows if r["method"] == "colmap"} == {"pose", "pose_registered", "sim3", "registration"}
+    assert {r["dataset"] for r in rows} == {"synthetic"}
 
     gt = ground_truth_from_manifest(manifest, with_depth=False, with_geometry=False)
     poses = predictions_from_reconstruction(read_colmap_reference(layout, scene).reconstruction, manifest.view_names)
+    assert 2 <= poses.num_registered < 12  # the small-images preset leaves views of the sample scene out
     expected = evaluate_poses(poses.cam_from_world, gt.cam_from_world[poses.indices]).auc
     for k, v in expected.items():
-        assert _value(rows, "colmap", "pose", k) == pytest.approx(v, abs=1e-12)
+        assert _value(rows, "colmap", "pose_registered", k) == pytest.approx(v, abs=1e-12)
+    # The headline counts the pairs of unregistered views as failed: at most the registered share of pairs.
+    r = poses.num_registered
+    share = r * (r - 1) / (12 * 11)
+    for k in expected:
+        assert _value(rows, "colmap", "pose", k) == pytest.approx(expected[k] * share, abs=1e-6)
     assert _value(rows, "colmap", "registration", "num_registered") == poses.num_registered
     assert _value(rows, "colmap", "registration", "ratio") == pytest.approx(poses.num_registered / 12)
     base = evaluate_poses(read_predictions(layout, scene).cam_from_world, gt.cam_from_world).auc
@@ -67,8 +79,33 @@ def test_against_gt_scores_baseline_and_colmap(run) -> None:
     assert evaluate(config, layout, scene).skipped
 
 
+def test_reconstruction_auc_counts_unregistered_views_as_failed() -> None:
+    rng = np.random.default_rng(0)
+    gt = np.stack([np.eye(4)] * 6)
+    gt[:, :3, 3] = rng.normal(size=(6, 3))
+    names = tuple(f"v{k}" for k in range(6))
+    every = ReconstructionPoses(names, np.ones(6, bool), np.arange(6), gt, np.stack([np.eye(3)] * 6), ((4, 4),) * 6)
+    assert pose_auc_with_unregistered(every, gt) == evaluate_poses(gt, gt).auc  # bit-exact when all are registered
+    some = dataclasses.replace(every, registered=np.arange(6) < 3, indices=np.arange(3), cam_from_world=gt[:3])
+    auc = pose_auc_with_unregistered(some, gt)
+    assert auc["auc30"] == pytest.approx(3 / 15)  # 3 of the 15 pairs are perfect, 12 are failed
+    none = dataclasses.replace(every, registered=np.zeros(6, bool), indices=np.zeros(0, int), cam_from_world=gt[:0])
+    assert pose_auc_with_unregistered(none, gt)["auc30"] == 0.0
+
+
+def test_scene_without_gt_geometry_gets_pose_and_depth_by_default(run) -> None:
+    layout, _, _, manifest = run
+    scene = manifest.scene_id
+    result = evaluate(EvaluateConfig(sources=("baseline",)), layout, scene)  # default modes: all of them
+    assert not result.skipped
+    rows, notes = read_scene_metrics(layout, scene)
+    assert {r["mode"] for r in rows} == {"pose", "sim3", "depth"}
+    assert {r["dataset"] for r in rows} == {"strecha"}  # the loader's dataset, not "synthetic"
+    assert any("no GT geometry" in n for n in notes)
+
+
 def test_scene_without_gt_is_scored_against_colmap(run) -> None:
-    layout, _, manifest = run
+    layout, _, manifest, _ = run
     scene = manifest.scene_id
     # auto -> COLMAP; the colmap source is dropped (it is the reference).
     evaluate(EvaluateConfig(sources=("baseline", "colmap_reference")), layout, scene)
@@ -89,7 +126,7 @@ def test_scene_without_gt_is_scored_against_colmap(run) -> None:
 
 
 def test_gt_scene_against_colmap_reference_and_bad_configs(run) -> None:
-    layout, manifest, _ = run
+    layout, manifest, _, _ = run
     scene = manifest.scene_id
     evaluate(EvaluateConfig(sources=("baseline",), reference="colmap", modes=("pose",)), layout, scene)
     rows, _ = read_scene_metrics(layout, scene)
