@@ -115,6 +115,8 @@ def _prepare_source(args: argparse.Namespace) -> None:
     detected = dataset_from_path(path, kind)
     args.dataset__root = detected.root
     args.dataset__kind = detected.kind
+    if detected.scenes and not isinstance(getattr(args, "dataset__scenes", None), (list, tuple)):
+        args.dataset__scenes = list(detected.scenes)
 
 
 def build_parser() -> argparse.ArgumentParser:

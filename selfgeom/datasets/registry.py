@@ -3,7 +3,14 @@
 Kinds: ``folder``, ``colmap``, ``strecha``, ``middlebury`` (a root that is one scene, or a
 directory of such scenes), ``7scenes``, ``eth3d``, ``scannetpp``, ``hiroom`` (a DA3 dataset root;
 ``scene`` is required) and ``synthetic`` (a directory with a ``manifest.json`` written by the
-synthetic generator, or a directory of those).
+synthetic generator, or a directory of those). ``7scenes`` also takes sequences as users download
+them (a folder of ``frame-XXXXXX.{color.png|jpg, pose.txt, depth.png}``, a scene folder of such
+``seq-XX`` folders, or a folder of scene folders; scene names are the sequence folders' paths
+below the root, e.g. ``chess/seq-01``).
+
+:func:`detect_kind` finds the kind of a directory: the DA3 roots by their marker folders and files
+(without the loaders' logging of missing protocol scenes), then the first of :data:`DETECT_ORDER`
+that finds a scene.
 """
 
 from __future__ import annotations
@@ -28,10 +35,12 @@ from selfgeom.schemas.manifest import SceneManifest
 
 __all__ = [
     "DA3_KINDS",
+    "DETECT_ORDER",
     "LOADER_KINDS",
     "MANIFEST_FILE",
     "DatasetConfig",
     "LoaderKind",
+    "detect_kind",
     "list_scenes",
     "load_from_config",
     "load_scene",
@@ -119,15 +128,68 @@ _IS_SCENE: dict[str, Callable[[Path], bool]] = {
 }
 
 
+def _sevenscenes_sequences(root: Path) -> list[str]:
+    """Download-layout sequences at ``root``, one or two folder levels below it (relative POSIX paths)."""
+    if sevenscenes.is_sequence_folder(root):
+        return [root.name]
+    found = []
+    subdirs = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")]
+    for d in sorted(subdirs, key=lambda d: natural_sort_key(d.name)):
+        if sevenscenes.is_sequence_folder(d):
+            found.append(d.name)
+            continue
+        subdirs = sorted((e for e in d.iterdir() if e.is_dir()), key=lambda e: natural_sort_key(e.name))
+        found += [f"{d.name}/{e.name}" for e in subdirs if sevenscenes.is_sequence_folder(e)]
+    return found
+
+
+DETECT_ORDER: tuple[str, ...] = (
+    "synthetic", "colmap", "strecha", "middlebury", "7scenes", "eth3d", "scannetpp", "hiroom", "folder",
+)  # fmt: skip
+"""Loader kinds tried, in this order, when a dataset directory's kind is not given."""
+
+
+def _has_da3_marker(kind: str, root: Path) -> bool:
+    """Whether ``root`` looks like a DA3 root of ``kind`` (checked before its loader lists scenes, and logs)."""
+    if kind == "eth3d":
+        return any((root / s / eth3d.CALIB_DIR).is_dir() for s in eth3d.SCENES)
+    if kind == "scannetpp":
+        return any((root / s / scannetpp.MODEL_SUBDIR).is_dir() for s in scannetpp.SCENES)
+    if kind == "hiroom":
+        return (root / hiroom.SCENE_LIST).is_file()
+    return True
+
+
+def detect_kind(path: str | Path) -> tuple[str, Path, tuple[str, ...]] | None:
+    """``(kind, root, scenes)`` of a dataset directory, or None when no loader finds a scene.
+
+    ``root`` is ``path`` except for one ETH3D or ScanNet++ scene directory (its dataset root is the
+    parent, ``scenes`` names it); ``scenes`` is empty for "every scene".
+    """
+    p = Path(path)
+    if not p.is_dir():
+        return None
+    for kind, module in (("eth3d", eth3d), ("scannetpp", scannetpp)):
+        if p.name in module.SCENES and _has_da3_marker(kind, p.parent):
+            return kind, p.parent, (p.name,)
+    for kind in DETECT_ORDER:
+        if _has_da3_marker(kind, p) and list_scenes(kind, p):
+            return kind, p, ()
+    return None
+
+
 def list_scenes(kind: str, root: str | Path) -> list[str]:
     """Scene names under ``root`` for ``kind``.
 
-    DA3 kinds: the protocol's scene list (those present on disk; HiRoom: its scene-list file).
+    DA3 kinds: the protocol's scene list (those present on disk; HiRoom: its scene-list file);
+    ``7scenes`` outside the DA3 layout: the download-layout sequences (see the module docstring).
     Other kinds: ``[root.name]`` when ``root`` itself is a scene, else its sub-directories that
     are scenes, in natural order.
     """
     _check_kind(kind)
     r = Path(root)
+    if kind == "7scenes" and r.is_dir() and not sevenscenes.is_da3_root(r):
+        return _sevenscenes_sequences(r)
     if kind in DA3_KINDS:
         module = {"7scenes": sevenscenes, "eth3d": eth3d, "scannetpp": scannetpp, "hiroom": hiroom}[kind]
         return module.list_scenes(r)
@@ -209,6 +271,16 @@ def load_scene(
         raise ConfigError(f"loader {kind!r} does not take options {unknown}; valid: {list(_OPTIONS[kind])}")
     common: dict[str, Any] = {"max_frames": max_frames, "seed": seed, "check_images": check_images}
     r = Path(root)
+    if kind == "7scenes" and not sevenscenes.is_da3_root(r):
+        folder = r if scene in (None, r.name) and sevenscenes.is_sequence_folder(r) else r / (scene or "")
+        if not sevenscenes.is_sequence_folder(folder):
+            raise BadInputError(
+                "no 7Scenes DA3 root (7Scenes/) and no sequence of frame-XXXXXX.color.png|jpg + .pose.txt files",
+                scene=scene,
+                path=folder,
+                fix=f"point at a 7Scenes root or a sequence folder; sequences here: {list_scenes(kind, r)[:5]}",
+            )
+        return sevenscenes.load_sevenscenes_sequence(folder, **common)
     if kind in DA3_KINDS:
         if not scene:
             raise ConfigError(f"loader {kind!r} needs a scene; available: {list_scenes(kind, r)}")

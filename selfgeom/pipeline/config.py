@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args
 
-from selfgeom.datasets.registry import MANIFEST_FILE, DatasetConfig, list_scenes
+from selfgeom.datasets.registry import DETECT_ORDER, MANIFEST_FILE, DatasetConfig, detect_kind
 from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.matching.base import MatcherConfig
 from selfgeom.pipeline.layout import RunLayout
@@ -206,15 +206,13 @@ class RunConfig(StageConfig):
         return config
 
 
-DETECT_ORDER: tuple[str, ...] = ("synthetic", "colmap", "strecha", "middlebury", "folder")
-"""Loader kinds tried, in this order, when a dataset directory's kind is not given."""
-
-
 def dataset_from_path(path: str | Path, kind: str | None = None, **fields: Any) -> DatasetConfig:
     """A :class:`DatasetConfig` for a scene directory, a directory of scenes, or a ``manifest.json``.
 
-    Without ``kind`` the first of :data:`DETECT_ORDER` that finds a scene there is used; other
-    fields (frame sampling ...) are ``DatasetConfig``'s defaults unless ``fields`` set them.
+    Without ``kind`` the kind is detected (:func:`~selfgeom.datasets.registry.detect_kind`: the
+    first of :data:`DETECT_ORDER` that finds a scene there; one ETH3D / ScanNet++ scene directory
+    becomes its dataset root and that scene); other fields (frame sampling ...) are
+    ``DatasetConfig``'s defaults unless ``fields`` set them.
     """
     p = Path(path).expanduser().absolute()
     if p.is_file() and p.name == MANIFEST_FILE:
@@ -222,11 +220,14 @@ def dataset_from_path(path: str | Path, kind: str | None = None, **fields: Any) 
     if not p.is_dir():
         raise BadInputError("dataset directory does not exist", path=p, fix="give a scene directory or a manifest.json")
     if kind is None:
-        kind = next((k for k in DETECT_ORDER if list_scenes(k, p)), None)
-        if kind is None:
+        detected = detect_kind(p)
+        if detected is None:
             raise BadInputError(
                 f"no scene of any kind {list(DETECT_ORDER)} found",
                 path=p,
                 fix="point at a scene directory (images/ or a manifest.json) or give --dataset.kind",
             )
+        kind, p, scenes = detected
+        if scenes and "scenes" not in fields:
+            fields = {**fields, "scenes": scenes}
     return DatasetConfig.from_dict({"kind": kind, "root": str(p), **fields})

@@ -67,6 +67,31 @@ def test_folder_natural_order_and_sizes(tmp_path: Path) -> None:
     assert SceneManifest.from_json(m.to_json()) == m
 
 
+def test_folder_skips_depth_maps_masks_and_label_images(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from PIL import Image
+
+    d = tmp_path / "capture"
+    _write_image(d / "0001.jpg", 1)
+    _write_image(d / "0002.png", 2)
+    Image.fromarray(np.random.default_rng(3).integers(0, 256, (H, W), dtype=np.uint8)).save(d / "0003.png")  # grey
+    assert cv2.imwrite(str(d / "0004.png"), np.full((H, W), 1500, np.uint16))  # an unnamed 16-bit depth map
+    _write_image(d / "frame-000001.depth.png", 5)  # named as a depth map
+    _write_image(d / "0001_mask.png", 6)
+    Image.fromarray(np.zeros((H, W), bool)).save(d / "binary.png")
+    Image.fromarray(np.zeros((H, W), np.uint8)).convert("P").save(d / "labels.png")
+    Image.fromarray(np.zeros((H, W), np.float32)).save(d / "0005.tif")
+    with caplog.at_level(logging.WARNING, logger="selfgeom.datasets.folder"):
+        m = load_folder(d)
+    assert [v.name for v in m.views] == ["0001.jpg", "0002.png", "0003.png"]
+    skipped = {f["name"]: f["why"] for f in m.provenance["skipped_files"]}
+    assert set(skipped) == {
+        "0004.png", "frame-000001.depth.png", "0001_mask.png", "binary.png", "labels.png", "0005.tif"
+    }  # fmt: skip
+    assert "depth" in skipped["frame-000001.depth.png"] and "mask" in skipped["0001_mask.png"]
+    assert "I;16" in skipped["0004.png"] and "pixel format P" in skipped["labels.png"]
+    assert "6 image files are not views" in caplog.text and "0004.png" in caplog.text
+
+
 def test_folder_bad_images(tmp_path: Path) -> None:
     d = tmp_path / "s"
     for i in range(3):

@@ -13,7 +13,9 @@ from scipy.spatial.transform import Rotation
 from selfgeom.datasets import da3
 from selfgeom.datasets.da3 import eth3d, hiroom, scannetpp
 from selfgeom.datasets.gt_depth import read_gt_depth, read_gt_valid_mask
-from selfgeom.datasets.registry import list_scenes, load_scene
+from selfgeom.datasets.folder import load_folder
+from selfgeom.datasets.registry import detect_kind, list_scenes, load_scene
+from selfgeom.pipeline.config import dataset_from_path
 from selfgeom.datasets.sampling import da3_sample_indices
 from selfgeom.errors import BadInputError
 
@@ -116,6 +118,64 @@ def test_sevenscenes_bad_input(tmp_path: Path) -> None:
     assert exc.value.scene == "7scenes-heads" and "seq-01" in str(exc.value.path)
     with pytest.raises(BadInputError, match="unknown 7Scenes scene"):
         load_scene("7scenes", tmp_path, scene="kitchen")
+
+
+def _download_sequence(folder: Path, frames: list[int], ext: str) -> dict[str, np.ndarray]:
+    """A sequence as 7-Scenes is downloaded: colour, depth and pose of each frame in one folder."""
+    folder.mkdir(parents=True, exist_ok=True)
+    c2w = {}
+    for i in frames:
+        stem = f"frame-{i:06d}"
+        _img(folder / f"{stem}.color.{ext}", 640, 480, i)
+        assert cv2.imwrite(str(folder / f"{stem}.depth.png"), np.full((480, 640), 1200 + i, np.uint16))
+        c2w[stem] = np.linalg.inv(_rigid(i))
+        np.savetxt(folder / f"{stem}.pose.txt", c2w[stem])
+    return c2w
+
+
+def test_sevenscenes_download_layout_is_detected(tmp_path: Path) -> None:
+    c2w = _download_sequence(tmp_path / "chess" / "seq-01", [0, 1, 2, 10], "jpg")
+    _download_sequence(tmp_path / "chess" / "seq-02", [0, 1], "png")
+    _download_sequence(tmp_path / "fire" / "seq-03", [5, 6], "png")
+    seq = tmp_path / "chess" / "seq-01"
+    assert detect_kind(seq) == ("7scenes", seq, ())
+    assert detect_kind(tmp_path) == ("7scenes", tmp_path, ())
+    assert list_scenes("7scenes", tmp_path) == ["chess/seq-01", "chess/seq-02", "fire/seq-03"]
+    assert list_scenes("7scenes", tmp_path / "chess") == ["seq-01", "seq-02"]
+    config = dataset_from_path(tmp_path)
+    assert (config.kind, config.root) == ("7scenes", str(tmp_path.absolute()))
+    for m in (load_scene("7scenes", tmp_path, scene="chess/seq-01"), load_scene("7scenes", seq)):
+        assert m.scene_id == "chess-seq-01" and m.dataset == "7scenes" and m.gt.eval_preset == "7scenes"
+        assert m.gt.geometry_path is None  # downloads have no mesh: pose and depth metrics only
+        assert [v.name for v in m.views] == ["frame-000000", "frame-000001", "frame-000002", "frame-000010"]
+        assert [v.image_path for v in m.views][-1] == "frame-000010.color.jpg"
+        for v in m.views:
+            np.testing.assert_allclose(np.array(v.gt.cam_from_world) @ c2w[v.name], np.eye(4), atol=1e-9)
+            assert v.gt.K == ((585.0, 0.0, 320.0), (0.0, 585.0, 240.0), (0.0, 0.0, 1.0))
+        d, valid = read_gt_depth(m, "frame-000002")
+        assert valid.all() and np.allclose(d, 1.202)
+    png = load_scene("7scenes", tmp_path, scene="chess/seq-02")
+    assert png.scene_id == "chess-seq-02" and png.views[0].image_path == "frame-000000.color.png"
+    with pytest.raises(BadInputError, match="no 7Scenes DA3 root"):
+        load_scene("7scenes", tmp_path, scene="chess/seq-09")
+    # Loaded as a plain folder, the depth maps are not taken as views.
+    assert [v.name for v in load_folder(seq).views] == [f"frame-0000{i:02d}.color.jpg" for i in (0, 1, 2, 10)]
+
+
+def test_da3_roots_and_scene_dirs_are_detected(tmp_path: Path) -> None:
+    _eth3d(tmp_path / "eth3d", "courtyard", ["dslr_images/DSC_0001.JPG", "dslr_images/DSC_0002.JPG"],
+           ["dslr_images/DSC_0001.JPG", "dslr_images/DSC_0002.JPG"])  # fmt: skip
+    assert detect_kind(tmp_path / "eth3d") == ("eth3d", tmp_path / "eth3d", ())
+    assert detect_kind(tmp_path / "eth3d" / "courtyard") == ("eth3d", tmp_path / "eth3d", ("courtyard",))
+    config = dataset_from_path(tmp_path / "eth3d" / "courtyard")
+    assert config.kind == "eth3d" and config.scenes == ("courtyard",)
+    _sevenscenes(tmp_path / "da3-7scenes", "heads", [0, 1])
+    assert detect_kind(tmp_path / "da3-7scenes") == ("7scenes", tmp_path / "da3-7scenes", ())
+    (tmp_path / "hiroom").mkdir()
+    (tmp_path / "hiroom" / hiroom.SCENE_LIST).write_text("a/b/c\n")
+    assert detect_kind(tmp_path / "hiroom")[0] == "hiroom"
+    (tmp_path / "empty").mkdir()
+    assert detect_kind(tmp_path / "empty") is None and detect_kind(tmp_path / "missing") is None
 
 
 # --------------------------------------------------------------------------------------- ETH3D
