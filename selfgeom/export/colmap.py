@@ -29,9 +29,9 @@ Pixel limits are given at a long side of :data:`REFERENCE_LONG_SIDE_PX` and grow
 images (``limit * long_side / 1000``; model errors scale with the image); smaller images use them
 as given (keypoint noise does not shrink below a pixel). Angular limits need no scaling.
 
-A model with fewer than ``min_points`` points raises :class:`ExportDegenerateError`, naming a
-zero baseline when the views barely move (matched keypoints do not move, or the cameras see them
-under a median angle below the minimum triangulation angle). Non-fatal problems (rejected
+Kept matches that do not move (identical images) raise :class:`ExportDegenerateError` before any
+triangulation; so does a model with fewer than ``min_points`` points, naming a zero baseline when
+the cameras see the matches under a median angle below the minimum triangulation angle. Non-fatal problems (rejected
 refinement, images left without points) are returned as ``warnings``.
 """
 
@@ -500,19 +500,38 @@ def _check_inputs(
                 raise BadInputError(f"pair ({p.i}, {p.j}): keypoint index out of range for view {v}")
 
 
+_STILL_PX = 0.5
+"""Kept matches moving a median of less than this (px at the reference long side) mean a zero baseline."""
+_ZERO_BASELINE_FIX = (
+    "capture the scene from positions some distance apart (identical images or a camera that only "
+    "rotates have no depth to triangulate)"
+)
+
+
+def _zero_baseline(
+    num_matches: int, move: float, angle: float, options: ColmapExportOptions, scene: str | None, prefix: str = ""
+) -> ExportDegenerateError | None:
+    """The zero-baseline error when the matches do not move or the cameras see them from one centre, else None."""
+    if num_matches == 0 or not (move < _STILL_PX or angle < options.min_tri_angle_deg):
+        return None
+    return ExportDegenerateError(
+        f"{prefix}zero baseline: the {num_matches} kept matches move a median {move:.2f} px (at a "
+        f"{REFERENCE_LONG_SIDE_PX} px long side) and the cameras see them under a median {angle:.2f} deg "
+        f"(triangulation needs {options.min_tri_angle_deg} deg)",
+        scene=scene,
+        fix=_ZERO_BASELINE_FIX,
+    )
+
+
 def _degenerate(
     rec: pycolmap.Reconstruction,
     options: ColmapExportOptions,
-    K: np.ndarray,
-    cam_from_world: np.ndarray,
-    keypoints_px: Sequence[np.ndarray],
+    parallax: tuple[float, float],
     pairs: Sequence[PairKeypointMatches],
-    scale: float,
     rejected: str | None,
     scene: str | None,
 ) -> ExportDegenerateError:
     num_matches = sum(len(p.idx_i) for p in pairs)
-    move, angle = _median_parallax(K, cam_from_world, keypoints_px, pairs, scale)
     base = f"the COLMAP model has {rec.num_points3D()} points (fewer than {options.min_points})"
     if num_matches == 0:
         return ExportDegenerateError(
@@ -520,15 +539,9 @@ def _degenerate(
             scene=scene,
             fix="check the match and filter stages (overlap, texture)",
         )
-    if move < 0.5 or angle < options.min_tri_angle_deg:
-        return ExportDegenerateError(
-            f"{base}: zero baseline: the {num_matches} kept matches move a median {move:.2f} px (at a "
-            f"{REFERENCE_LONG_SIDE_PX} px long side) and the cameras see them under a median {angle:.2f} deg, below "
-            f"the {options.min_tri_angle_deg} deg triangulation angle",
-            scene=scene,
-            fix="capture the scene from positions some distance apart (identical images or a pure rotation "
-            "have no depth to triangulate)",
-        )
+    zero = _zero_baseline(num_matches, *parallax, options, scene, prefix=f"{base}: ")
+    if zero is not None:
+        return zero
     why = f"; refinement was rejected ({rejected})" if rejected else ""
     return ExportDegenerateError(
         f"{base} from {num_matches} kept matches in {len(pairs)} pairs{why}: the cameras do not fit the matches",
@@ -574,6 +587,10 @@ def build_model(
     cameras, camera_of = model_cameras(np.asarray(K, np.float64), image_hw, options.camera_sharing)
     scale = max(1.0, max(max(h, w) for h, w in image_hw) / REFERENCE_LONG_SIDE_PX)
     final_px = options.max_reproj_px * scale
+    cameras_K = np.stack([np.asarray(camera_K(cameras[camera_of[v] - 1]), np.float64) for v in range(n)])
+    parallax = _median_parallax(cameras_K, T, keypoints_px, pairs, scale)
+    if parallax[0] < _STILL_PX:  # identical images: no camera can triangulate them
+        raise _zero_baseline(sum(len(p.idx_i) for p in pairs), *parallax, options, scene)  # type: ignore[misc]
     graph = _correspondence_graph(pairs, [len(k) for k in keypoints_px])
     pycolmap.set_random_seed(options.seed)
 
@@ -605,7 +622,7 @@ def build_model(
         warnings.append(f"bundle adjustment rejected: {rejected}; the model keeps the output cameras")
         logger.warning("COLMAP export: %s", warnings[-1])
     if rec.num_points3D() < options.min_points:
-        raise _degenerate(rec, options, K0, T0, keypoints_px, pairs, scale, rejected, scene)
+        raise _degenerate(rec, options, parallax, pairs, rejected, scene)
     seen = {el.image_id for p in rec.points3D.values() for el in p.track.elements}
     unseen = [rec.images[i].name for i in range(1, n + 1) if i not in seen]
     if unseen:

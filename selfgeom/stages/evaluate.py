@@ -230,10 +230,12 @@ def _score(
             "num_registered": poses.num_registered,
             "ratio": poses.registration_ratio,
         }
+        missing = n - poses.num_registered
         notes.append(
-            f"pose: all {n} views, a pair with one of the {n - poses.num_registered} unregistered views counts as "
-            f"failed (as DA3 scores a missing prediction); pose_registered and sim3: the {poses.num_registered} "
-            "registered views"
+            f"pose: all {n} views registered"
+            if missing == 0
+            else f"pose: all {n} views, a pair with one of the {missing} unregistered views counting as failed (as "
+            f"DA3 scores a missing prediction); pose_registered and sim3: the {poses.num_registered} registered views"
         )
         return metrics, notes
     gt = manifest_gt()

@@ -43,6 +43,7 @@ from selfgeom.resources import sample_scene_dir
 from tests.matching.scenes import BoxRoom, intrinsics, look_at, perturb_cameras
 
 NO_REFINE = ColmapExportOptions(refine=False, min_points=10)
+FAST = ColmapExportOptions(rounds=2)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,13 +344,26 @@ def test_refinement_that_lowers_epipolar_support_is_rejected(capture: Capture, m
 
 
 def test_identical_images_fail_with_zero_baseline(capture: Capture) -> None:
+    """Whatever cameras a model gives identical images (here: three distinct ones), no model is built."""
     image = capture.images[1]
     names = ["a", "b", "c"]
     keypoints, pairs = _sift([image, image, image], names)
-    T = np.stack([capture.cam_from_world[1]] * 3)
-    with pytest.raises(ExportDegenerateError, match="zero baseline") as info:
-        build_model(names, [CAPTURE_HW] * 3, capture.K[:3], T, keypoints, pairs, scene="same")
-    assert info.value.scene == "same" and info.value.fix
+    assert sum(len(p.idx_i) for p in pairs) > 1000
+    for T in (np.stack([capture.cam_from_world[1]] * 3), capture.cam_from_world[:3]):
+        with pytest.raises(ExportDegenerateError, match="zero baseline") as info:
+            build_model(names, [CAPTURE_HW] * 3, capture.K[:3], T, keypoints, pairs, scene="same")
+        assert info.value.scene == "same" and "identical images" in info.value.fix
+
+
+def test_rotation_only_capture_fails_with_zero_baseline(capture: Capture) -> None:
+    """A camera that only turns: matched keypoints move, but the rays of a match meet at no finite point."""
+    room = BoxRoom(seed=1, tex_px_per_m=200.0)
+    centre = np.array([0.0, -1.2, 0.0])
+    T = np.stack([look_at(centre, centre + np.array([np.sin(a), np.cos(a), 0.0])) for a in (-0.12, 0.0, 0.12)])
+    images = [room.render(capture.K[0], t, CAPTURE_HW) for t in T]
+    keypoints, pairs = _sift(images, ["l", "c", "r"])
+    with pytest.raises(ExportDegenerateError, match="zero baseline"):
+        build_model(["l", "c", "r"], [CAPTURE_HW] * 3, capture.K[:3], T, keypoints, pairs, FAST)
 
 
 def test_one_textured_view_fails_clearly(capture: Capture) -> None:
