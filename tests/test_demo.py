@@ -7,6 +7,7 @@ import dataclasses
 import time
 from pathlib import Path
 
+import pycolmap
 import pytest
 
 from selfgeom.cli import main
@@ -14,6 +15,7 @@ from selfgeom.demo import DemoConfig, run_demo, run_demo_stages
 from selfgeom.pipeline.config import RunConfig
 from selfgeom.pipeline.stages import STAGE_ORDER
 from selfgeom.stages.evaluate import read_scene_metrics
+from selfgeom.stages.export import model_dir
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +45,16 @@ def test_demo_runs_every_stage_and_prints_the_table(tmp_path, scene_dir, capsys,
     first_s = time.monotonic() - t0
     out = capsys.readouterr().out
     for text in ("geometry self-check", "computed", "AUC@3", "AUC@30", "AbsRel", "F1", "self-geometry", "colmap",
-                 "no-regression guard", "5,000 sampled surface points", "HTML report:", "COLMAP model + PLY:"):  # fmt: skip
+                 "no-regression guard", "5,000 sampled surface points", "HTML report:", "COLMAP model"):  # fmt: skip
         assert text in out, text
     layout = cfg.run_config().layout()
     (scene,) = layout.scene_ids()
+    printed = model_dir(layout, scene)
+    assert f"COLMAP model (pycolmap.Reconstruction opens it): {printed}" in out
+    assert pycolmap.Reconstruction(printed).num_images() == 8  # the printed path is a model pycolmap opens
     rows, _ = read_scene_metrics(layout, scene)
     methods = {r["method"] for r in rows}
-    assert methods == {"baseline", "self-geometry", "colmap"}
+    assert methods == {"baseline", "self-geometry", "export", "colmap"}
     assert (layout.report_dir(scene) / "index.html").is_file()
 
     # The second run computes nothing.

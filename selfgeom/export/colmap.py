@@ -70,6 +70,7 @@ __all__ = [
     "build_model",
     "epipolar_support",
     "intrinsics_at_original_size",
+    "mean_reprojection_error",
     "model_cameras",
     "quiet_colmap",
     "write_model",

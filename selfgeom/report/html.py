@@ -55,7 +55,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["ReportConfig", "StageState", "build_batch_report", "build_scene_report", "stage_states"]
 
 _ADAPTED = "adapted"
-_METHOD_ORDER = ("baseline", "self-geometry", "colmap")
+_METHOD_ORDER = ("baseline", "self-geometry", "export", "colmap")
 _HIGHER_IS_BETTER: Mapping[str, bool] = {
     "fscore": True,
     "precision": True,
