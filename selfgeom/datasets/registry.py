@@ -138,8 +138,8 @@ def _sevenscenes_sequences(root: Path) -> list[str]:
         if sevenscenes.is_sequence_folder(d):
             found.append(d.name)
             continue
-        subdirs = sorted((e for e in d.iterdir() if e.is_dir()), key=lambda e: natural_sort_key(e.name))
-        found += [f"{d.name}/{e.name}" for e in subdirs if sevenscenes.is_sequence_folder(e)]
+        children = sorted((e for e in d.iterdir() if e.is_dir()), key=lambda e: natural_sort_key(e.name))
+        found += [f"{d.name}/{e.name}" for e in children if sevenscenes.is_sequence_folder(e)]
     return found
 
 

@@ -65,7 +65,8 @@ def test_export_writes_a_readable_model(prepared, tmp_path) -> None:
     assert info["num_images"] == 12 and info["num_images_with_points"] >= 10
     assert info["num_observations"] == rec.compute_num_observations()
     assert info["mean_track_length"] == pytest.approx(rec.compute_mean_track_length())
-    assert info["mean_reproj_px"] == pytest.approx(rec.compute_mean_reprojection_error()) < 1.0
+    assert info["mean_reproj_px"] == pytest.approx(rec.compute_mean_reprojection_error())
+    assert info["mean_reproj_px"] < 1.0
     assert info["predicted_cameras"]["num_points"] == predicted.num_points3D()
     assert info["cameras"][0]["params"][0] == pytest.approx(rec.cameras[1].params[0])
     assert len(info["rounds"]) == ColmapExportOptions().rounds and info["limit_scale"] == 1.0
