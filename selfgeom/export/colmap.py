@@ -17,6 +17,9 @@ the match stage's keypoints and the filter stage's kept matches. :func:`build_mo
    round's reprojection limit or behind their camera and points under the triangulation angle.
    Limits go geometrically from the start values to the final ones, so that cameras far from the
    truth (a feed-forward model's, tens of degrees and pixels off) still get tracks in round one.
+   The last round's limit follows the keypoint noise the model shows (:data:`_NOISE_MULTIPLE`
+   robust sigmas), between the final limit as given and as scaled to the image: a matcher that
+   works on full-size images is held to COLMAP's 4 px, one that resizes to 1000 px gets more.
    Images with fewer than :data:`MIN_BA_OBSERVATIONS` observations keep their pose.
 4. **A GT-free check** of the refined cameras: ``epipolar support``, the share of kept matches
    whose Sampson distance under the cameras is within the final limit, before and after.
@@ -85,6 +88,8 @@ MIN_BA_OBSERVATIONS = 10
 _BOGUS_FOCAL_RATIO = (0.1, 10.0)
 """COLMAP's mapper defaults: focal length / long side outside this range is a diverged camera."""
 _LOSS_FRACTION = 1.0 / 3.0
+_NOISE_MULTIPLE = 8.0
+"""The last round's limit in robust keypoint-noise sigmas (COLMAP's 4 px filter over SIFT's ~0.5 px)."""
 _SUPPORT_MARGIN = 0.01
 """Refined cameras are rejected when their epipolar support is lower by more than this share of the matches."""
 _LOSSES = {"cauchy": "CAUCHY", "soft_l1": "SOFT_L1", "huber": "HUBER"}
@@ -358,6 +363,13 @@ def _bundle_adjust(
     ba.ceres.loss_function_scale = loss_scale_px
     summary = pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
     return str(summary.termination_type.name), bool(summary.is_solution_usable())
+
+
+def _noise_sigma_px(rec: pycolmap.Reconstruction) -> float:
+    """Robust keypoint-noise sigma (px) of a model: the median per-point mean reprojection error over
+    1.2533 (the mean of a Rayleigh distribution, the error norm of 2D Gaussian noise, in sigmas)."""
+    rec.update_point_3d_errors()
+    return float(np.median([p.error for p in rec.points3D.values()])) / 1.2533
 
 
 def mean_reprojection_error(rec: pycolmap.Reconstruction) -> float:
@@ -662,6 +674,8 @@ def _refine(work: _Triangulation, options: ColmapExportOptions, scale: float, ro
         t = k / (R - 1) if R > 1 else 1.0
         angle = options.start_angle_error_deg * (options.max_angle_error_deg / options.start_angle_error_deg) ** t
         limit = scale * options.start_reproj_px * (options.max_reproj_px / options.start_reproj_px) ** t
+        if k == R - 1 and k > 0 and work.rec.num_points3D():
+            limit = max(options.max_reproj_px, min(limit, _NOISE_MULTIPLE * _noise_sigma_px(work.rec)))
         work.triangulate(angle, limit, options.min_tri_angle_deg)
         termination, usable = ("SKIPPED", False)
         if work.rec.num_points3D():

@@ -299,7 +299,7 @@ def test_export_at_1280px_refines_wrong_cameras_and_keeps_tracks(capture: Captur
     assert model.refined and model.rejected is None and model.warnings == ()
     assert model.scale == pytest.approx(1.28) and model.reproj_limit_px == pytest.approx(4.0 * 1.28)
     assert [r.reproj_limit_px for r in model.rounds][0] == pytest.approx(100.0 * 1.28)
-    assert model.rounds[-1].reproj_limit_px == pytest.approx(4.0 * 1.28)
+    assert 4.0 <= model.rounds[-1].reproj_limit_px <= 4.0 * 1.28  # noise-adaptive, within the limit as given and scaled
     consistent = _gt_consistent_tracks(capture)
     assert len(consistent) > 500
     observed = _observation_map(rec)
