@@ -29,7 +29,7 @@ from selfgeom.pipeline.store import read_stage_warnings
 from selfgeom.report import ReportConfig
 from selfgeom.schemas.config import StageConfig
 from selfgeom.stages.evaluate import EvaluateConfig
-from selfgeom.stages.export import ExportConfig
+from selfgeom.stages.export import ExportConfig, model_dir
 
 __all__ = [
     "EvalCommandConfig",
@@ -249,8 +249,6 @@ def run_export_command(config: StageConfig) -> int:
     reports = _run_one_stage(
         RunConfig(work_dir=config.work_dir, stages=("export",), export=config.export), config.scenes
     )
-    from selfgeom.stages.export import model_dir
-
     layout = RunLayout(Path(config.work_dir))
     for r in reports:
         if r.ok:
