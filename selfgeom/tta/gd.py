@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 from typing import Literal, get_args
 
 import torch
+from torch.utils.weak import WeakIdKeyDictionary
 
 from selfgeom.errors import ConfigError, ShapeError
 
@@ -117,6 +118,10 @@ def unflatten(vec: torch.Tensor, params: Sequence[torch.Tensor]) -> list[torch.T
     return [v.view(p.shape) for v, p in zip(vec.split([p.numel() for p in params]), params, strict=True)]
 
 
+_NO_BATCHED: WeakIdKeyDictionary = WeakIdKeyDictionary()
+"""First parameter of each parameter set whose batched backward failed -> the error message."""
+
+
 def _batched(losses: list[torch.Tensor], params: list[torch.Tensor], retain_graph: bool) -> torch.Tensor:
     stacked = torch.stack(losses)
     eye = torch.eye(len(losses), dtype=stacked.dtype, device=stacked.device)
@@ -140,9 +145,12 @@ def per_loss_gradients(
     """Flattened gradient ``(P,)`` of each scalar loss w.r.t. ``params`` (zeros where unused).
 
     ``batched=True`` runs one vmapped backward over the stacked losses; if an op of the graph has
-    no batching rule it logs a warning and falls back to one ``autograd.grad`` per loss (for the
-    fallback to be possible the batched attempt always retains the graph; it is freed when the
-    caller drops the losses). ``batched=False`` runs one ``autograd.grad`` per loss. ``None``
+    no batching rule (e.g. the LoRA dropout that VGGT's and π3's activation checkpointing replays
+    inside the backward: "random operations inside of vmap") it logs a warning and falls back to
+    one ``autograd.grad`` per loss (for the fallback to be possible the batched attempt always
+    retains the graph; it is freed when the caller drops the losses). The failure is remembered
+    for the parameter set (keyed by its first tensor, held weakly): later calls with the same
+    parameters, i.e. the rest of the TTA run, go straight to the per-loss backward. ``batched=False`` runs one ``autograd.grad`` per loss. ``None``
     picks sequential on CPU and batched on other devices: on CPU the vmapped backward costs more
     than the sequential ones (sg-tiny + LoRA r=64, 6 views at 128 x 96, one thread, CPU time per
     step: forward + 3 gradients 541 ms batched vs 431 ms sequential, forward + one backward of
@@ -169,12 +177,17 @@ def per_loss_gradients(
         return {}
     if batched is None:
         batched = params[0].device.type != "cpu"
-    if batched and len(names) > 1:
+    if batched and len(names) > 1 and params[0] not in _NO_BATCHED:
         try:
             mat = _batched(values, params, retain_graph=True)
             return {n: mat[k] for k, n in enumerate(names)}
         except RuntimeError as exc:
-            logger.warning("batched per-loss backward failed (%s); falling back to one backward per loss", exc)
+            _NO_BATCHED[params[0]] = str(exc)
+            logger.warning(
+                "batched per-loss backward failed (%s); falling back to one backward per loss, for the rest of "
+                "the run (these parameters)",
+                exc,
+            )
     out: dict[str, torch.Tensor] = {}
     for k, (n, v) in enumerate(zip(names, values, strict=True)):
         last = k == len(names) - 1

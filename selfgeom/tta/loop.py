@@ -20,8 +20,13 @@
   or every step skipped: ``stop_reason`` is set and the initial (zero) LoRA is the result.
 
 Determinism: everything runs inside ``torch.random.fork_rng`` seeded with ``config.seed`` (the
-caller's RNG is untouched); with a :class:`CheckpointIO` the loop saves its whole state every
-``checkpoint_every`` iterations and a resumed run continues bit-identically.
+caller's RNG, CPU and the parameters' CUDA devices, is untouched); with a :class:`CheckpointIO` the
+loop saves its whole state (the CPU and CUDA RNG states included) every ``checkpoint_every``
+iterations and a resumed run continues bit-identically.
+
+Train mode lasts from the forward until the step's gradients are taken: models that checkpoint
+activations in train mode (VGGT, π3) recompute their forward during the backward, which must see
+the forward's modules, LoRA dropout included.
 """
 
 from __future__ import annotations
@@ -444,7 +449,7 @@ def run_tta(
     best_state, best_metric, best_it = initial, math.inf, None
     start = 0
     t_gdo = time.monotonic()
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=_cuda_devices(ctx)):
         torch.manual_seed(config.seed)
         saved = None if checkpoint is None else checkpoint.load()
         if saved is not None:
@@ -454,6 +459,8 @@ def run_tta(
             sampler.load_state_dict(saved["sampler"])
             objective.load_state_dict(saved["objective"])
             torch.set_rng_state(saved["rng_torch"])
+            if saved.get("rng_cuda"):
+                torch.cuda.set_rng_state_all(saved["rng_cuda"])
             history = list(saved["history"])
             best_state, best_metric = saved["best_lora"], float(saved["best_metric"])
             best_it = saved["best_iteration"]
@@ -476,6 +483,7 @@ def run_tta(
                         "sampler": sampler.state_dict(),
                         "objective": objective.state_dict(),
                         "rng_torch": torch.get_rng_state(),
+                        "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
                         "history": history,
                         "best_lora": best_state,
                         "best_metric": best_metric,
@@ -488,6 +496,11 @@ def run_tta(
         stop = f"all {len(history)} iterations skipped (first: {history[0]['skipped']})"
         logger.warning("scene %s: %s; keeping the baseline", scene.scene, stop)
     return result(best_state, history, best_it, best_metric, stop, gdo_s)
+
+
+def _cuda_devices(ctx: TTAContext) -> list[int]:
+    """CUDA devices whose RNG the loop forks (and checkpoints): those of the LoRA parameters."""
+    return sorted({p.device.index or 0 for p in ctx.params if p.device.type == "cuda"})
 
 
 def _step(
@@ -514,6 +527,7 @@ def _step(
     pre = _snapshot(module)
 
     def done(reason: str | None) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        module.eval()
         row["skipped"] = reason
         row["time_s"] = time.monotonic() - tic
         if reason is not None:
@@ -521,13 +535,15 @@ def _step(
         return row, pre
 
     batch = _batch(ctx.scene, ctx.inputs, pairs, views, t)
+    # train mode until done(): checkpointed blocks (VGGT, π3) recompute their forward in the backward
     set_train_mode(module)
     try:
         out = ctx.adapter(batch.inputs)
-    except BadInputError as exc:
-        return done(f"non-finite model output ({exc})")
-    finally:
+    except BaseException as exc:
         module.eval()
+        if isinstance(exc, BadInputError):
+            return done(f"non-finite model output ({exc})")
+        raise
     terms = objective.losses(ctx, batch, out)
     row.update(terms.logs)
     row["n_matches"] = terms.n_matches

@@ -59,14 +59,16 @@ def lora_disabled(module: nn.Module) -> Iterator[None]:
 
 @contextlib.contextmanager
 def frozen_model(module: nn.Module) -> Iterator[None]:
-    """``module`` as the frozen model: LoRA off, eval mode, no gradients (train mode restored after)."""
-    was_training = module.training
+    """``module`` as the frozen model: LoRA off, eval mode, no gradients (each submodule's mode
+    restored after: the loop's train mode keeps the base model's dropout off)."""
+    modes = [(m, m.training) for m in module.modules()]
     module.eval()
     try:
         with torch.no_grad(), lora_disabled(module):
             yield
     finally:
-        module.train(was_training)
+        for m, training in modes:
+            m.training = training
 
 
 def frozen_forward(adapter: VFMAdapter, inputs: ModelInput) -> VFMOutput:
