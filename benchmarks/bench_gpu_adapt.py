@@ -1,13 +1,21 @@
-"""GPU per-scene adaptation time and peak memory of DA3 small / base / large / giant, next to the paper's complexity table.
+"""GPU per-scene adaptation time and peak memory of DA3-S/B/L/G, VGGT and π3, next to the paper's complexity table.
 
-Not run in this session (no GPU was lent); ready to run on one CUDA device. Without CUDA it exits
-at once with status 2 and says so.
+Not run in this session (no GPU was lent); ready to run on one CUDA device. Without CUDA it does
+not measure anything: it writes ``benchmarks/results/bench_gpu_adapt.json`` with ``"ran": false``
+and the reason, prints that, and exits with status 0 (``--device cpu`` is a dry run of the code path).
+
+Models: the four DA3 sizes always (``depth-anything-3`` is a PyPI dependency of the adapters), VGGT
+and π3 when their git-only packages are importable (listed as skipped otherwise). Each runs as
+``get_adapter(model, device="cuda", precision=--precision)``: ``auto`` is the official inference
+precision, bf16 autocast on CUDA for all six (:mod:`selfgeom.models.runtime`); ``fp32`` for
+comparison.
 
 Scene: synthetic suite seed 200100 (eval-indoor orbit) with ``--views`` 40 views rendered at
-``--render`` 336x252 (4:3; DA3 resizes to ``--long-side`` 504 px, i.e. 504x378, the paper's
-resolution), 20,000 GT points (GT is not used here), cached under ``.cache/benchmarks``. Matches,
-filter and target come from the pipeline's stages (RunConfig preset ``demo``: SIFT on the CPU, the
-sg-tiny baseline for the filter; LightGlue would be the paper's matcher).
+``--render`` 336x252 (4:3). Input resolution: each model's official loader, as the adapters use it:
+DA3 ``--long-side`` 504 (504x378, the paper's resolution), VGGT 518 wide (518x392), π3 at most
+255,000 pixels (574x434). 20,000 GT points (GT is not used here), cached under ``.cache/benchmarks``.
+Matches, filter and target come from the pipeline's stages (RunConfig preset ``demo``: SIFT on the
+CPU, the sg-tiny baseline for the filter; LightGlue would be the paper's matcher).
 
 Per model (random weights: no checkpoint offline; time and memory do not depend on the weights):
 :func:`selfgeom.tta.loop.run_tta` with TTA preset ``paper`` (LoRA r = alpha = 64 on the QKV
@@ -18,7 +26,8 @@ loss), which would skip each step before its backward passes — the re-filter a
 loss off (MVC, EC, EDS, BDC; still three gradients). ``--iterations`` (default 5) measured
 iterations; the first is a warm-up, the 50-iteration GDO time is extrapolated as
 ``50 x median(non-skipped iterations 2..n)``, stated in the output.
-Init = the baseline forward of all views + the loop's init; FAN = the loop's sampler set-up.
+Init = the baseline forward of all views (chunks of ``--chunk-size`` views that each hold view 0,
+as the baseline stage runs them) + the loop's init; FAN = the loop's sampler set-up.
 Peak memory: ``torch.cuda.max_memory_allocated`` over the model's baseline forward and TTA
 (reset per model). ``torch.backends.cuda.matmul.allow_tf32`` stays at torch's default.
 
@@ -29,8 +38,9 @@ separately, not in the GPU figures).
 Runtime: scene preparation ~2-4 min on the CPU (40-view SIFT matching), then ~1-3 min of GPU per
 model at 5 iterations; ``--models da3-small`` for a quick check.
 
-Usage: ``python benchmarks/bench_gpu_adapt.py [--models da3-small da3-base da3-large da3-giant]
-[--iterations 5] [--views 40]``. Prints a table and writes ``benchmarks/results/bench_gpu_adapt.json``.
+Usage: ``python benchmarks/bench_gpu_adapt.py [--models da3-small ... vggt pi3] [--iterations 5]
+[--views 40] [--precision auto|fp32|bf16]``. Prints a table and writes
+``benchmarks/results/bench_gpu_adapt.json``.
 """
 
 from __future__ import annotations
@@ -46,25 +56,51 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
 
-MODELS = ("da3-small", "da3-base", "da3-large", "da3-giant")
+DA3_MODELS = ("da3-small", "da3-base", "da3-large", "da3-giant")
+MODELS = (*DA3_MODELS, "vggt", "pi3")
+PACKAGES = {"vggt": "vggt", "pi3": "pi3"}
+"""Models whose git-only package must be importable (else they are listed as skipped)."""
 PAPER = {
     # model: (LoRA M params, Init, FAN, GDO, Total) minutes, ETH3D, RTX PRO 6000 (paper Tab. complexity)
-    "da3-small": (1.18, 0.26, 0.02, 0.21, 0.49),
-    "da3-base": (2.36, 0.26, 0.02, 0.39, 0.66),
-    "da3-large": (6.29, 0.26, 0.01, 0.98, 1.25),
+    "vggt": (18.87, 0.30, 0.01, 2.98, 3.29),
+    "pi3": (6.29, 0.31, 0.02, 1.61, 1.93),
     "da3-giant": (15.73, 0.26, 0.01, 1.37, 1.65),
+    "da3-large": (6.29, 0.26, 0.01, 0.98, 1.25),
+    "da3-base": (2.36, 0.26, 0.02, 0.39, 0.66),
+    "da3-small": (1.18, 0.26, 0.02, 0.21, 0.49),
 }
 FULL_ITERATIONS = 50
 
 
-def require_cuda() -> None:
+def cuda_missing() -> str | None:
+    """Why the benchmark cannot run here (None: a CUDA device is present)."""
     import torch
 
-    if not torch.cuda.is_available():
-        raise SystemExit(
-            "bench_gpu_adapt: no CUDA device (torch.cuda.is_available() is False, torch "
-            f"{torch.__version__}); run it on a GPU machine with a CUDA build of torch"
-        )
+    if torch.cuda.is_available():
+        return None
+    return (
+        f"no CUDA device (torch.cuda.is_available() is False, torch {torch.__version__}); run it on a GPU "
+        "machine with a CUDA build of torch"
+    )
+
+
+def available_models(models: list[str]) -> tuple[list[str], dict[str, str]]:
+    """``models`` whose packages are importable, and the others with the reason."""
+    import importlib.util
+
+    keep, skipped = [], {}
+    for m in models:
+        pkg = PACKAGES.get(m)
+        if pkg is not None and importlib.util.find_spec(pkg) is None:
+            skipped[m] = f"the git-only package {pkg!r} is not installed (see selfgeom.models.{pkg})"
+        else:
+            keep.append(m)
+    return keep, skipped
+
+
+def model_options(model: str, long_side: int) -> dict[str, Any]:
+    """DA3 at ``long_side`` (the paper's 504); VGGT and π3 at their official loaders' sizes."""
+    return {"long_side": long_side} if model in DA3_MODELS else {}
 
 
 def prepare(work: Path, views: int, render_hw: tuple[int, int]) -> tuple[str, float]:
@@ -81,7 +117,15 @@ def prepare(work: Path, views: int, render_hw: tuple[int, int]) -> tuple[str, fl
 
 
 def measure(
-    work: Path, scene: str, model: str, *, long_side: int, iterations: int, device: str = "cuda"
+    work: Path,
+    scene: str,
+    model: str,
+    *,
+    long_side: int,
+    iterations: int,
+    device: str = "cuda",
+    precision: str = "auto",
+    chunk_size: int = 64,
 ) -> dict[str, Any]:
     """Baseline forward + ``iterations`` TTA iterations of ``model`` on ``device`` (``cpu``: a dry run of
     the code path, peak memory then the process's peak RSS)."""
@@ -94,7 +138,8 @@ def measure(
     from selfgeom.stages.filter import read_filtered
     from selfgeom.stages.select_views import read_selected_views
     from selfgeom.tta.config import TTAConfig
-    from selfgeom.tta.loop import run_tta
+    from selfgeom.models.runtime import precision_name
+    from selfgeom.tta.loop import predict_all_views, run_tta
     from selfgeom.tta.objectives import TTAScene
 
     layout = RunLayout(str(work))
@@ -108,13 +153,14 @@ def measure(
     if cuda:
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(dev)
-    adapter = get_adapter(model, random_init=True, device=dev, long_side=long_side)
+    adapter = get_adapter(
+        model, random_init=True, device=dev, precision=precision, **model_options(model, long_side)
+    )
     inputs, images, names = load_scene_inputs(layout, scene, adapter)
     inputs = type(inputs)(images=inputs.images.to(dev), original_hw=inputs.original_hw, input_hw=inputs.input_hw)
     sync()
     t0 = time.perf_counter()
-    with torch.no_grad():
-        baseline = adapter(inputs)
+    baseline = predict_all_views(adapter, inputs, chunk_size=chunk_size)
     sync()
     forward_s = time.perf_counter() - t0
     pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
@@ -136,6 +182,7 @@ def measure(
     gdo_50 = steady * FULL_ITERATIONS
     out = {
         "model": f"{model} (random weights)",
+        "precision": precision_name(adapter.autocast_dtype),
         "input_hw": list(inputs.input_hw),
         "views": inputs.n_views,
         "lora_params_m": sum(p.numel() for p in lora_parameters(adapter.module)) / 1e6,
@@ -158,36 +205,67 @@ def measure(
     return out
 
 
+def not_run(reason: str, args: argparse.Namespace, skipped: dict[str, str]) -> dict[str, Any]:
+    """The JSON of a run that measured nothing."""
+    return {
+        "benchmark": "bench_gpu_adapt",
+        "ran": False,
+        "reason": reason,
+        "models_requested": list(args.models),
+        "models_skipped": skipped,
+        "machine": C.machine_record(),
+        "paper": _paper(),
+    }
+
+
+def _paper() -> dict[str, dict[str, float]]:
+    return {
+        m: dict(zip(("lora_m", "init_min", "fan_min", "gdo_min", "total_min"), v, strict=True))
+        for m, v in PAPER.items()
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--views", type=int, default=40)
-    parser.add_argument("--long-side", type=int, default=504)
+    parser.add_argument("--long-side", type=int, default=504, help="DA3's input long side")
     parser.add_argument("--render", type=int, nargs=2, default=(252, 336), metavar=("H", "W"))
     parser.add_argument("--device", default="cuda", help="cpu: a dry run of the code path (no timing claims)")
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
+    parser.add_argument("--chunk-size", type=int, default=64, help="views per baseline forward")
     parser.add_argument("--work", type=Path, default=C.CACHE / "gpu_adapt")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     import torch
 
-    if args.device.startswith("cuda"):
-        require_cuda()
+    models, skipped = available_models(list(args.models))
+    missing = cuda_missing() if args.device.startswith("cuda") else None
+    if missing is not None or not models:
+        reason = missing or f"none of the requested models can be built: {skipped}"
+        path = C.write_json("bench_gpu_adapt", not_run(reason, args, skipped), args.out)
+        print(f"bench_gpu_adapt: not run: {reason}; wrote {path}")
+        return 0
 
     threads = C.pin_threads(4)
     t0 = time.perf_counter()
     scene, prep_s = prepare(args.work, args.views, tuple(args.render))
     cases = [
-        measure(args.work, scene, m, long_side=args.long_side, iterations=args.iterations, device=args.device)
-        for m in args.models
-    ]
+        measure(
+            args.work, scene, m, long_side=args.long_side, iterations=args.iterations, device=args.device,
+            precision=args.precision, chunk_size=args.chunk_size,
+        )
+        for m in models
+    ]  # fmt: skip
     device_name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu (dry run)"
     rows = []
-    for c, m in zip(cases, args.models, strict=True):
+    for c, m in zip(cases, models, strict=True):
         p = PAPER[m]
         rows.append(
             [
                 c["model"],
+                c["precision"],
                 "x".join(map(str, c["input_hw"])),
                 c["views"],
                 C.fmt(c["lora_params_m"], 2),
@@ -204,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.iterations} iterations to {FULL_ITERATIONS}",
         [
             "model",
+            "precision",
             "input",
             "views",
             "LoRA M",
@@ -216,8 +295,11 @@ def main(argv: list[str] | None = None) -> int:
         ],
         rows,
     )
+    if skipped:
+        print(f"skipped: {skipped}")
     result = {
         "benchmark": "bench_gpu_adapt",
+        "ran": True,
         "seeds": [C.BENCH_SEED0],
         "config": {
             "views": args.views,
@@ -225,18 +307,18 @@ def main(argv: list[str] | None = None) -> int:
             "render_hw": list(args.render),
             "iterations_measured": args.iterations,
             "iterations_extrapolated": FULL_ITERATIONS,
+            "precision": args.precision,
+            "chunk_size": args.chunk_size,
             "tta_preset": "paper (re-filter and photometric loss off: random weights)",
             "holdout": False,
             "torch_threads": threads,
         },
         "device": device_name,
+        "models_skipped": skipped,
         "cpu_prepare_s": prep_s,
         "wall_s": time.perf_counter() - t0,
         "machine": C.machine_record(),
-        "paper": {
-            m: dict(zip(("lora_m", "init_min", "fan_min", "gdo_min", "total_min"), v, strict=True))
-            for m, v in PAPER.items()
-        },
+        "paper": _paper(),
         "cases": cases,
     }
     path = C.write_json("bench_gpu_adapt", result, args.out)

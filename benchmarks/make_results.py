@@ -367,39 +367,50 @@ def pipeline_section(d: Mapping[str, Any]) -> list[str]:
 
 
 def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
-    if d is None:
+    if d is None or not d.get("ran", True):
+        why = "no GPU was available in this session" if d is None else d["reason"]
         return [
             "## GPU adaptation (bench_gpu_adapt)",
             "",
             (
-                "Not run: no GPU was available in this session. On a CUDA machine: "
-                "`python benchmarks/bench_gpu_adapt.py` (DA3 small/base/large/giant, random weights, 40 views at "
-                "504 px, paper preset, 5 iterations measured and 50 extrapolated)."
+                f"Not run: {why}. On a CUDA machine: `python benchmarks/bench_gpu_adapt.py` (DA3 "
+                "small/base/large/giant, and VGGT / π3 where their packages are installed; random weights, 40 "
+                "views at each model's official input size, paper preset, 5 iterations measured and 50 "
+                "extrapolated, bf16 autocast as the official code)."
             ),
             "",
         ]
-    rows = [
-        [
-            c["model"],
-            "x".join(map(str, c["input_hw"])),
-            c["views"],
-            C.fmt(c["lora_params_m"], 2),
-            C.fmt(c["init_s"] / 60, 3),
-            C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
-            C.fmt(c["total_50_extrapolated_s"] / 60, 2),
-            C.fmt(c["peak_memory_gib"], 1),
-        ]
-        for c in d["cases"]
-    ]
+    paper = d.get("paper", {})
+    rows = []
+    for c in d["cases"]:
+        p = paper.get(c["model"].split(" ")[0], {})
+        rows.append(
+            [
+                c["model"],
+                c.get("precision", "fp32"),
+                "x".join(map(str, c["input_hw"])),
+                c["views"],
+                C.fmt(c["lora_params_m"], 2),
+                C.fmt(c["init_s"] / 60, 3),
+                C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
+                C.fmt(c["total_50_extrapolated_s"] / 60, 2),
+                C.fmt(p.get("gdo_min", float("nan")), 2),
+                C.fmt(p.get("total_min", float("nan")), 2),
+                C.fmt(c["peak_memory_gib"], 1),
+            ]
+        )
+    skipped = d.get("models_skipped") or {}
     return [
         "## GPU adaptation (bench_gpu_adapt)",
         "",
-        f"Device {d['device']}; {_machine_line(d)}.",
+        f"Device {d['device']}; {_machine_line(d)}. Paper: Tab. complexity (ETH3D mean, RTX PRO 6000).",
         "",
         C.markdown_table(
-            ["model", "input", "views", "LoRA M", "Init min", "GDO(50) min", "Total min", "peak GiB"], rows
-        ),
-        "",
+            ["model", "precision", "input", "views", "LoRA M", "Init min", "GDO(50) min", "Total min",
+             "paper GDO min", "paper Total min", "peak GiB"],
+            rows,
+        ),  # fmt: skip
+        *([f"Skipped: {', '.join(f'{m} ({why})' for m, why in skipped.items())}.", ""] if skipped else [""]),
     ]
 
 
@@ -546,7 +557,7 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
             f"- Per-scene adaptation (Init + FAN + GDO) of sg-tiny on this CPU: {t:.2f} min for the sample "
             "scene; the paper: 0.49 min (DA3-Small) to 3.29 min (VGGT) on an RTX PRO 6000 GPU."
         )
-    if "bench_gpu_adapt" not in data:
+    if not data.get("bench_gpu_adapt", {}).get("ran", False) and "cases" not in data.get("bench_gpu_adapt", {}):
         out.append("- No GPU figures: bench_gpu_adapt is ready but was not run (no GPU in this session).")
     return out + [""]
 

@@ -45,6 +45,7 @@ from selfgeom.geometry.camera import (
     intrinsics_from_params,
     invert_pose,
     pixel_grid,
+    relative_pose,
     to_homogeneous_pose,
 )
 from selfgeom.geometry.checks import (
@@ -72,6 +73,7 @@ __all__ = [
     "colmap_to_cam_from_world",
     "da3_extrinsics_to_cam_from_world",
     "fov_from_intrinsics",
+    "in_first_camera_frame",
     "intrinsics_from_fov",
     "intrinsics_from_local_points",
     "middlebury_to_cam_from_world",
@@ -186,6 +188,17 @@ def cam_from_world_to_vggt_pose_encoding(
         fov_w.expand(batch)[..., None],
     ]
     return torch.cat(parts, dim=-1)
+
+
+def in_first_camera_frame(cam_from_world: torch.Tensor) -> torch.Tensor:
+    """``(N, 4, 4)`` poses re-expressed with camera 0's frame as the world: ``T_i T_0^-1``, and
+    ``T_0`` exactly the identity (every adapter's output frame; relative poses are unchanged)."""
+    T = check_pose("cam_from_world", cam_from_world)
+    if T.ndim != 3:
+        raise ShapeError(f"cam_from_world must be (N, 4, 4) or (N, 3, 4), got {tuple(T.shape)}")
+    rel = relative_pose(T, T[:1])
+    eye = torch.eye(4, dtype=rel.dtype, device=rel.device)[None]
+    return torch.cat([eye, rel[1:]], dim=0)
 
 
 def pi3_camera_poses_to_cam_from_world(camera_poses: torch.Tensor) -> torch.Tensor:

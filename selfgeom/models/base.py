@@ -19,7 +19,7 @@ import logging
 import re
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -27,12 +27,16 @@ from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 
+if TYPE_CHECKING:
+    from selfgeom.models.loading import Checkpoint
+
 __all__ = [
     "InputRule",
     "ModelInput",
     "NetworkAdapter",
     "VFMAdapter",
     "VFMOutput",
+    "checkpoint_in_train_mode",
     "match_module_names",
     "resolve_target_modules",
 ]
@@ -40,27 +44,59 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 Normalisation = Literal["imagenet", "unit"]
+Sizing = Literal["da3", "vggt", "pi3"]
+Resample = Literal["cv2-da3", "pil-bicubic", "pil-lanczos"]
 
 
 @dataclasses.dataclass(frozen=True)
 class InputRule:
-    """How images are resized for the model: long side to ``long_side``, sides rounded to ``multiple``.
+    """How images are resized for the model (:func:`selfgeom.models.preprocess.model_input_hw`).
 
+    ``sizing`` (each official loader's arithmetic; every rule only resizes, never crops or pads):
+
+    - ``"da3"``: DA3's ``upper_bound_resize``: the long side to ``long_side`` (``round``), then
+      each side to the nearest multiple of ``multiple``;
+    - ``"vggt"``: VGGT's ``load_and_preprocess_images``: the long side to ``long_side`` (itself a
+      multiple), the other side to ``round(side * long_side / long / multiple) * multiple``;
+    - ``"pi3"``: π3's ``load_images_as_tensor``: sides ``k * multiple`` and ``m * multiple`` with
+      ``k, m = round(side * sqrt(pixel_limit / (W H)) / multiple)``, the one that overshoots the
+      aspect ratio decremented until ``k m multiple^2 <= pixel_limit`` (``long_side`` is None).
+
+    ``resample``: ``"cv2-da3"`` DA3's two cv2 steps (``INTER_AREA`` shrinking, ``INTER_CUBIC``
+    enlarging), ``"pil-bicubic"`` (VGGT) or ``"pil-lanczos"`` (π3): one PIL resize to the final size.
     ``normalisation``: ``"imagenet"`` (the preprocessing applies ImageNet mean/std: DA3) or
     ``"unit"`` (RGB in [0, 1]; sg-tiny, VGGT and π3 normalise inside their forward).
     """
 
-    long_side: int
+    long_side: int | None
     multiple: int
     normalisation: Normalisation
+    sizing: Sizing = "da3"
+    resample: Resample = "cv2-da3"
+    pixel_limit: int | None = None
 
     def __post_init__(self) -> None:
-        if self.multiple < 1 or self.long_side < self.multiple:
+        if (self.long_side is None) != (self.sizing == "pi3"):
+            raise ConfigError("InputRule: long_side is None exactly for sizing='pi3' (which uses pixel_limit)")
+        if self.multiple < 1 or (self.long_side is not None and self.long_side < self.multiple):
             raise ConfigError(
                 f"InputRule needs 1 <= multiple <= long_side, got long_side={self.long_side}, multiple={self.multiple}"
             )
         if self.normalisation not in ("imagenet", "unit"):
             raise ConfigError(f"InputRule.normalisation must be 'imagenet' or 'unit', got {self.normalisation!r}")
+        if self.sizing not in ("da3", "vggt", "pi3") or self.resample not in ("cv2-da3", "pil-bicubic", "pil-lanczos"):
+            raise ConfigError(f"InputRule: unknown sizing {self.sizing!r} or resample {self.resample!r}")
+        if self.resample == "cv2-da3" and self.sizing != "da3":
+            raise ConfigError("InputRule: resample='cv2-da3' is DA3's own two-step resize; it needs sizing='da3'")
+        if self.sizing == "vggt" and self.long_side is not None and self.long_side % self.multiple:
+            raise ConfigError(
+                f"VGGT's sizing sets the long side to long_side itself: it must be a multiple of "
+                f"{self.multiple}, got {self.long_side}"
+            )
+        if (self.sizing == "pi3") != (self.pixel_limit is not None):
+            raise ConfigError("InputRule: pixel_limit is given exactly with sizing='pi3'")
+        if self.pixel_limit is not None and self.pixel_limit < self.multiple**2:
+            raise ConfigError(f"InputRule.pixel_limit must be >= {self.multiple**2}, got {self.pixel_limit}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +178,9 @@ class VFMAdapter(abc.ABC):
     """
 
     name: str
+    autocast_dtype: torch.dtype | None = None
+    """The forward runs under ``torch.autocast`` with this dtype, outputs cast back to float32
+    (None: plain fp32); :func:`selfgeom.models.registry.get_adapter` sets it from its ``precision``."""
     reference_view_is_first: bool
     qkv_target_regex: str
     """Anchored regex (``^…$``) over ``module.named_modules()`` names of the attention QKV linears."""
@@ -166,13 +205,25 @@ class VFMAdapter(abc.ABC):
         """Strict load from a local safetensors file/dir (or ``torch.load(weights_only=True)``)."""
 
     def __call__(self, inputs: ModelInput, **kwargs: object) -> VFMOutput:
-        out = self.forward(inputs, **kwargs)
+        if self.autocast_dtype is None:
+            out = self.forward(inputs, **kwargs)
+        else:
+            device_type = next(self.module.parameters()).device.type
+            with torch.autocast(device_type=device_type, dtype=self.autocast_dtype):
+                out = self.forward(inputs, **kwargs)
+            out = VFMOutput(*(t.float() for t in (out.cam_from_world, out.K, out.depth, out.depth_conf)))
         out.check_finite(self.name)
         return out
 
 
 class NetworkAdapter(VFMAdapter):
-    """An adapter around one network: the weights choice checked, built seeded, loaded strictly, in eval mode."""
+    """An adapter around one network: the weights choice checked, built, loaded strictly, in eval mode.
+
+    With weights the network is built on the meta device (no memory, no random init) and the
+    checkpoint's tensors, read straight onto ``device``, become its parameters: host memory peaks
+    at about one copy of the model (none for a CUDA device) instead of a random copy plus the
+    checkpoint. Without weights it is initialised from ``seed`` on the CPU, then moved.
+    """
 
     def _setup_network(
         self,
@@ -189,14 +240,44 @@ class NetworkAdapter(VFMAdapter):
 
         self.device = torch.device(device)
         check_weights_choice(self.name, weights=weights, random_init=random_init, device=self.device, where=where)
-        self._net = build_network(build, device=self.device, seed=seed)
+        meta = weights is not None or self.device.type == "meta"
+        self._net = build_network(build, device=torch.device("meta") if meta else self.device, seed=seed)
         if weights is not None:
             self.load_weights(weights)
         self._net.to(self.device).eval()
 
+    def _load_checkpoint(self, ckpt: Checkpoint, **kwargs: Any) -> None:
+        """Strict load of ``ckpt`` (its tensors become the parameters of a meta-built network)."""
+        from selfgeom.models.loading import load_state_dict_strict
+
+        meta = any(p.is_meta for p in self._net.parameters())
+        load_state_dict_strict(
+            self._net, ckpt.state_dict, model_name=self.name, source=ckpt.path, assign=meta, **kwargs
+        )
+
     @property
     def module(self) -> nn.Module:
         return self._net
+
+
+def checkpoint_in_train_mode(blocks: Iterable[nn.Module]) -> None:
+    """Run each of ``blocks`` under non-reentrant activation checkpointing while it is in train
+    mode and gradients are on (as VGGT's aggregator and π3's encoder do with their own blocks).
+
+    The block's ``forward`` is wrapped in place, so module names, the state dict and LoRA targets
+    stay as they are. Eval mode and ``no_grad`` run the plain forward.
+    """
+    from torch.utils.checkpoint import checkpoint
+
+    for block in blocks:
+        plain = block.forward
+
+        def forward(*args: Any, _block: nn.Module = block, _plain: Callable[..., Any] = plain, **kwargs: Any) -> Any:
+            if _block.training and torch.is_grad_enabled():
+                return checkpoint(_plain, *args, use_reentrant=False, **kwargs)
+            return _plain(*args, **kwargs)
+
+        block.forward = forward  # type: ignore[method-assign]
 
 
 def _compile_anchored(pattern: str) -> re.Pattern[str]:

@@ -3,8 +3,14 @@
 The network is built from the package's yaml config by registry name and its inner
 ``DepthAnything3Net`` is called directly (the public ``DepthAnything3.forward`` runs under
 ``inference_mode``, so gradients would not flow). Inputs are ImageNet-normalised RGB at the
-504 long side / multiple-of-14 rule (a smaller long side can be chosen, e.g. for CPU tests).
-``ref_view_strategy="first"``: view 0 is the reference and world frame (identity pose).
+504 long side / multiple-of-14 rule with DA3's own two cv2 resizes (``upper_bound_resize``, the
+official input processor; a smaller long side can be chosen, e.g. for CPU tests).
+``ref_view_strategy`` defaults to the official inference's ``"saddle_balanced"`` (DA3 picks the
+reference view from feature statistics when there are 3 or more views; ``"first"``, the benchmark
+setting, makes view 0 the reference). Whatever view DA3 takes as its world frame, the cameras are
+re-expressed in camera 0's frame (``cam_from_world[0] = I``; relative poses and depth unchanged).
+The official API runs under bf16 autocast on CUDA (``precision="auto"`` of
+:func:`selfgeom.models.registry.get_adapter`).
 
 Outputs: DA3's world-to-camera ``extrinsics`` become ``cam_from_world`` through
 :func:`selfgeom.geometry.conventions.da3_extrinsics_to_cam_from_world`; its ``intrinsics``
@@ -35,18 +41,16 @@ from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import camera_centers, invert_pose, to_homogeneous_pose
-from selfgeom.geometry.conventions import da3_extrinsics_to_cam_from_world
+from selfgeom.geometry.conventions import da3_extrinsics_to_cam_from_world, in_first_camera_frame
 from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
-from selfgeom.models.loading import (
-    load_state_dict_strict,
-    read_checkpoint,
-)
+from selfgeom.models.loading import read_checkpoint
 from selfgeom.models.preprocess import validate_model_input
 
 __all__ = [
     "DA3_ALLOWED_MISSING",
     "DA3_INSTALL",
     "DA3_QKV_REGEX",
+    "DA3_REF_VIEW_STRATEGIES",
     "DA3_VARIANTS",
     "DA3Adapter",
     "build_da3_network",
@@ -56,6 +60,8 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DA3_VARIANTS = ("da3-small", "da3-base", "da3-large", "da3-giant")
+DA3_REF_VIEW_STRATEGIES = ("saddle_balanced", "first", "middle", "saddle_sim_range", "empty")
+"""``ref_view_strategy`` values of DA3 0.1.1 (its CLI's list); the first is its default."""
 DA3_QKV_REGEX = r"^backbone\.pretrained\.blocks\.\d+\.attn\.qkv$"
 DA3_ALLOWED_MISSING = frozenset(
     f"head.scratch.output_conv2_aux.{i}.2.{p}" for i in (1, 2, 3) for p in ("weight", "bias")
@@ -123,7 +129,6 @@ class DA3Adapter(NetworkAdapter):
     The module starts in eval mode; switch it to train mode for LoRA dropout during TTA.
     """
 
-    reference_view_is_first = True
     qkv_target_regex = DA3_QKV_REGEX
 
     def __init__(
@@ -134,11 +139,18 @@ class DA3Adapter(NetworkAdapter):
         device: str | torch.device = "cpu",
         random_init: bool = False,
         long_side: int = 504,
+        ref_view_strategy: str = DA3_REF_VIEW_STRATEGIES[0],
         seed: int = 0,
     ) -> None:
         if variant not in DA3_VARIANTS:
             raise ConfigError(f"unknown DA3 variant {variant!r}; choose one of {list(DA3_VARIANTS)}")
+        if ref_view_strategy not in DA3_REF_VIEW_STRATEGIES:
+            raise ConfigError(
+                f"unknown DA3 ref_view_strategy {ref_view_strategy!r}; choose one of {list(DA3_REF_VIEW_STRATEGIES)}"
+            )
         self.name = variant
+        self.ref_view_strategy = ref_view_strategy
+        self.reference_view_is_first = ref_view_strategy == "first"
         self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="imagenet")
         self._setup_network(
             lambda: build_da3_network(variant), weights=weights, device=device, random_init=random_init, seed=seed,
@@ -147,17 +159,14 @@ class DA3Adapter(NetworkAdapter):
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load of a DA3 checkpoint (``model.``-prefixed keys, as the hub files store them)."""
-        ckpt = read_checkpoint(path, require_safetensors=True)
+        ckpt = read_checkpoint(path, require_safetensors=True, device=self.device)
         named = (ckpt.config or {}).get("model_name")
         if named is not None and named != self.name:
             raise BadInputError(
                 f"these weights are for {named!r}, not {self.name!r} (config.json model_name)",
                 path=ckpt.path, fix=f"pass a checkpoint of {self.name} or choose the model {named}",
             )
-        load_state_dict_strict(
-            self._net, ckpt.state_dict, model_name=self.name, source=ckpt.path,
-            strip_prefix="model.", allowed_missing=DA3_ALLOWED_MISSING,
-        )
+        self._load_checkpoint(ckpt, strip_prefix="model.", allowed_missing=DA3_ALLOWED_MISSING)
 
     def forward(
         self,
@@ -185,13 +194,15 @@ class DA3Adapter(NetworkAdapter):
             ext = normalise_da3_input_cameras(cam_from_world.to(self.device, torch.float32))[None]
             intr = K.to(self.device, torch.float32)[None]
         out = self._net(
-            x, ext, intr, export_feat_layers=[], infer_gs=False, use_ray_pose=False, ref_view_strategy="first"
-        )
+            x, ext, intr, export_feat_layers=[], infer_gs=False, use_ray_pose=False,
+            ref_view_strategy=self.ref_view_strategy,
+        )  # fmt: skip
         for key in ("depth", "depth_conf", "extrinsics", "intrinsics"):
             if not isinstance(out.get(key), torch.Tensor):
                 raise BadInputError(f"{self.name} returned no {key!r}", fix="use a da3-small/base/large/giant model")
+        cam_from_world = da3_extrinsics_to_cam_from_world(out["extrinsics"][0])
         return VFMOutput(
-            cam_from_world=da3_extrinsics_to_cam_from_world(out["extrinsics"][0]),
+            cam_from_world=in_first_camera_frame(cam_from_world),
             K=out["intrinsics"][0],
             depth=out["depth"][0],
             depth_conf=out["depth_conf"][0],

@@ -97,7 +97,7 @@ def sniff_format(path: Path) -> str:
     return "unknown"
 
 
-def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
+def _read_safetensors(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -106,14 +106,14 @@ def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
         what = "a torch pickle/zip checkpoint" if kind in ("pickle", "torch-zip") else "not a safetensors file"
         raise BadInputError(f"expected safetensors but the file is {what}", path=path, fix=_TO_SAFETENSORS)
     try:
-        return load_file(str(path), device="cpu")
+        return load_file(str(path), device=device)
     except (SafetensorError, OSError, ValueError) as exc:
         raise BadInputError(f"cannot read safetensors file: {exc}", path=path, fix="re-download the weights") from exc
 
 
-def _read_torch(path: Path) -> dict[str, torch.Tensor]:
+def _read_torch(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError as exc:
         raise BadInputError(
             "torch.load(weights_only=True) refused the checkpoint: it stores Python objects, not just tensors",
@@ -138,7 +138,9 @@ def _read_torch(path: Path) -> dict[str, torch.Tensor]:
     return dict(obj)
 
 
-def _read_dir(path: Path, require_safetensors: bool) -> tuple[dict[str, torch.Tensor], str, dict[str, Any] | None]:
+def _read_dir(
+    path: Path, require_safetensors: bool, device: str
+) -> tuple[dict[str, torch.Tensor], str, dict[str, Any] | None]:
     config = None
     if (path / CONFIG_FILE).is_file():
         try:
@@ -148,7 +150,7 @@ def _read_dir(path: Path, require_safetensors: bool) -> tuple[dict[str, torch.Te
         if not isinstance(config, dict):
             raise BadInputError(f"{CONFIG_FILE} must hold a JSON object", path=path / CONFIG_FILE)
     if (path / SAFETENSORS_FILE).is_file():
-        return _read_safetensors(path / SAFETENSORS_FILE), "safetensors", config
+        return _read_safetensors(path / SAFETENSORS_FILE, device), "safetensors", config
     if (path / SAFETENSORS_INDEX).is_file():
         try:
             weight_map = json.loads((path / SAFETENSORS_INDEX).read_text(encoding="utf-8"))["weight_map"]
@@ -157,7 +159,7 @@ def _read_dir(path: Path, require_safetensors: bool) -> tuple[dict[str, torch.Te
             raise BadInputError(f"unreadable shard index: {exc}", path=path / SAFETENSORS_INDEX) from exc
         state: dict[str, torch.Tensor] = {}
         for shard in shards:
-            part = _read_safetensors(path / shard)
+            part = _read_safetensors(path / shard, device)
             if set(part) != {k for k, v in weight_map.items() if v == shard}:
                 raise BadInputError("shard keys disagree with the index", path=path / shard)
             state.update(part)
@@ -165,28 +167,32 @@ def _read_dir(path: Path, require_safetensors: bool) -> tuple[dict[str, torch.Te
     others = sorted(p.name for p in path.iterdir() if p.suffix in _PICKLE_SUFFIXES)
     hint = f"; found pickle checkpoints {others}: " + _TO_SAFETENSORS if others else ""
     if others and not require_safetensors and len(others) == 1:
-        return _read_torch(path / others[0]), "torch", config
+        return _read_torch(path / others[0], device), "torch", config
     raise BadInputError(f"weights directory has no {SAFETENSORS_FILE}{hint}", path=path)
 
 
-def read_checkpoint(path: str | Path, *, require_safetensors: bool = False) -> Checkpoint:
+def read_checkpoint(
+    path: str | Path, *, require_safetensors: bool = False, device: str | torch.device = "cpu"
+) -> Checkpoint:
     """Read a state dict from a safetensors file, a weights directory or a torch checkpoint.
 
-    ``require_safetensors`` refuses pickle-based files (even under a ``.safetensors`` name).
+    ``require_safetensors`` refuses pickle-based files (even under a ``.safetensors`` name);
+    ``device``: where the tensors are read to (safetensors reads a CUDA device's straight there).
     """
+    device = str(device)
     p = Path(path).expanduser()
     if not p.exists():
         raise BadInputError("weights path does not exist", path=p, fix="pass a local file or directory")
     if p.is_dir():
-        state, fmt, config = _read_dir(p, require_safetensors)
+        state, fmt, config = _read_dir(p, require_safetensors, device)
         return Checkpoint(state_dict=state, path=p, format=fmt, config=config)
     kind = sniff_format(p)
     if kind == "safetensors" or p.suffix == ".safetensors":
-        return Checkpoint(state_dict=_read_safetensors(p), path=p, format="safetensors")
+        return Checkpoint(state_dict=_read_safetensors(p, device), path=p, format="safetensors")
     if require_safetensors:
         what = "a pickle-based torch checkpoint" if kind in ("pickle", "torch-zip") else "not a safetensors file"
         raise BadInputError(f"safetensors weights are required but the file is {what}", path=p, fix=_TO_SAFETENSORS)
-    return Checkpoint(state_dict=_read_torch(p), path=p, format="torch")
+    return Checkpoint(state_dict=_read_torch(p, device), path=p, format="torch")
 
 
 def _listing(names: Collection[str]) -> str:
@@ -204,6 +210,7 @@ def load_state_dict_strict(
     strip_prefix: str | None = None,
     allowed_missing: Collection[str] = (),
     ignore_unexpected: str | None = None,
+    assign: bool = False,
 ) -> LoadReport:
     """Copy ``state_dict`` into ``module``; every expected key must be present with its shape.
 
@@ -211,9 +218,13 @@ def load_state_dict_strict(
         strip_prefix: removed from every key that starts with it (DA3's ``model.``).
         allowed_missing: keys that may be absent (declared aliases of stored tensors).
         ignore_unexpected: anchored regex of extra keys to drop (heads the adapter does not build).
+        assign: the given tensors become the module's parameters and buffers (cast to each
+            one's dtype, no copy otherwise): loads a network built on the meta device. Declared
+            aliases (``allowed_missing``) must then be tied to a loaded tensor.
 
     Raises:
-        ConfigError: the module already carries LoRA layers, or sits on the meta device.
+        ConfigError: the module already carries LoRA layers, or sits on the meta device without
+            ``assign``.
         BadInputError: missing, unexpected or mis-shaped keys, listed (truncated).
     """
     if any(".base_layer." in k or "lora_" in k for k, _ in module.named_parameters()):
@@ -221,7 +232,7 @@ def load_state_dict_strict(
             f"{model_name}: load the base weights before injecting LoRA (injection renames the QKV weights)"
         )
     expected = module.state_dict()
-    if any(t.is_meta for t in expected.values()):
+    if not assign and any(t.is_meta for t in expected.values()):
         raise ConfigError(f"{model_name}: cannot load weights into a meta-device model (built for counting only)")
     given: dict[str, torch.Tensor] = {}
     for k, v in state_dict.items():
@@ -257,9 +268,17 @@ def load_state_dict_strict(
             else f"pass an unmodified checkpoint of {model_name}"
         )
         raise BadInputError("; ".join(parts), path=source, fix=fix)
-    result = module.load_state_dict(given, strict=False)
+    if assign:
+        given = {k: v if v.dtype == expected[k].dtype else v.to(expected[k].dtype) for k, v in given.items()}
+    result = module.load_state_dict(given, strict=False, assign=assign)
     if result.unexpected_keys or set(result.missing_keys) - set(allowed_missing):
         raise BadInputError(f"load_state_dict disagreed with the key check: {result}", path=source)
+    still_meta = [k for k, t in module.state_dict().items() if t.is_meta]
+    if still_meta:
+        raise BadInputError(
+            f"weights do not fill {model_name}: {len(still_meta)} tensors stay unloaded: {_listing(still_meta)}",
+            path=source, fix=f"pass a complete checkpoint of {model_name}",
+        )
     absent = tuple(sorted(set(allowed_missing) & set(result.missing_keys)))
     if ignored:
         logger.info("%s: ignored %d tensors of modules not built (%s)", model_name, len(ignored), _listing(ignored))

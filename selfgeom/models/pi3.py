@@ -3,9 +3,12 @@
 π3 is git-only; it is imported lazily and a missing package raises :class:`ConfigError` with
 :data:`PI3_INSTALL`.
 
-Conventions: input RGB in [0, 1] (π3 normalises inside ``forward``); long side 504 rounded to
-multiples of 14, which always stays under the upstream 255k-pixel cap (504² = 254,016).
-Outputs, converted by :func:`pi3_predictions_to_output`:
+Conventions: input RGB in [0, 1] (π3 normalises inside ``forward``). Preprocessing follows the
+official ``load_images_as_tensor`` (``pi3/utils/basic.py``): the largest size of the image's
+aspect with sides multiples of 14 and at most 255,000 pixels (``pixel_limit``; 640x480 -> 574x434,
+1920x1080 -> 672x378), one PIL LANCZOS resize. ``long_side`` (e.g. 252 for CPU runs) replaces the
+pixel limit by DA3's long-side rule, still resized with LANCZOS. Outputs, converted by
+:func:`pi3_predictions_to_output`:
 
 - ``camera_poses`` are camera-to-world (OpenCV); π3 has no reference view, so its arbitrary
   output frame is re-expressed in camera 0's frame (``cam_from_world[0] = I``); this rigid change
@@ -19,6 +22,13 @@ Outputs, converted by :func:`pi3_predictions_to_output`:
 Pi3X is built with ``use_multimodal=False``: its depth/ray/pose prior branches are absent (they
 add a random scale jitter even in eval mode), and their checkpoint keys are dropped by name. The
 LoRA pattern is anchored to ``encoder.blocks``, so ``depth_encoder`` could never match anyway.
+
+Memory: π3 checkpoints its encoder blocks in train mode, not its 36 decoder blocks nor the
+point, confidence and camera decoders; with ``checkpointing`` (default) those blocks are run under
+non-reentrant activation checkpointing in train mode too (:func:`checkpoint_in_train_mode`), so a
+TTA step keeps block boundaries instead of every block's activations (same gradients; each
+backward recomputes the blocks). The official demo runs under bf16 autocast on CUDA
+(``precision="auto"`` of :func:`selfgeom.models.registry.get_adapter`).
 """
 
 from __future__ import annotations
@@ -33,22 +43,24 @@ import torch
 from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
-from selfgeom.geometry.camera import relative_pose
-from selfgeom.geometry.conventions import intrinsics_from_local_points, pi3_camera_poses_to_cam_from_world
-from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
-from selfgeom.models.loading import (
-    load_state_dict_strict,
-    read_checkpoint,
+from selfgeom.geometry.conventions import (
+    in_first_camera_frame,
+    intrinsics_from_local_points,
+    pi3_camera_poses_to_cam_from_world,
 )
+from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput, checkpoint_in_train_mode
+from selfgeom.models.loading import read_checkpoint
 from selfgeom.models.preprocess import validate_model_input
 
 __all__ = [
     "PI3X_UNBUILT_KEYS",
     "PI3_INSTALL",
+    "PI3_PIXEL_LIMIT",
     "PI3_QKV_REGEX",
     "PI3_VARIANTS",
     "Pi3Adapter",
     "build_pi3_network",
+    "pi3_input_rule",
     "pi3_predictions_to_output",
 ]
 
@@ -63,6 +75,8 @@ PI3_INSTALL = (
     f"{sys.executable} -m pip install -e ."
 )
 _HUB_IDS = {"pi3": "yyfz233/Pi3", "pi3x": "yyfz233/Pi3X"}
+PI3_PIXEL_LIMIT = 255_000
+"""``PIXEL_LIMIT`` of π3's ``load_images_as_tensor``."""
 
 
 def _import_pi3(variant: str) -> Any:
@@ -110,11 +124,21 @@ def pi3_predictions_to_output(predictions: Mapping[str, torch.Tensor]) -> VFMOut
         )
     cam_from_world = pi3_camera_poses_to_cam_from_world(poses[0])
     return VFMOutput(
-        cam_from_world=relative_pose(cam_from_world, cam_from_world[:1]),
+        cam_from_world=in_first_camera_frame(cam_from_world),
         K=intrinsics_from_local_points(points[0]),
         depth=points[0, ..., 2],
         depth_conf=torch.sigmoid(conf[0, ..., 0]),
     )
+
+
+def pi3_input_rule(pixel_limit: int = PI3_PIXEL_LIMIT, long_side: int | None = None) -> InputRule:
+    """The official loader's resizing (module docstring): ``pixel_limit`` pixels, or ``long_side``; LANCZOS."""
+    if long_side is not None:
+        return InputRule(long_side=long_side, multiple=14, normalisation="unit", resample="pil-lanczos")
+    return InputRule(
+        long_side=None, multiple=14, normalisation="unit", sizing="pi3", resample="pil-lanczos",
+        pixel_limit=pixel_limit,
+    )  # fmt: skip
 
 
 class Pi3Adapter(NetworkAdapter):
@@ -130,25 +154,28 @@ class Pi3Adapter(NetworkAdapter):
         weights: str | Path | None = None,
         device: str | torch.device = "cpu",
         random_init: bool = False,
-        long_side: int = 504,
+        pixel_limit: int = PI3_PIXEL_LIMIT,
+        long_side: int | None = None,
+        checkpointing: bool = True,
         seed: int = 0,
     ) -> None:
         if variant not in PI3_VARIANTS:
             raise ConfigError(f"unknown π3 variant {variant!r}; choose one of {list(PI3_VARIANTS)}")
         self.name = variant
-        self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="unit")
+        self.input_rule = pi3_input_rule(pixel_limit, long_side)
         self._setup_network(
             lambda: build_pi3_network(variant), weights=weights, device=device, random_init=random_init, seed=seed,
             where=f"a local copy of {_HUB_IDS[variant]}: model.safetensors",
         )
+        if checkpointing:
+            net = self._net
+            heads = (net.point_decoder, net.conf_decoder, net.camera_decoder)
+            checkpoint_in_train_mode([*net.decoder, *(b for d in heads for b in d.blocks)])
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load; for Pi3X the multimodal-branch keys are dropped by name."""
-        ckpt = read_checkpoint(path)
-        load_state_dict_strict(
-            self._net, ckpt.state_dict, model_name=self.name, source=ckpt.path,
-            ignore_unexpected=PI3X_UNBUILT_KEYS if self.name == "pi3x" else None,
-        )
+        ckpt = read_checkpoint(path, device=self.device)
+        self._load_checkpoint(ckpt, ignore_unexpected=PI3X_UNBUILT_KEYS if self.name == "pi3x" else None)
 
     def forward(self, inputs: ModelInput) -> VFMOutput:
         if self.device.type == "meta":

@@ -5,9 +5,12 @@ Images enter as uint8 RGB ``(H, W, 3)`` numpy arrays or tensors (what
 channel-first, float or 16-bit images) is refused with :class:`BadInputError`: a silent
 conversion would hide a loader bug, and the caller knows best how to drop alpha or expand gray.
 
-Resize: :func:`selfgeom.datasets.sampling.resize_for_model`, i.e. DA3's ``upper_bound_resize``
-(long side to ``rule.long_side``, each side to the nearest multiple of ``rule.multiple``). All
-views of one call must map to the same model size; DA3's own processor would centre-crop
+Resize (:class:`~selfgeom.models.base.InputRule`): each model's official loader's size
+arithmetic (:func:`model_input_hw`) and resampling (DA3's two cv2 steps,
+:func:`selfgeom.datasets.sampling.resize_for_model`; one PIL bicubic resize for VGGT, one PIL
+LANCZOS resize for π3). Only resizes: every pipeline stage maps original pixels to model pixels by
+a per-axis scale, so a loader's crop or pad (VGGT's crop mode on portrait images) is not copied.
+All views of one call must map to the same model size; DA3's own processor would centre-crop
 mismatched views silently, which changes their intrinsics, so it is an error here.
 
 Pixel convention: ``*_px`` coordinates are centre-origin (the centre of the top-left pixel is
@@ -18,6 +21,7 @@ Pixel convention: ``*_px`` coordinates are centre-origin (the centre of the top-
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,7 +36,9 @@ __all__ = [
     "IMAGENET_STD",
     "MAX_ASPECT_DISTORTION",
     "check_rgb_uint8",
+    "model_input_hw",
     "preprocess_images",
+    "resize_image",
     "validate_model_input",
 ]
 
@@ -69,6 +75,49 @@ def check_rgb_uint8(image: object, index: int = 0) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+def model_input_hw(height: int, width: int, rule: InputRule) -> tuple[int, int]:
+    """The model input ``(h, w)`` of a ``height x width`` image under ``rule`` (its ``sizing``).
+
+    Examples (multiple 14): DA3 504: 640x480 -> 504x378; VGGT 518: 640x480 -> 518x392, 480x640 ->
+    392x518; π3 255,000 px: 640x480 -> 574x434, 1920x1080 -> 672x378 (w x h).
+    """
+    m = rule.multiple
+    if rule.sizing == "da3":
+        assert rule.long_side is not None
+        w2, h2 = model_input_size(width, height, process_res=rule.long_side, patch_size=m)
+        return h2, w2
+    if rule.sizing == "vggt":
+        assert rule.long_side is not None
+        long, short = max(width, height), min(width, height)
+        other = max(m, round(short * (rule.long_side / long) / m) * m)
+        return (other, rule.long_side) if width >= height else (rule.long_side, other)
+    assert rule.pixel_limit is not None
+    limit = rule.pixel_limit
+    scale = math.sqrt(limit / (width * height))
+    w_t, h_t = width * scale, height * scale
+    k, n = round(w_t / m), round(h_t / m)
+    while (k * m) * (n * m) > limit:
+        if k / n > w_t / h_t:
+            k -= 1
+        else:
+            n -= 1
+    return max(1, n) * m, max(1, k) * m
+
+
+def resize_image(image: np.ndarray, hw: tuple[int, int], rule: InputRule) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 resized to ``hw`` with the rule's resampling."""
+    if rule.resample == "cv2-da3":
+        assert rule.long_side is not None and rule.sizing == "da3"
+        return resize_for_model(image, process_res=rule.long_side, patch_size=rule.multiple)
+    from PIL import Image
+
+    method = Image.Resampling.BICUBIC if rule.resample == "pil-bicubic" else Image.Resampling.LANCZOS
+    h, w = hw
+    if tuple(image.shape[:2]) == (h, w):
+        return image
+    return np.asarray(Image.fromarray(image).resize((w, h), method))
+
+
 def preprocess_images(
     images: Sequence[np.ndarray | torch.Tensor], rule: InputRule, *, scene: str | None = None
 ) -> ModelInput:
@@ -79,7 +128,7 @@ def preprocess_images(
     original_hw = tuple((int(a.shape[0]), int(a.shape[1])) for a in arrays)
     sizes = []
     for i, (h, w) in enumerate(original_hw):
-        w2, h2 = model_input_size(w, h, process_res=rule.long_side, patch_size=rule.multiple)
+        h2, w2 = model_input_hw(h, w, rule)
         sx, sy = w2 / w, h2 / h
         if max(sx, sy) / min(sx, sy) > MAX_ASPECT_DISTORTION:
             raise BadInputError(
@@ -94,7 +143,7 @@ def preprocess_images(
             f"views map to different model input sizes ({listing})", scene=scene,
             fix="give all views of a scene the same size (crop or resize them, and their intrinsics, first)",
         )
-    resized = [resize_for_model(a, process_res=rule.long_side, patch_size=rule.multiple) for a in arrays]
+    resized = [resize_image(a, sizes[0], rule) for a in arrays]
     x = torch.from_numpy(np.stack(resized)).permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
     if rule.normalisation == "imagenet":
         mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)

@@ -26,9 +26,10 @@ _DA3 = ("da3-small", "da3-base", "da3-large", "da3-giant")
 _MODELS = (DEFAULT_MODEL, *_DA3, "vggt", "pi3", "pi3x")
 
 
-_CODE_VERSIONS = {DEFAULT_MODEL: "3"}
+_CODE_VERSIONS = {DEFAULT_MODEL: "3", "vggt": "2", "pi3": "2", "pi3x": "2", **{m: "2" for m in _DA3}}
 """Bumped when a model's forward gives other outputs for the same weights (sg-tiny 2: symmetric
-pair fits in its camera solver; 3: the local match refinement); models not listed are at "1"."""
+pair fits in its camera solver; 3: the local match refinement; VGGT, π3, DA3 2: the official
+loaders' resizing, DA3's official reference view, view 0 at the identity); others are at "1"."""
 
 
 def list_models() -> tuple[str, ...]:
@@ -58,12 +59,35 @@ def _sg_tiny(
     return SGTinyAdapter(weights=weights, device=device, random_init=random_init, **options)
 
 
+def _adapter_class(name: str) -> type[VFMAdapter]:
+    if name == DEFAULT_MODEL:
+        from selfgeom.models.sg_tiny.adapter import SGTinyAdapter
+
+        return SGTinyAdapter
+    if name in _DA3:
+        from selfgeom.models.da3 import DA3Adapter
+
+        return DA3Adapter
+    if name == "vggt":
+        from selfgeom.models.vggt import VGGTAdapter
+
+        return VGGTAdapter
+    if name in ("pi3", "pi3x"):
+        from selfgeom.models.pi3 import Pi3Adapter
+
+        return Pi3Adapter
+    close = difflib.get_close_matches(name, _MODELS, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ConfigError(f"unknown model {name!r}{hint}; known models: {', '.join(_MODELS)}")
+
+
 def get_adapter(
     name: str = DEFAULT_MODEL,
     *,
     weights: str | Path | None = None,
     device: str | torch.device = "cpu",
     random_init: bool = False,
+    precision: str = "auto",
     **options: Any,
 ) -> VFMAdapter:
     """The adapter ``name`` with its weights loaded strictly from the local path ``weights``.
@@ -71,29 +95,30 @@ def get_adapter(
     Args:
         weights: local weights file or directory; ``None`` means the shipped weights for sg-tiny
             and is an error for the external models unless ``random_init``.
-        device: where the module lives; ``"meta"`` (external models) builds an empty model whose
-            parameters can be counted, e.g. for LoRA sizes, without memory.
+        device: where the module lives (``"auto"``: CUDA when available); ``"meta"`` (external
+            models) builds an empty model whose parameters can be counted, e.g. for LoRA sizes,
+            without memory.
         random_init: a randomly initialised model (tests, parameter counts).
-        options: adapter-specific keywords, e.g. ``long_side`` for DA3, VGGT and π3.
+        precision: ``"auto"`` (the official inference precision: bf16 autocast on CUDA for VGGT, π3
+            and DA3, else fp32), ``"fp32"`` or ``"bf16"`` (:mod:`selfgeom.models.runtime`).
+        options: adapter-specific keywords, e.g. ``long_side`` for DA3, VGGT and π3 (an unknown
+            one is an error that lists the adapter's options).
 
     Raises:
-        ConfigError: unknown name, or a missing model package (the message gives the install command).
+        ConfigError: unknown name or option, or a missing model package (the message gives the
+            install command).
     """
-    dev = torch.device(device)
+    from selfgeom.models.runtime import autocast_dtype, check_adapter_options, resolve_device
+
+    dev = torch.device("meta") if str(device) == "meta" else resolve_device(device)
+    cls = _adapter_class(name)
+    check_adapter_options(name, cls.__init__, options)
+    adapter: VFMAdapter
     if name == DEFAULT_MODEL:
-        return _sg_tiny(weights, dev, random_init, options)
-    if name in _DA3:
-        from selfgeom.models.da3 import DA3Adapter
-
-        return DA3Adapter(name, weights=weights, device=dev, random_init=random_init, **options)
-    if name == "vggt":
-        from selfgeom.models.vggt import VGGTAdapter
-
-        return VGGTAdapter(weights=weights, device=dev, random_init=random_init, **options)
-    if name in ("pi3", "pi3x"):
-        from selfgeom.models.pi3 import Pi3Adapter
-
-        return Pi3Adapter(name, weights=weights, device=dev, random_init=random_init, **options)
-    close = difflib.get_close_matches(name, _MODELS, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise ConfigError(f"unknown model {name!r}{hint}; known models: {', '.join(_MODELS)}")
+        adapter = _sg_tiny(weights, dev, random_init, options)
+    elif name == "vggt":
+        adapter = cls(weights=weights, device=dev, random_init=random_init, **options)
+    else:
+        adapter = cls(name, weights=weights, device=dev, random_init=random_init, **options)  # type: ignore[call-arg]
+    adapter.autocast_dtype = None if dev.type == "meta" else autocast_dtype(name, precision, dev)
+    return adapter

@@ -4,17 +4,27 @@ VGGT is git-only; it is imported lazily and a missing package raises :class:`Con
 :data:`VGGT_INSTALL`. ``--no-deps`` is deliberate: the package pins ``numpy<2`` while the model
 code needs only torch, einops, huggingface_hub and safetensors.
 
-Conventions: input RGB in [0, 1] (VGGT applies ImageNet normalisation inside its aggregator),
-long side 518 (native) rounded to multiples of 14. ``pose_enc`` = ``(t, quat_xyzw, fov_h,
+Conventions: input RGB in [0, 1] (VGGT applies ImageNet normalisation inside its aggregator).
+Preprocessing follows the official ``load_and_preprocess_images`` (``vggt/utils/load_fn.py``): one
+PIL bicubic resize, the long side to 518 (``long_side``, a multiple of 14), the other side to
+``round(side * 518 / long / 14) * 14`` (640x480 -> 518x392). Its default crop mode sets the
+*width* to 518 and centre-crops a portrait image's height to 518 (480x640 -> 518x518); selfgeom
+never crops (its stages map original to model pixels by a scale), so a portrait image is resized
+with the long side at 518 (480x640 -> 392x518, the crop mode's size turned by 90 degrees and
+the pad mode's size without its padding). ``pose_enc`` = ``(t, quat_xyzw, fov_h,
 fov_w)`` of ``cam_from_world`` (OpenCV), decoded by
 :func:`selfgeom.geometry.conventions.vggt_pose_encoding_to_cam_from_world`; the principal point
 is always ``(w/2, h/2)`` in the centre-origin pixel convention (the centre of the top-left pixel
-is (0, 0)). View 0 is the world frame and has its own camera/register tokens, so the reference
-view must come first. Depth is exp-activated z-depth, ``depth_conf`` is ``1 + exp(·)``.
+is (0, 0)). View 0 is VGGT's world frame and has its own camera/register tokens, so the
+reference view must come first; its predicted pose is close to, not exactly, the identity, so
+the cameras are re-expressed in camera 0's frame (``cam_from_world[0] = I`` exactly, relative
+poses unchanged). Depth is exp-activated z-depth, ``depth_conf`` is ``1 + exp(·)``.
 
 The point and track heads are not built (TTA needs camera and depth); their checkpoint keys
 are dropped by name when loading, everything else loads strictly. In train mode VGGT wraps its
-aggregator blocks in activation checkpointing.
+aggregator blocks in activation checkpointing (non-reentrant): the TTA loop keeps train mode
+through the backward. The official demo runs under bf16 autocast on CUDA (``precision="auto"``
+of :func:`selfgeom.models.registry.get_adapter`).
 """
 
 from __future__ import annotations
@@ -30,12 +40,9 @@ import torch
 from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
-from selfgeom.geometry.conventions import vggt_pose_encoding_to_cam_from_world
+from selfgeom.geometry.conventions import in_first_camera_frame, vggt_pose_encoding_to_cam_from_world
 from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
-from selfgeom.models.loading import (
-    load_state_dict_strict,
-    read_checkpoint,
-)
+from selfgeom.models.loading import read_checkpoint
 from selfgeom.models.preprocess import validate_model_input
 
 __all__ = [
@@ -44,6 +51,7 @@ __all__ = [
     "VGGT_UNBUILT_KEYS",
     "VGGTAdapter",
     "build_vggt_network",
+    "vggt_input_rule",
     "vggt_predictions_to_output",
 ]
 
@@ -97,7 +105,15 @@ def vggt_predictions_to_output(predictions: Mapping[str, torch.Tensor], input_hw
             f"{tuple(conf.shape)}; expected (1,N,9), (1,N,{h},{w},1), (1,N,{h},{w})"
         )
     cam_from_world, K = vggt_pose_encoding_to_cam_from_world(pose_enc[0], (h, w))
-    return VFMOutput(cam_from_world=cam_from_world, K=K, depth=depth[0, ..., 0], depth_conf=conf[0])
+    return VFMOutput(
+        cam_from_world=in_first_camera_frame(cam_from_world), K=K, depth=depth[0, ..., 0],
+        depth_conf=conf[0],
+    )
+
+
+def vggt_input_rule(long_side: int = 518) -> InputRule:
+    """The official loader's resizing (module docstring): long side ``long_side``, PIL bicubic."""
+    return InputRule(long_side=long_side, multiple=14, normalisation="unit", sizing="vggt", resample="pil-bicubic")
 
 
 class VGGTAdapter(NetworkAdapter):
@@ -116,7 +132,7 @@ class VGGTAdapter(NetworkAdapter):
         long_side: int = 518,
         seed: int = 0,
     ) -> None:
-        self.input_rule = InputRule(long_side=long_side, multiple=14, normalisation="unit")
+        self.input_rule = vggt_input_rule(long_side)
         self._setup_network(
             build_vggt_network, weights=weights, device=device, random_init=random_init, seed=seed,
             where="a local copy of facebook/VGGT-1B: model.safetensors, or model.pt",
@@ -124,10 +140,8 @@ class VGGTAdapter(NetworkAdapter):
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load; the point/track head keys of the full checkpoint are dropped by name."""
-        ckpt = read_checkpoint(path)
-        load_state_dict_strict(
-            self._net, ckpt.state_dict, model_name=self.name, source=ckpt.path, ignore_unexpected=VGGT_UNBUILT_KEYS
-        )
+        ckpt = read_checkpoint(path, device=self.device)
+        self._load_checkpoint(ckpt, ignore_unexpected=VGGT_UNBUILT_KEYS)
 
     def forward(self, inputs: ModelInput) -> VFMOutput:
         if self.device.type == "meta":

@@ -1,8 +1,11 @@
 """``RunConfig``: one batch run — which scenes, which stages, every stage's config, how to execute.
 
-``model`` / ``weights`` set the network of both ``baseline`` and ``adapt`` (they must agree: the
-adapted model is a LoRA on the baseline's); use :meth:`RunConfig.stage_config` for the config a
-stage actually runs with.
+``model`` / ``weights`` / ``model_options`` set the network of both ``baseline`` and ``adapt`` (they
+must agree: the adapted model is a LoRA on the baseline's; ``predict`` uses adapt's); ``device``
+and ``precision`` apply to every stage that runs a model (``match`` takes the device only); use
+:meth:`RunConfig.stage_config` for the config a stage actually runs with. Stage keys hold the
+device *type* and the resolved precision (:mod:`selfgeom.models.runtime`), so ``--device auto``
+and ``--device cpu`` share artifacts on a machine without a GPU.
 
 The nested stage configs are the stage functions' own config types, so a run's keys are exactly
 those of calling the stages by hand. Execution fields (engine, Dask, retries, threads) do not
@@ -29,6 +32,7 @@ from typing import Any, ClassVar, Literal, get_args
 from selfgeom.datasets.registry import MANIFEST_FILE, DatasetConfig, list_scenes
 from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.matching.base import MatcherConfig
+from selfgeom.models.runtime import Precision, canonical_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.stages import STAGE_ORDER
 from selfgeom.schemas.config import StageConfig
@@ -97,6 +101,27 @@ class RunConfig(StageConfig):
     )
     weights: str | None = dataclasses.field(
         default=None, metadata={"help": "weights of baseline and adapt (None: each stage's own setting)"}
+    )
+    device: str | None = dataclasses.field(
+        default=None,
+        metadata={
+            "help": "torch device of every stage that runs a model (baseline, match, adapt, predict): auto (CUDA "
+            "when available), cpu, cuda, cuda:N; None: each stage's own setting (auto)"
+        },
+    )
+    precision: Precision | None = dataclasses.field(
+        default=None,
+        metadata={
+            "help": "autocast of baseline, adapt and predict: auto (bf16 on CUDA for VGGT, π3, DA3 as their "
+            "official code; fp32 on the CPU), fp32 or bf16; None: each stage's own setting"
+        },
+    )
+    model_options: tuple[str, ...] | None = dataclasses.field(
+        default=None,
+        metadata={
+            "help": "adapter options KEY=VALUE of baseline and adapt (predict uses adapt's), e.g. long_side=252; "
+            "None: each stage's own setting"
+        },
     )
     objective: str | None = dataclasses.field(
         default=None,
@@ -178,6 +203,13 @@ class RunConfig(StageConfig):
                 f"RunConfig: baseline runs {base[0]!r} (weights {base[1]!r}) but adapt runs {adapt[0]!r} "
                 f"(weights {adapt[1]!r}); set --model / --weights for both"
             )
+        if self.model_options is None and canonical_model_options(self.baseline.model_options) != (
+            canonical_model_options(self.adapt.model_options)
+        ):
+            raise ConfigError(
+                f"RunConfig: baseline.model_options {list(self.baseline.model_options)} differ from "
+                f"adapt.model_options {list(self.adapt.model_options)}; set --model-options for both"
+            )
 
     def scene_gpus(self) -> int:
         """GPU resources a scene task asks Dask for."""
@@ -193,16 +225,20 @@ class RunConfig(StageConfig):
         from selfgeom.pipeline.stages import get_spec
 
         config: StageConfig = getattr(self, get_spec(stage).config_field)
+        changes: dict[str, Any] = {}
+        if stage in ("baseline", "adapt", "predict"):
+            changes.update({k: v for k, v in (("device", self.device), ("precision", self.precision)) if v is not None})
+        if stage == "match" and self.device is not None:
+            changes["device"] = resolve_device(self.device).type if self.device != "auto" else "auto"
         if stage in ("baseline", "adapt"):
-            changes: dict[str, Any] = {
-                k: v for k, v in (("model", self.model), ("weights", self.weights)) if v is not None
-            }
+            network = (("model", self.model), ("weights", self.weights), ("model_options", self.model_options))
+            changes.update({k: v for k, v in network if v is not None})
             if stage == "adapt" and self.objective in ("free-geometry", "tco"):
                 changes["tta"] = TTAConfig.preset(self.objective).to_dict()
             elif stage == "adapt" and self.objective == "self-geometry":
                 changes["tta"] = {"objective": "self-geometry"}
-            if changes:
-                config = config.replace(**changes)
+        if changes:
+            config = config.replace(**changes)
         return config
 
 

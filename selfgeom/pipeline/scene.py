@@ -1,7 +1,8 @@
 """The plain scene runner: a scene's stages in dependency order, with a per-scene run record.
 
 :func:`run_scene` calls each planned stage (the store skips it when its key is current) and
-records what happened in ``<root>/<scene>/_logs/run.json``: per stage ``done`` (computed),
+records what happened in ``<root>/<scene>/_logs/run.json``: per stage its seconds, peak memory
+(``memory``: RSS and, with CUDA, the allocator's peak) and ``done`` (computed),
 ``skipped`` (current), ``failed`` (error type, message, fix), ``blocked`` (an upstream failed) or
 ``running`` (written before the call, so a killed run shows where it stopped). A failed stage
 blocks only the stages that read it; published outputs of earlier stages are never touched.
@@ -100,6 +101,8 @@ class StageRecord:
     fix: str | None = None
     blocked_by: tuple[str, ...] = ()
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    memory: dict[str, float | str] = dataclasses.field(default_factory=dict)
+    """Peak RSS (and CUDA allocation) of the stage call (:func:`selfgeom.pipeline.memory.peak_memory`)."""
     pid: int = dataclasses.field(default_factory=os.getpid)
     host: str = dataclasses.field(default_factory=socket.gethostname)
 
@@ -262,8 +265,12 @@ class SceneRun:
             key=result.key,
             attempts=attempts,
             timings={k: float(v) for k, v in result.timings.items()},
+            memory=dict(result.memory),
         )
-        logger.info("scene=%s stage=%s state=%s seconds=%.2f", self.scene, spec.name, state, seconds)
+        logger.info(
+            "scene=%s stage=%s state=%s seconds=%.2f peak_rss_mb=%s", self.scene, spec.name, state, seconds,
+            result.memory.get("peak_rss_mb"),
+        )  # fmt: skip
         self._emit(spec, rec)
 
     def fail(self, spec: StageSpec, exc: BaseException, seconds: float, attempts: int = 1) -> None:

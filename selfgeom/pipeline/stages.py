@@ -18,6 +18,7 @@ from typing import Any
 
 from selfgeom.errors import ConfigError
 from selfgeom.pipeline.layout import STAGES, RunLayout, StageName, check_stage
+from selfgeom.pipeline.memory import peak_memory
 from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
@@ -176,9 +177,9 @@ def narrow_config(spec: StageSpec, config: StageConfig, usable: Collection[str])
 def call_stage(
     spec: StageSpec, config: StageConfig, layout: RunLayout, scene: str, manifest: SceneManifest | None
 ) -> StageResult:
-    """Run one stage (it skips itself when its key is current)."""
-    if spec.takes_manifest:
-        if manifest is None:
-            raise ConfigError(f"stage {spec.name!r} needs the scene manifest")
-        return spec.run(config, layout, manifest)
-    return spec.run(config, layout, scene)
+    """Run one stage (it skips itself when its key is current); the result carries its peak memory."""
+    if spec.takes_manifest and manifest is None:
+        raise ConfigError(f"stage {spec.name!r} needs the scene manifest")
+    with peak_memory() as memory:
+        result = spec.run(config, layout, manifest) if spec.takes_manifest else spec.run(config, layout, scene)
+    return dataclasses.replace(result, memory=dict(memory))

@@ -387,6 +387,8 @@ class StageResult:
     path: Path
     skipped: bool
     timings: dict[str, float]
+    memory: dict[str, float | str] = dataclasses.field(default_factory=dict)
+    """Peak memory of the call that returned it (:func:`selfgeom.pipeline.memory.peak_memory`)."""
 
 
 def _prepare(

@@ -4,7 +4,8 @@ Inputs: the ingested images, the baseline predictions, the filter stage's matche
 the usable pairs, moved to model-input px with ``u' = (u + 0.5) s - 0.5``, with the filter's
 ``keep``) and the ``select_views`` target. Output (``<scene>/adapt/``): ``lora/`` (peft format,
 the best state), ``history.parquet`` (one row per iteration, :data:`HISTORY_SCHEMA`) and
-``result.json`` (best iteration, stop reason, guard split, timings, target, model, LoRA targets).
+``result.json`` (best iteration, stop reason, guard split, timings, target, model, its options,
+LoRA targets).
 
 Resumable: the stage works in ``.adapt.partial`` (:func:`~selfgeom.pipeline.store.open_resumable`)
 and the loop checkpoints there every ``tta.checkpoint_every`` iterations
@@ -32,6 +33,13 @@ from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import SchemaError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
 from selfgeom.models.registry import model_code_version
+from selfgeom.models.runtime import (
+    Precision,
+    canonical_model_options,
+    keyed_config,
+    parse_model_options,
+    resolve_device,
+)
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.lock import SceneLock, scene_lock
 from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable, upstream_key
@@ -95,8 +103,19 @@ class AdaptConfig(StageConfig):
     weights: str | None = dataclasses.field(
         default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
     )
-    device: str = dataclasses.field(default="cpu", metadata={"help": "torch device"})
+    device: str = dataclasses.field(
+        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
+    )
+    precision: Precision = dataclasses.field(
+        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
+    )
+    model_options: tuple[str, ...] = dataclasses.field(
+        default=(), metadata={"help": "adapter options KEY=VALUE, e.g. long_side=252 (the baseline's)"}
+    )
     tta: TTAConfig = dataclasses.field(default_factory=TTAConfig)
+
+    def validate(self) -> None:
+        parse_model_options(self.model_options)
 
 
 def weights_path(model: str, weights: str | None) -> Path | None:
@@ -144,7 +163,6 @@ def load_scene_inputs(
 ) -> tuple[ModelInput, torch.Tensor, tuple[str, ...]]:
     """The ingested views preprocessed for ``adapter``, their RGB ``(N, 3, h, w)`` in [0, 1] at the
     model's resolution, and the view names."""
-    from selfgeom.models.base import InputRule
     from selfgeom.models.preprocess import preprocess_images
 
     manifest = read_manifest(layout, scene)
@@ -154,9 +172,7 @@ def load_scene_inputs(
     unit = (
         inputs
         if rule.normalisation == "unit"
-        else preprocess_images(
-            images, InputRule(long_side=rule.long_side, multiple=rule.multiple, normalisation="unit")
-        )
+        else preprocess_images(images, dataclasses.replace(rule, normalisation="unit"))
     )
     return inputs, unit.images[0].clamp(0.0, 1.0), tuple(manifest.view_names)
 
@@ -206,6 +222,8 @@ class AdaptRecord:
     lora_targets: list[str]
     timings: dict[str, float]
     iterations: int
+    model_options: list[str] = dataclasses.field(default_factory=list)
+    """The adapter options the LoRA was trained with (:func:`~selfgeom.models.runtime.canonical_model_options`)."""
 
 
 def read_adapt_result(layout: RunLayout, scene: str) -> AdaptRecord:
@@ -225,7 +243,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
             return run_adapt(config, layout, scene, lock=held)
     weights = weights_path(config.model, config.weights)
     key = make_stage_key(
-        "adapt", f"{CODE_VERSION}+{model_code_version(config.model)}", config,
+        "adapt", f"{CODE_VERSION}+{model_code_version(config.model)}", keyed_config(config, config.model),
         upstream_keys=[upstream_key(layout, scene, s) for s in ("ingest", "baseline", "filter", "select_views")],
         raw_inputs=[] if weights is None else [weights],
     )  # fmt: skip
@@ -236,14 +254,16 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
     from selfgeom.models.lora import save_lora
     from selfgeom.models.registry import get_adapter
 
-    adapter = get_adapter(config.model, weights=weights, device=config.device)
+    device = resolve_device(config.device)
+    adapter = get_adapter(
+        config.model, weights=weights, device=device, precision=config.precision,
+        **parse_model_options(config.model_options),
+    )  # fmt: skip
     inputs, images, names = load_scene_inputs(layout, scene, adapter)
-    baseline = baseline_output(read_predictions(layout, scene, "baseline"), config.device)
+    baseline = baseline_output(read_predictions(layout, scene, "baseline"), device)
     pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
     target = read_selected_views(layout, scene).target
-    tta_scene = TTAScene(
-        scene=scene, view_names=names, pairs=tuple(pairs), images=images.to(config.device), target=target
-    )
+    tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images.to(device), target=target)
     ckpt = FileCheckpoint(work.dir)
     result: TTAResult = run_tta(adapter, inputs, tta_scene, config.tta, baseline=baseline, checkpoint=ckpt)
     save_lora(adapter.module, layout.lora_dir(scene, within=work.dir))
@@ -254,6 +274,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         stop_reason=result.stop_reason, train_pairs=[list(p) for p in result.train_pairs],
         holdout_pairs=[list(p) for p in result.holdout_pairs], guard_note=result.guard_note,
         lora_targets=list(result.lora_targets), timings=result.timings, iterations=len(result.history),
+        model_options=canonical_model_options(config.model_options),
     )  # fmt: skip
     payload = {"result_version": _RESULT_VERSION, "stage_key": key.digest, **dataclasses.asdict(record)}
     atomic_write_bytes(

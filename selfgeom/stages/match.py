@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 
 from selfgeom.matching import create_matcher
-from selfgeom.matching.base import MatcherConfig, SceneMatches
+from selfgeom.matching.base import MatcherConfig, SceneMatches, resolve_device
 from selfgeom.matching.storage import read_scene_matches, write_scene_matches
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
@@ -29,8 +29,10 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
     manifest = read_manifest(layout, scene)
     matcher = create_matcher(config)
     weight_ids = getattr(matcher, "weight_ids", None)
+    # the device type, not its name: "auto" on a CPU-only machine keys like "cpu"
+    matcher_key = {**config.to_dict(), "device": resolve_device(config.device).type}
     key = make_stage_key(
-        "match", CODE_VERSION, {"matcher": config.to_dict(), "weights": weight_ids},
+        "match", CODE_VERSION, {"matcher": matcher_key, "weights": weight_ids},
         upstream_keys=[upstream_key(layout, scene, "ingest")],
     )
 

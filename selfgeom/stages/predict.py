@@ -1,6 +1,6 @@
 """Predict stage: the adapted model's predictions for every view, or the baseline's if the guard rejects.
 
-The model and weights are the adapt stage's (its ``result.json``); its best LoRA is loaded from
+The model, weights and adapter options are the adapt stage's (its ``result.json``); its best LoRA is loaded from
 ``adapt/lora`` and :func:`selfgeom.tta.loop.predict_all_views` runs all views (chunks of
 ``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
 compares baseline and adapted predictions on the adapt stage's held-out pairs (all their matches
@@ -23,6 +23,7 @@ from typing import Any
 
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
+from selfgeom.models.runtime import Precision, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.schemas.artifacts import PREDICTIONS, atomic_write_bytes, create_view_arrays, write_view
@@ -51,7 +52,12 @@ class PredictConfig(StageConfig):
     guard: bool = dataclasses.field(
         default=True, metadata={"help": "keep the baseline if held-out residuals get worse"}
     )
-    device: str = dataclasses.field(default="cpu", metadata={"help": "torch device"})
+    device: str = dataclasses.field(
+        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
+    )
+    precision: Precision = dataclasses.field(
+        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
+    )
 
     def validate(self) -> None:
         if self.chunk_size < 2:
@@ -71,19 +77,21 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     from selfgeom.models.lora import load_lora
     from selfgeom.models.registry import get_adapter
 
-    key = make_stage_key(
-        "predict", CODE_VERSION, config,
-        upstream_keys=[upstream_key(layout, scene, s) for s in ("adapt", "baseline", "filter")],
-    )  # fmt: skip
+    upstream = [upstream_key(layout, scene, s) for s in ("adapt", "baseline", "filter")]
+    record = read_adapt_result(layout, scene)
+    key = make_stage_key("predict", CODE_VERSION, keyed_config(config, record.model), upstream_keys=upstream)
 
     def write(out: Path) -> dict[str, float]:
-        record = read_adapt_result(layout, scene)
-        adapter = get_adapter(record.model, weights=record.weights, device=config.device)
+        device = resolve_device(config.device)
+        adapter = get_adapter(
+            record.model, weights=record.weights, device=device, precision=config.precision,
+            **parse_model_options(record.model_options),
+        )  # fmt: skip
         load_lora(adapter.module, layout.lora_dir(scene))
         inputs, _, names = load_scene_inputs(layout, scene, adapter)
         adapted = predict_all_views(adapter, inputs, chunk_size=config.chunk_size)
         base_pred = read_predictions(layout, scene, "baseline")
-        baseline = baseline_output(base_pred, config.device)
+        baseline = baseline_output(base_pred, device)
         hold_ids = {tuple(p) for p in record.holdout_pairs}
         pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
         holdout = [p for p in pairs if (p.i, p.j) in hold_ids]

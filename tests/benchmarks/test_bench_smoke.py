@@ -6,6 +6,8 @@ checks are on what each function must return, not on quality figures.
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import math
 import sys
 from pathlib import Path
@@ -157,11 +159,19 @@ def test_pipeline_rerun_is_cached(pipeline: dict[str, Any]) -> None:
     assert pipeline["adapt_iterations"] == 1
 
 
-def test_gpu_script_fails_fast_without_cuda() -> None:
+def test_gpu_script_writes_that_it_did_not_run_without_cuda(tmp_path: Path) -> None:
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present")
-    with pytest.raises(SystemExit, match="no CUDA device"):
-        bench_gpu_adapt.main(["--models", "da3-small"])
+    out = tmp_path / "gpu.json"
+    assert bench_gpu_adapt.main(["--models", "da3-small", "vggt", "pi3", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["ran"] is False and "no CUDA device" in d["reason"]
+    assert set(d["paper"]) == {"vggt", "pi3", "da3-giant", "da3-large", "da3-base", "da3-small"}
+    assert d["paper"]["da3-giant"]["total_min"] == 1.65
+    for model, pkg in (("vggt", "vggt"), ("pi3", "pi3")):
+        if importlib.util.find_spec(pkg) is None:
+            assert model in d["models_skipped"]
+    assert "Not run: no CUDA device" in "\n".join(make_results.gpu_section(d))
 
 
 def test_make_results_renders_every_section(

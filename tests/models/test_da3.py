@@ -13,6 +13,7 @@ from safetensors.torch import load_file, save_file, save_model
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import camera_centers, invert_pose, relative_pose
+from selfgeom.geometry.conventions import da3_extrinsics_to_cam_from_world, in_first_camera_frame
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.base import ModelInput
 from selfgeom.models.da3 import (
@@ -58,7 +59,8 @@ def test_forward_shapes_and_conventions(
 ) -> None:
     h, w = inputs.input_hw
     assert (h, w) == (112, 140)
-    assert adapter.reference_view_is_first and adapter.name == "da3-small"
+    assert adapter.name == "da3-small" and adapter.ref_view_strategy == "saddle_balanced"  # the official default
+    assert not adapter.reference_view_is_first
     T, K, depth, conf = (base_output[k] for k in ("cam_from_world", "K", "depth", "depth_conf"))
     assert T.shape == (N_VIEWS, 4, 4) and K.shape == (N_VIEWS, 3, 3)
     assert depth.shape == (N_VIEWS, h, w) and conf.shape == (N_VIEWS, h, w)
@@ -68,11 +70,30 @@ def test_forward_shapes_and_conventions(
     assert torch.equal(K[:, 0, 2], torch.full((N_VIEWS,), w / 2))
     assert torch.equal(K[:, 1, 2], torch.full((N_VIEWS,), h / 2))
     assert bool((depth > 0).all()) and bool((conf >= 1).all())
-    # the adapter's output is DA3's own prediction, w2c extrinsics used as cam_from_world
+    # the adapter's output is DA3's own prediction (official reference-view strategy), w2c
+    # extrinsics used as cam_from_world, re-expressed in camera 0's frame
     with torch.no_grad():
-        raw = adapter.module(inputs.images, None, None, export_feat_layers=[], ref_view_strategy="first")
-    assert torch.equal(T[:, :3], raw["extrinsics"][0])
+        raw = adapter.module(inputs.images, None, None, export_feat_layers=[], ref_view_strategy="saddle_balanced")
+    assert torch.equal(T[0], torch.eye(4))
+    assert torch.equal(T, in_first_camera_frame(da3_extrinsics_to_cam_from_world(raw["extrinsics"][0])))
     assert torch.equal(depth, raw["depth"][0]) and torch.equal(K, raw["intrinsics"][0])
+
+
+def test_reference_view_strategy_reaches_the_network(inputs: ModelInput) -> None:
+    first = DA3Adapter("da3-small", random_init=True, long_side=LONG_SIDE, seed=0, ref_view_strategy="first")
+    assert first.reference_view_is_first
+    seen: list[str] = []
+    hook = first.module.register_forward_pre_hook(
+        lambda _m, _a, kw: seen.append(kw["ref_view_strategy"]), with_kwargs=True
+    )
+    with torch.no_grad():
+        out = first(inputs)
+        raw = first.module(inputs.images, None, None, export_feat_layers=[], ref_view_strategy="first")
+    hook.remove()
+    assert seen[0] == "first"
+    assert torch.equal(out.depth, raw["depth"][0])
+    with pytest.raises(ConfigError, match="ref_view_strategy"):
+        DA3Adapter("da3-small", device="meta", ref_view_strategy="last")
 
 
 def test_forward_is_deterministic(
@@ -157,9 +178,17 @@ def _save_da3_dir(adapter: DA3Adapter, d: Path, model_name: str) -> Path:
     return d
 
 
-def test_strict_loading_round_trip(adapter: DA3Adapter, tmp_path: Path) -> None:
+def test_strict_loading_round_trip(adapter: DA3Adapter, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import selfgeom.models.loading as loading
+
     d = _save_da3_dir(adapter, tmp_path / "w", "da3-small")
+    built_on = []
+    real = loading.build_network
+    monkeypatch.setattr(loading, "build_network", lambda b, *, device, seed: built_on.append(device) or real(
+        b, device=device, seed=seed))  # fmt: skip
     other = DA3Adapter("da3-small", weights=d, long_side=LONG_SIDE)
+    assert built_on == [torch.device("meta")]  # no random copy: the checkpoint's tensors become the weights
+    assert not any(t.is_meta for t in other.module.state_dict().values())
     ref, got = adapter.module.state_dict(), other.module.state_dict()
     assert all(torch.equal(ref[k], got[k]) for k in ref)
     # the six aux LayerNorm aliases are the only keys safetensors drops, and they load through the alias

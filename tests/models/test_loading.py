@@ -197,6 +197,32 @@ def test_loading_after_lora_injection_or_into_meta_is_refused() -> None:
         _load(meta, sd)
 
 
+def test_assign_fills_a_meta_built_network_with_the_given_tensors(tmp_path: Path) -> None:
+    ref = _net(0)
+    save_file({k: v.to(torch.float16) for k, v in ref.state_dict().items()}, str(tmp_path / "half.safetensors"))
+    with meta_device_init():
+        meta = Net()
+    ckpt = read_checkpoint(tmp_path / "half.safetensors", device="cpu")
+    _load(meta, ckpt.state_dict, assign=True)
+    assert not any(t.is_meta for t in meta.state_dict().values())
+    for k, v in meta.state_dict().items():  # cast to the module's dtype (fp32), values from the file
+        assert v.dtype == torch.float32 and torch.equal(v, ref.state_dict()[k].to(torch.float16).float()), k
+    assert all(p.requires_grad for p in meta.parameters())  # the module's flags are kept
+    # the tensors the checkpoint read are the parameters: no second copy of the model
+    same = {k: v for k, v in ref.state_dict().items()}
+    with meta_device_init():
+        shared = Net()
+    _load(shared, same, assign=True)
+    assert shared.head.weight.data_ptr() == same["head.weight"].data_ptr()
+    # an allowed-missing key that is not tied to a loaded tensor stays on the meta device: refused
+    with meta_device_init():
+        partial = Net()
+    sd = dict(ref.state_dict())
+    del sd["head.bias"]
+    with pytest.raises(BadInputError, match="stay unloaded: head.bias"):
+        _load(partial, sd, assign=True, allowed_missing={"head.bias"})
+
+
 def test_build_network_is_seeded_and_leaves_global_rng_alone() -> None:
     torch.manual_seed(123)
     before = torch.get_rng_state()

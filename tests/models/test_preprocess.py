@@ -9,13 +9,16 @@ import torch
 from selfgeom.datasets.sampling import resize_for_model
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.models.base import InputRule, ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.pi3 import Pi3Adapter, pi3_input_rule
 from selfgeom.models.preprocess import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     check_rgb_uint8,
+    model_input_hw,
     preprocess_images,
     validate_model_input,
 )
+from selfgeom.models.vggt import vggt_input_rule
 
 DA3_RULE = InputRule(long_side=504, multiple=14, normalisation="imagenet")
 UNIT_RULE = InputRule(long_side=140, multiple=14, normalisation="unit")
@@ -189,3 +192,75 @@ def test_calling_an_adapter_rejects_non_finite_outputs() -> None:
     assert torch.equal(Fixed(1.0)(inputs).depth, torch.ones(2, 98, 140))
     with pytest.raises(BadInputError, match="depth has 27440 non-finite"):
         Fixed(float("nan"))(inputs)
+
+
+# ---- parity with each official loader's size arithmetic and resampling ------------------------
+
+
+@pytest.mark.parametrize(
+    ("rule", "hw", "expected"),
+    [
+        # π3 load_images_as_tensor, PIXEL_LIMIT=255000: 4:3 and 16:9 (w x h 574x434, 672x378)
+        (pi3_input_rule(), (480, 640), (434, 574)),
+        (pi3_input_rule(), (1080, 1920), (378, 672)),
+        (pi3_input_rule(), (640, 480), (574, 434)),
+        (pi3_input_rule(), (1000, 1000), (504, 504)),  # 36 x 36 patches = 254,016 px
+        # VGGT load_and_preprocess_images: width 518, height round(h 518 / w / 14) 14
+        (vggt_input_rule(), (480, 640), (392, 518)),
+        (vggt_input_rule(), (1080, 1920), (294, 518)),
+        (vggt_input_rule(), (640, 480), (518, 392)),  # portrait: long side 518, never cropped
+        (vggt_input_rule(252), (480, 640), (196, 252)),
+        # DA3 upper_bound_resize (unchanged)
+        (DA3_RULE, (480, 640), (378, 504)),
+        (DA3_RULE, (1080, 1920), (280, 504)),
+    ],
+)
+def test_model_input_size_follows_the_official_loaders(rule: InputRule, hw: tuple[int, int], expected) -> None:
+    assert model_input_hw(*hw, rule) == expected
+    h, w = expected
+    assert h % 14 == 0 and w % 14 == 0
+    if rule.pixel_limit is not None:
+        assert h * w <= rule.pixel_limit
+
+
+def test_pi3_size_is_the_largest_under_the_pixel_limit_for_many_aspects() -> None:
+    rule = pi3_input_rule()
+    for w in range(300, 2400, 97):
+        for h in (w * 3 // 4, w * 9 // 16, w):
+            oh, ow = model_input_hw(h, w, rule)
+            assert oh * ow <= 255_000
+            # one more patch row or column would either pass the limit or move away from the aspect
+            assert (oh + 14) * ow > 255_000 or abs((oh + 14) / ow - h / w) > abs(oh / ow - h / w)
+
+
+def test_vggt_and_pi3_resample_once_with_pil() -> None:
+    from PIL import Image
+
+    img = _images(1, 480, 640)[0]
+    for rule, method, hw in (
+        (vggt_input_rule(), Image.Resampling.BICUBIC, (392, 518)),
+        (pi3_input_rule(), Image.Resampling.LANCZOS, (434, 574)),
+    ):
+        out = preprocess_images([img], rule)
+        assert out.input_hw == hw
+        ref = np.array(Image.fromarray(img).resize((hw[1], hw[0]), method))
+        assert torch.equal(out.images[0, 0], torch.from_numpy(ref).permute(2, 0, 1).float() / 255)
+
+
+def test_adapters_use_the_official_rules() -> None:
+    if _have("pi3"):
+        assert Pi3Adapter("pi3", device="meta").input_rule == pi3_input_rule()
+        assert Pi3Adapter("pi3", device="meta", long_side=252).input_rule == pi3_input_rule(long_side=252)
+    assert pi3_input_rule(long_side=252) == InputRule(
+        long_side=252, multiple=14, normalisation="unit", resample="pil-lanczos"
+    )
+    with pytest.raises(ConfigError, match="multiple of 14"):
+        vggt_input_rule(250)
+    with pytest.raises(ConfigError, match="cv2-da3"):
+        InputRule(long_side=518, multiple=14, normalisation="unit", sizing="vggt")
+
+
+def _have(name: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(name) is not None

@@ -13,7 +13,7 @@ import torch
 
 from selfgeom.errors import BadInputError, ConfigError, GeometryError, ShapeError
 from selfgeom.geometry.camera import invert_pose, pixel_grid, relative_pose, unproject_depth_map
-from selfgeom.geometry.conventions import intrinsics_from_local_points
+from selfgeom.geometry.conventions import intrinsics_from_local_points, vggt_pose_encoding_to_cam_from_world
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.base import match_module_names
 from selfgeom.models.lora import LoRAConfig, inject_lora
@@ -97,6 +97,14 @@ def test_vggt_predictions_are_converted_to_selfgeom_conventions() -> None:
     K0 = torch.tensor([[40.0, 0.0, w / 2], [0.0, 30.0, h / 2], [0.0, 0.0, 1.0]])
     torch.testing.assert_close(out.K[0], K0)
     assert torch.equal(out.depth, depth[0, ..., 0]) and torch.equal(out.depth_conf, conf[0])
+    # view 0's predicted pose is not exactly the identity: the cameras are re-based on it
+    moved = pose_enc.clone()
+    moved[0, 0, :3] = torch.tensor([0.5, -0.2, 0.1])
+    moved[0, 0, 3:7] = torch.tensor([0.0, math.sin(0.1), 0.0, math.cos(0.1)])
+    again = vggt_predictions_to_output({"pose_enc": moved, "depth": depth, "depth_conf": conf}, (h, w))
+    assert torch.equal(again.cam_from_world[0], torch.eye(4))
+    raw, _ = vggt_pose_encoding_to_cam_from_world(moved[0], (h, w))
+    torch.testing.assert_close(again.cam_from_world[1], relative_pose(raw[1], raw[0]), atol=1e-6, rtol=0)
     with pytest.raises(ShapeError, match="pose_enc"):
         vggt_predictions_to_output({"pose_enc": pose_enc, "depth": depth[..., 0], "depth_conf": conf}, (h, w))
     with pytest.raises(BadInputError, match="no 'depth'"):
@@ -161,7 +169,7 @@ def test_pi3_predictions_are_converted_to_selfgeom_conventions() -> None:
     out = pi3_predictions_to_output(
         {"camera_poses": world_from_cam[None], "local_points": points[None], "conf": logits}
     )
-    torch.testing.assert_close(out.cam_from_world[0], torch.eye(4), atol=1e-6, rtol=0)
+    assert torch.equal(out.cam_from_world[0], torch.eye(4))  # view 0 re-based exactly
     cam_from_world = invert_pose(world_from_cam)
     for i, j in ((1, 0), (2, 1)):
         torch.testing.assert_close(

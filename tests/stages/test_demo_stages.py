@@ -101,3 +101,24 @@ def test_new_model_code_recomputes_the_model_stages(tmp_path, scene_dir, weights
     assert registry.model_code_version("sg-tiny") != before
     _, log = run_demo_stages(cfg)
     assert log.states() == {"ingest": "skipped", "baseline": "done", "match": "skipped", "evaluate": "done"}
+
+
+def test_baseline_chunks_many_views_like_predict(tmp_path, scene_dir, weights) -> None:
+    import torch
+
+    from selfgeom.stages.adapt import load_scene_inputs
+    from selfgeom.tta.loop import predict_all_views
+
+    cfg = _config(tmp_path / "run", scene_dir, weights).replace(stages=("ingest", "baseline"))
+    scene, _ = run_demo_stages(cfg)
+    layout = RunLayout(tmp_path / "run")
+    whole = read_predictions(layout, scene)
+    chunked_cfg = cfg.replace(baseline={"chunk_size": 2})
+    _, log = run_demo_stages(chunked_cfg)
+    assert log.states()["baseline"] == "done"  # chunk_size is part of the key
+    chunked = read_predictions(layout, scene)
+    adapter = get_adapter("sg-tiny", weights=weights)
+    inputs, _, _ = load_scene_inputs(layout, scene, adapter)
+    ref = predict_all_views(adapter, inputs, chunk_size=2)  # chunks [0, 1], [0, 2], [0, 3]
+    assert torch.equal(torch.from_numpy(chunked.depth), ref.depth)
+    assert not torch.equal(torch.from_numpy(chunked.depth[1:]), torch.from_numpy(whole.depth[1:]))
