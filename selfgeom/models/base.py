@@ -264,20 +264,30 @@ def checkpoint_in_train_mode(blocks: Iterable[nn.Module]) -> None:
     """Run each of ``blocks`` under non-reentrant activation checkpointing while it is in train
     mode and gradients are on (as VGGT's aggregator and π3's encoder do with their own blocks).
 
-    The block's ``forward`` is wrapped in place, so module names, the state dict and LoRA targets
-    stay as they are. Eval mode and ``no_grad`` run the plain forward.
+    Each block's class becomes a subclass whose ``forward`` does that (module names, the state
+    dict and LoRA targets stay as they are; no reference cycle keeps a dropped model alive). Eval
+    mode and ``no_grad`` run the plain forward.
     """
-    from torch.utils.checkpoint import checkpoint
-
     for block in blocks:
-        plain = block.forward
+        cls = type(block)
+        if not getattr(cls, "_selfgeom_checkpointed", False):
+            block.__class__ = _checkpointed_class(cls)
 
-        def forward(*args: Any, _block: nn.Module = block, _plain: Callable[..., Any] = plain, **kwargs: Any) -> Any:
-            if _block.training and torch.is_grad_enabled():
-                return checkpoint(_plain, *args, use_reentrant=False, **kwargs)
-            return _plain(*args, **kwargs)
 
-        block.forward = forward  # type: ignore[method-assign]
+_CHECKPOINTED: dict[type, type] = {}
+
+
+def _checkpointed_class(cls: type[nn.Module]) -> type[nn.Module]:
+    if cls not in _CHECKPOINTED:
+        from torch.utils.checkpoint import checkpoint
+
+        def forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+            if self.training and torch.is_grad_enabled():
+                return checkpoint(cls.forward, self, *args, use_reentrant=False, **kwargs)
+            return cls.forward(self, *args, **kwargs)
+
+        _CHECKPOINTED[cls] = type(cls.__name__, (cls,), {"forward": forward, "_selfgeom_checkpointed": True})
+    return _CHECKPOINTED[cls]
 
 
 def _compile_anchored(pattern: str) -> re.Pattern[str]:

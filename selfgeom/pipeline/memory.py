@@ -11,6 +11,7 @@ peak covers whatever ran beside it.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import re
 import resource
@@ -54,6 +55,7 @@ def peak_memory() -> Iterator[dict[str, float | str]]:
     """Yields a dict that holds, after the block, ``peak_rss_mb``, ``rss_scope`` (``"stage"`` or
     ``"process"``) and, with CUDA in use, ``cuda_peak_allocated_mb``."""
     out: dict[str, float | str] = {}
+    gc.collect()  # what an earlier stage left in reference cycles would count as this stage's
     scoped = _reset_hwm() and _hwm_mb() is not None
     cuda = _cuda()
     if cuda is not None:

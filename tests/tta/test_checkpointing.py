@@ -193,3 +193,38 @@ def test_resume_state_holds_the_rng_of_every_device_in_use(scene, tmp_path) -> N
     assert isinstance(state["rng_torch"], torch.Tensor)
     if not torch.cuda.is_available():
         assert state["rng_cuda"] == []
+
+
+def test_checkpoint_in_train_mode_keeps_names_and_gradients_and_frees_the_model() -> None:
+    import gc
+    import weakref
+
+    from selfgeom.models.base import checkpoint_in_train_mode
+
+    def build() -> nn.Sequential:
+        torch.manual_seed(0)
+        return nn.Sequential(_Block(4), _Block(4), nn.Linear(4, 1))
+
+    plain, wrapped = build(), build()
+    checkpoint_in_train_mode([wrapped[0], wrapped[1]])
+    assert list(wrapped.state_dict()) == list(plain.state_dict())
+    calls: list[bool] = []
+    wrapped[0].qkv.register_forward_pre_hook(lambda m, _: calls.append(torch.is_grad_enabled()))
+    x = torch.randn(5, 4, requires_grad=True)
+    plain.train()
+    wrapped.train()
+    g_plain = torch.autograd.grad(plain(x).sum(), [x, *plain.parameters()])
+    g_wrapped = torch.autograd.grad(wrapped(x).sum(), [x, *wrapped.parameters()])
+    assert len(calls) == 2  # the forward and its recomputation in the backward
+    for a, b in zip(g_plain, g_wrapped, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    wrapped.eval()
+    with torch.no_grad():
+        assert torch.equal(wrapped(x), plain.eval()(x))
+    ref = weakref.ref(wrapped)
+    gc.disable()
+    try:
+        del wrapped
+        assert ref() is None  # freed by reference counting: no cycle through the wrapper
+    finally:
+        gc.enable()
