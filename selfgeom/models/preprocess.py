@@ -95,13 +95,13 @@ def model_input_hw(height: int, width: int, rule: InputRule) -> tuple[int, int]:
     limit = rule.pixel_limit
     scale = math.sqrt(limit / (width * height))
     w_t, h_t = width * scale, height * scale
-    k, n = round(w_t / m), round(h_t / m)
-    while (k * m) * (n * m) > limit:
-        if k / n > w_t / h_t:
+    k, n = max(1, round(w_t / m)), max(1, round(h_t / m))
+    while (k * m) * (n * m) > limit:  # ends: pixel_limit >= multiple^2
+        if (k / n > w_t / h_t and k > 1) or n == 1:
             k -= 1
         else:
             n -= 1
-    return max(1, n) * m, max(1, k) * m
+    return n * m, k * m
 
 
 def resize_image(image: np.ndarray, hw: tuple[int, int], rule: InputRule) -> np.ndarray:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import logging
 import re
 import resource
 import sys
@@ -20,8 +19,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 __all__ = ["peak_memory"]
-
-logger = logging.getLogger(__name__)
 
 _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")

@@ -127,5 +127,6 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
 
 
 def _json_ready(info: dict[str, Any]) -> dict[str, Any]:
-    """NaN medians (no matches) become None: canonical JSON has no NaN."""
-    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in info.items()}
+    """Non-finite medians become None: NaN (no matches) and inf (a residual of a point behind a
+    camera, e.g. with random weights); canonical JSON has neither."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in info.items()}

@@ -110,3 +110,13 @@ def test_real_guard_records_its_medians(adapted, tmp_path) -> None:
     strictly = info["mvc_adapted"] < info["mvc_base"] or info["ec_adapted"] < info["ec_base"]
     assert info["accepted"] == (better and strictly)
     assert info["source"] == ("adapted" if info["accepted"] else "baseline")
+
+
+def test_guard_file_values_that_are_not_finite_become_null() -> None:
+    from selfgeom.schemas.config import canonical_json
+    from selfgeom.stages.predict import _json_ready
+
+    info = {"mvc_baseline_px": float("inf"), "ec_adapted_px": float("nan"), "n_pairs": 1, "accepted": False}
+    assert canonical_json(_json_ready(info)) == (
+        '{"accepted":false,"ec_adapted_px":null,"mvc_baseline_px":null,"n_pairs":1}'
+    )
