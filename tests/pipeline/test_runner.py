@@ -118,7 +118,7 @@ def test_runs_then_caches_then_recomputes_only_what_is_missing(full_run, tmp_pat
     assert {k: v["state"] for k, v in record["stages"].items()} == {s: "done" for s in NO_TTA_PLAN}
     for stage in NO_TTA_PLAN:
         assert record["stages"][stage]["key"] == json.loads(layout.marker(scene, stage).read_text())["key"]
-        memory = record["stages"][stage]["memory"]  # each stage's own peak RSS (Linux resets VmHWM)
+        memory = record["stages"][stage]["memory"]  # each stage's own peak RSS (sampled)
         assert memory["rss_scope"] == "stage" and 10 < memory["peak_rss_mb"] < 100_000, (stage, memory)
     rows, _ = read_scene_metrics(layout, scene)
     assert {r["method"] for r in rows} == {"baseline", "colmap"}  # predict was not run: its source is dropped
