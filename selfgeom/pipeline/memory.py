@@ -13,7 +13,6 @@ threads) a stage's peak covers whatever ran beside it.
 from __future__ import annotations
 
 import contextlib
-import gc
 import os
 import resource
 import sys
@@ -50,7 +49,6 @@ def peak_memory(interval_s: float = 0.05) -> Iterator[dict[str, float | str]]:
     """Yields a dict that holds, after the block, ``peak_rss_mb``, ``rss_scope`` (``"stage"`` or
     ``"process"``) and, with CUDA in use, ``cuda_peak_allocated_mb``."""
     out: dict[str, float | str] = {}
-    gc.collect()  # what an earlier stage left in reference cycles would count as this stage's
     hwm_before = _hwm_mb()
     first = _rss_mb()
     sampled = [first or 0.0]

@@ -12,6 +12,7 @@ The stage modules are imported when a spec is first resolved, not when this modu
 from __future__ import annotations
 
 import dataclasses
+import gc
 import importlib
 from collections.abc import Callable, Collection, Iterable, Mapping
 from typing import Any
@@ -182,4 +183,6 @@ def call_stage(
         raise ConfigError(f"stage {spec.name!r} needs the scene manifest")
     with peak_memory() as memory:
         result = spec.run(config, layout, manifest) if spec.takes_manifest else spec.run(config, layout, scene)
+    if not result.skipped:
+        gc.collect()  # what the stage left in reference cycles (a model) must not count as the next one's
     return dataclasses.replace(result, memory=dict(memory))
