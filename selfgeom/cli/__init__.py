@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from selfgeom.cli.configargs import add_config_arguments, config_from_args
+from selfgeom.cli.configargs import add_config_arguments, bool_values_as_flags, config_from_args
 from selfgeom.errors import ConfigError, SelfGeomError
 from selfgeom.schemas.config import StageConfig
 
@@ -117,12 +117,22 @@ def _prepare_source(args: argparse.Namespace) -> None:
     args.dataset__kind = detected.kind
 
 
+_OPTIONS_NOTE = (
+    "Every option is a config field (nested ones as --outer.inner); a yes/no option is --x / --no-x or "
+    "--x true|false, a list option takes several values, 'none' unsets an optional one."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="selfgeom", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, cmd in _commands().items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        lead = f" {cmd.positional.upper()}" if cmd.positional else " [SOURCE]" if cmd.add_args else ""
+        p = sub.add_parser(
+            name, help=cmd.help, description=f"{cmd.help}. {_OPTIONS_NOTE}",
+            usage=f"selfgeom {name}{lead} [options]",
+        )  # fmt: skip
         if cmd.positional is not None:
             p.add_argument(cmd.positional, help=f"sets --{cmd.positional.replace('_', '-')}")
         if cmd.add_args is not None:
@@ -146,6 +156,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     pre.add_argument("-v", "--verbose", action="count", default=0)
     _quiet_libraries(pre.parse_known_args(argv)[0].verbose)
     parser = build_parser()
+    try:
+        argv = bool_values_as_flags(argv, parser)
+    except ConfigError as exc:
+        parser.error(str(exc))
     args = parser.parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -15,12 +15,22 @@ see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, at 
 recorded (its stage and error) and never stops the others.
 
 Flow parameters are JSON (``RunConfig.to_dict()``), so a deployment can carry them.
+
+:func:`run_prefect_batch` (the CLI's ``--engine prefect``) runs the batch against the server that
+``PREFECT_API_URL`` names, after checking that it answers, or else against a temporary local
+server it starts itself (:func:`prefect_api`): start-up is retried with longer waits within a
+bounded budget, the server's own output goes to ``<work_dir>/_logs/prefect-server.log``, and
+client events are flushed before it is stopped.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
+import os
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +38,9 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
 
-from selfgeom.errors import SelfGeomError
+from selfgeom.errors import PrefectStartupError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
+from selfgeom.pipeline.faults import typed_storage_error
 from selfgeom.pipeline.dask import gpu_annotation, make_task_runner, scene_slots
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import (
@@ -48,7 +59,7 @@ from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
 
-__all__ = ["batch_flow", "run_prefect_batch", "scene_flow", "scene_task", "stage_task"]
+__all__ = ["PrefectAPI", "batch_flow", "prefect_api", "run_prefect_batch", "scene_flow", "scene_task", "stage_task"]
 
 logger = logging.getLogger(__name__)
 
@@ -67,11 +78,15 @@ def stage_task(
     from prefect.runtime import task_run
 
     attempt = int(task_run.run_count or 1)
+    layout = RunLayout(root)
     try:
-        return call_stage(get_spec(stage), config, RunLayout(root), scene, manifest), attempt
-    except Exception as exc:
+        return call_stage(get_spec(stage), config, layout, scene, manifest), attempt
+    except Exception as raw:
+        exc = typed_storage_error(raw, layout, scene=scene, where=layout.stage_dir(scene, stage)) or raw  # type: ignore[arg-type]
         exc.attempts = attempt  # type: ignore[attr-defined]
-        raise
+        if exc is raw:
+            raise
+        raise exc from raw
 
 
 def _as_config(config: RunConfig | dict[str, Any]) -> RunConfig:
@@ -136,8 +151,12 @@ def scene_flow(config: dict[str, Any], scene: str) -> dict[str, Any]:
 
 @task(name="scene", task_run_name="scene-{scene}", cache_policy=NO_CACHE)
 def scene_task(config: dict[str, Any], scene: str) -> dict[str, Any]:
-    """``scene_flow`` as a task, so a task runner (threads, Dask) can run scenes side by side."""
-    return scene_flow(config, scene)
+    """``scene_flow``'s body as a task, so a task runner (threads, Dask) can run scenes side by side.
+
+    The stage tasks nest under this task; a sub-flow run per scene would cost one more round of
+    API calls per scene (the server's flow-run creation dominated a cached batch).
+    """
+    return scene_flow.fn(config, scene)
 
 
 @flow(name="selfgeom-scenes", validate_parameters=False)
@@ -186,6 +205,142 @@ def batch_flow(config: dict[str, Any], dataset: dict[str, Any] | None = None) ->
     return _scenes_flow.with_options(task_runner=runner)(cfg.to_dict(), names)
 
 
-def run_prefect_batch(config: RunConfig) -> BatchReport:
-    """:func:`batch_flow` over ``config``'s scenes, as a :class:`~selfgeom.pipeline.scene.BatchReport`."""
-    return BatchReport.from_dict(batch_flow(config.to_dict()))
+@dataclasses.dataclass(frozen=True)
+class PrefectAPI:
+    """The Prefect API a batch reports to: ``started`` (a temporary server of this process) or not."""
+
+    url: str
+    started: bool
+    seconds: float
+    log: Path | None = None
+
+    def describe(self) -> str:
+        if not self.started:
+            return f"Prefect: using the running server at {self.url} (PREFECT_API_URL)"
+        return (
+            f"Prefect: started a temporary server at {self.url} in {self.seconds:.1f} s (its log: {self.log}); "
+            "set PREFECT_API_URL to reuse a running server (docs/pipeline.md)"
+        )
+
+
+STARTUP_TIMEOUTS_S: tuple[float, ...] = (30.0, 60.0, 90.0)
+"""Waits for a temporary server to answer, one per attempt (the retry budget)."""
+
+_FIX = (
+    "start one server and reuse it: `prefect server start` in another shell, then "
+    "`export PREFECT_API_URL=http://127.0.0.1:4200/api` (docs/pipeline.md); or run with --engine plain"
+)
+
+
+def _check_running(url: str, timeouts: Sequence[float]) -> float:
+    import httpx
+
+    t0 = time.monotonic()
+    error: Exception | None = None
+    for timeout in timeouts:
+        try:
+            response = httpx.get(url.rstrip("/") + "/health", timeout=timeout)
+            if response.status_code == 200:
+                return time.monotonic() - t0
+            error = RuntimeError(f"HTTP {response.status_code}")
+        except httpx.HTTPError as exc:
+            error = exc
+        time.sleep(min(timeout, 2.0))
+    raise PrefectStartupError(
+        f"the Prefect server at {url} (PREFECT_API_URL) does not answer ({error}) after "
+        f"{len(timeouts)} tries in {time.monotonic() - t0:.0f} s.",
+        fix="start it (`prefect server start`), correct PREFECT_API_URL, or unset it to use a temporary server",
+    )
+
+
+@contextlib.contextmanager
+def _child_output_to(path: Path) -> Iterator[None]:
+    """Processes started in the block write their stdout and stderr to ``path`` (fds 1 and 2 are redirected)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "ab") as log:
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(log.fileno(), 1)
+            os.dup2(log.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+
+
+def _flush_clients() -> None:
+    """Send queued events and logs while the server still answers (else it logs errors as it stops)."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (EventsWorker, APILogWorker):
+        try:
+            worker.drain_all(timeout=10)
+        except Exception as exc:  # noqa: BLE001 - shutting down; nothing to recover
+            logger.debug("draining %s failed: %s", worker.__name__, exc)
+
+
+@contextlib.contextmanager
+def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] = STARTUP_TIMEOUTS_S) -> Iterator[PrefectAPI]:
+    """The Prefect API for one batch: ``PREFECT_API_URL`` when set (checked), else a temporary local server.
+
+    The temporary server is started with one wait per ``timeouts_s`` entry before giving up with
+    :class:`~selfgeom.errors.PrefectStartupError`; it is stopped when the block ends.
+    """
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    url = PREFECT_API_URL.value()
+    if url:
+        yield PrefectAPI(str(url), started=False, seconds=_check_running(str(url), (10.0, 20.0, 30.0)))
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+
+    log = layout.run_logs() / "prefect-server.log"
+    t0 = time.monotonic()
+    server = None
+    errors = []
+    for attempt, timeout in enumerate(timeouts_s, 1):
+        server = SubprocessASGIServer()
+        try:
+            with _child_output_to(log):
+                server.start(timeout=int(timeout))
+            break
+        except RuntimeError as exc:
+            errors.append(str(exc).split(" stdout:")[0])
+            logger.warning("Prefect server start-up attempt %d of %d failed: %s", attempt, len(timeouts_s), errors[-1])
+            server.stop()
+            server = None
+    if server is None:
+        raise PrefectStartupError(
+            f"a temporary Prefect server did not start in {len(timeouts_s)} tries "
+            f"({time.monotonic() - t0:.0f} s; last: {errors[-1] if errors else 'no attempt'}; its log: {log}).",
+            fix=_FIX,
+        )
+    info = PrefectAPI(server.api_url, started=True, seconds=time.monotonic() - t0, log=log)
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            yield info
+            _flush_clients()
+    finally:
+        server.stop()
+
+
+def run_prefect_batch(config: RunConfig, *, announce: Callable[[PrefectAPI], None] | None = None) -> BatchReport:
+    """:func:`batch_flow` over ``config``'s scenes, as a :class:`~selfgeom.pipeline.scene.BatchReport`.
+
+    ``announce`` is told which Prefect API the batch uses before it starts.
+    """
+    from selfgeom.pipeline.scene import check_work_dir_writable, folders_without_scene
+
+    layout = config.layout()
+    check_work_dir_writable(layout)
+    skipped = folders_without_scene(config)
+    with prefect_api(layout) as api:
+        logger.info("%s", api.describe())
+        if announce is not None:
+            announce(api)
+        report = BatchReport.from_dict(batch_flow(config.to_dict()))
+    report.folders_without_scene = skipped
+    return report

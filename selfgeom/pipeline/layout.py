@@ -3,6 +3,7 @@
 Tree of a run root::
 
     <root>/_cache/                        generated inputs shared by runs (synthetic scenes)
+    <root>/_logs/                         run-level logs (the temporary Prefect server's output)
     <root>/<scene>/.lock                  per-scene lock file (see selfgeom.pipeline.lock)
     <root>/<scene>/_logs/                 per-scene logs
     <root>/<scene>/_report/               the scene's HTML report (selfgeom.report)
@@ -87,6 +88,10 @@ class RunLayout:
     def cache_dir(self) -> Path:
         """Generated inputs shared across scenes and runs (e.g. synthetic scenes)."""
         return self.root / "_cache"
+
+    def run_logs(self) -> Path:
+        """Run-level log files (not per scene)."""
+        return self.root / "_logs"
 
     def batch_report_dir(self) -> Path:
         """Default directory of the batch HTML report (``index.html``, one folder per scene)."""

@@ -2,10 +2,13 @@
 
 :func:`run_scene` calls each planned stage (the store skips it when its key is current) and
 records what happened in ``<root>/<scene>/_logs/run.json``: per stage ``done`` (computed),
-``skipped`` (current), ``failed`` (error type, message, fix), ``blocked`` (an upstream failed) or
-``running`` (written before the call, so a killed run shows where it stopped). A failed stage
-blocks only the stages that read it; published outputs of earlier stages are never touched.
-Transient errors (:func:`is_transient`) are retried with the config's delays.
+``skipped`` (current), ``failed`` (error type, message, fix, the file at fault), ``blocked`` (an
+upstream failed, or has no output: a stage that stops with
+:class:`~selfgeom.errors.MissingUpstreamError` is blocked, not failed) or ``running`` (written
+before the call, so a killed run shows where it stopped). A failed stage blocks only the stages
+that read it; published outputs of earlier stages are never touched. Transient errors
+(:func:`is_transient`) are retried with the config's delays; a full disk or a read-only work
+directory becomes a typed error (:mod:`selfgeom.pipeline.faults`) and is not retried.
 
 :class:`SceneRun` is that bookkeeping on its own, shared with the Prefect flows
 (:mod:`selfgeom.pipeline.flows`), which only replace the stage call by a Prefect task.
@@ -22,10 +25,12 @@ import socket
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, Literal
 
-from selfgeom.errors import LockedError, SelfGeomError
+from selfgeom.errors import LockedError, MissingUpstreamError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
+from selfgeom.pipeline.faults import check_work_dir_writable, typed_storage_error
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.stages import STAGE_ORDER, StageSpec, call_stage, narrow_config, plan_stages
 from selfgeom.pipeline.store import StageResult
@@ -42,6 +47,8 @@ __all__ = [
     "StageRecord",
     "StageState",
     "batch_scene_names",
+    "check_work_dir_writable",
+    "folders_without_scene",
     "is_transient",
     "load_scene_manifest",
     "read_run_record",
@@ -98,6 +105,8 @@ class StageRecord:
     error_type: str | None = None
     message: str | None = None
     fix: str | None = None
+    path: str | None = None
+    """The file (or directory) that caused a failure, when known."""
     blocked_by: tuple[str, ...] = ()
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     pid: int = dataclasses.field(default_factory=os.getpid)
@@ -216,6 +225,7 @@ class SceneRun:
         self.report = SceneRunReport(scene=scene, stages={}, started_at=_now())
         prior = read_run_record(layout, scene) or {}
         self._prior: dict[str, Any] = dict(prior.get("stages", {}))
+        self._record_failed = False
 
     # ---- decisions --------------------------------------------------------------------------
 
@@ -267,6 +277,11 @@ class SceneRun:
         self._emit(spec, rec)
 
     def fail(self, spec: StageSpec, exc: BaseException, seconds: float, attempts: int = 1) -> None:
+        """Record ``exc``; a missing upstream output blocks the stage instead (it did not fail itself)."""
+        if isinstance(exc, MissingUpstreamError):
+            self.block(spec, (exc.stage,))
+            return
+        exc = typed_storage_error(exc, self.layout, scene=self.scene, where=self.layout.stage_dir(self.scene, spec.name)) or exc
         started = self.report.stages[spec.name].started_at if spec.name in self.report.stages else _now()
         rec = StageRecord(
             spec.name,
@@ -277,6 +292,7 @@ class SceneRun:
             error_type=type(exc).__name__,
             message=str(exc),
             fix=getattr(exc, "fix", None),
+            path=_fault_path(exc),
         )
         logger.warning(
             "scene=%s stage=%s state=failed error=%s: %s",
@@ -298,6 +314,7 @@ class SceneRun:
         return self.report
 
     def _write(self) -> None:
+        """Write ``run.json``; a full disk or read-only directory is logged once (the report keeps the records)."""
         stages = {**self._prior, **{k: r.to_dict() for k, r in self.report.stages.items()}}
         data = {
             "version": RUN_RECORD_VERSION,
@@ -305,7 +322,24 @@ class SceneRun:
             "last_run": {k: v for k, v in self.report.to_dict().items() if k != "stages"},
             "stages": stages,
         }
-        atomic_write_bytes(self.layout.logs(self.scene) / RUN_RECORD_NAME, json.dumps(data, indent=1).encode())
+        path = self.layout.logs(self.scene) / RUN_RECORD_NAME
+        try:
+            atomic_write_bytes(path, json.dumps(data, indent=1, ensure_ascii=False).encode())
+        except OSError as exc:
+            typed = typed_storage_error(exc, self.layout, scene=self.scene, where=path)
+            if typed is None:
+                raise
+            if not self._record_failed:
+                logger.error("scene=%s cannot record the run in %s: %s", self.scene, path, typed)
+            self._record_failed = True
+
+
+def _fault_path(exc: BaseException) -> str | None:
+    """The file an error names: ``path`` of selfgeom's errors, ``filename`` of an OSError."""
+    path = getattr(exc, "path", None)
+    if path is None and isinstance(exc, OSError) and exc.filename:
+        path = exc.filename
+    return None if path is None else str(path)
 
 
 @contextmanager
@@ -337,10 +371,13 @@ def _call_with_retries(
         attempt += 1
         try:
             return call_stage(spec, config, layout, scene, manifest), attempt
-        except Exception as exc:
+        except Exception as raw:
+            exc = typed_storage_error(raw, layout, scene=scene, where=layout.stage_dir(scene, spec.name)) or raw
             if attempt > len(delays) or not is_transient(exc):
                 exc.attempts = attempt  # type: ignore[attr-defined]
-                raise
+                if exc is raw:
+                    raise
+                raise exc from raw
             logger.warning(
                 "scene=%s stage=%s transient error (%s: %s); retry %d in %.1f s",
                 scene,
@@ -415,9 +452,10 @@ def record_scene_crash(config: RunConfig, layout: RunLayout, name: str, exc: Bas
 
 @dataclasses.dataclass
 class BatchReport:
-    """Every scene's run report."""
+    """Every scene's run report, and the dataset folders that held no scene (see :func:`folders_without_scene`)."""
 
     scenes: list[SceneRunReport]
+    folders_without_scene: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -427,11 +465,11 @@ class BatchReport:
         return [s.scene for s in self.scenes if not s.ok]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"scenes": [s.to_dict() for s in self.scenes]}
+        return {"scenes": [s.to_dict() for s in self.scenes], "folders_without_scene": self.folders_without_scene}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BatchReport:
-        return cls([SceneRunReport.from_dict(s) for s in d["scenes"]])
+        return cls([SceneRunReport.from_dict(s) for s in d["scenes"]], list(d.get("folders_without_scene", ())))
 
 
 def load_scene_manifest(config: RunConfig, layout: RunLayout, name: str) -> tuple[SceneManifest, tuple[str, ...]]:
@@ -458,9 +496,36 @@ def batch_scene_names(config: RunConfig, layout: RunLayout) -> list[str]:
     return [s for s in layout.scene_ids() if layout.marker(s, "ingest").is_file()]
 
 
+def folders_without_scene(config: RunConfig) -> list[str]:
+    """Sub-folders of a dataset directory of scenes that the loader found no scene in (empty ones, say).
+
+    Empty when the dataset root is itself one scene, or lists its scenes (``dataset.scenes``, DA3 kinds).
+    """
+    from selfgeom.datasets.registry import DA3_KINDS, scene_names
+
+    ds = config.dataset
+    if ds is None or ds.scenes or ds.kind in DA3_KINDS:
+        return []
+    root = Path(ds.root)
+    names = scene_names(ds)
+    if names and not all((root / n).is_dir() for n in names):
+        return []  # the root is one scene; its sub-folders are its images, GT ...
+    found = set(names)
+    return sorted(
+        d.name for d in root.iterdir() if d.is_dir() and not d.name.startswith((".", "_")) and d.name not in found
+    )
+
+
 def run_batch(config: RunConfig, *, observer: Observer | None = None) -> BatchReport:
-    """Every scene of the run, one after another, with :func:`run_scene` (a bad scene never stops the rest)."""
+    """Every scene of the run, one after another, with :func:`run_scene` (a bad scene never stops the rest).
+
+    A work directory that cannot be written raises :class:`~selfgeom.errors.WorkDirNotWritableError` first.
+    """
     layout = config.layout()
+    check_work_dir_writable(layout)
+    skipped = folders_without_scene(config)
+    for name in skipped:
+        logger.warning("dataset folder %s holds no %s scene; skipped", name, config.dataset.kind)  # type: ignore[union-attr]
     reports = []
     for name in batch_scene_names(config, layout):
         try:
@@ -469,4 +534,4 @@ def run_batch(config: RunConfig, *, observer: Observer | None = None) -> BatchRe
             reports.append(record_load_failure(config, layout, name, exc))
             continue
         reports.append(run_scene(config, layout, manifest, skip=skip, observer=observer))
-    return BatchReport(reports)
+    return BatchReport(reports, skipped)

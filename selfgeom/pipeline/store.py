@@ -13,8 +13,11 @@ Every entry point runs under the scene lock: pass the held :class:`~selfgeom.pip
 (a flow that holds it for all stages of a scene), or :func:`run_stage` takes it for the call.
 
 Key: sha256 over the stage name, the stage's code version, the canonical JSON of its config, the
-sorted keys of its upstream stages and the (path, size, mtime_ns) of raw input files. Downstream
-stages key on upstream keys, so a recomputation cascades.
+sorted keys of its upstream stages and the (path, size, sha256) of raw input files (the content:
+a file copied back unchanged keeps the key; :mod:`~selfgeom.pipeline.digests` caches digests by
+stat so unchanged files are not reread). Downstream stages key on upstream keys, so a
+recomputation cascades. The marker records all of it, so :mod:`~selfgeom.pipeline.status` can
+tell whether a published output is still current.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
-from selfgeom.errors import ArtifactError, BadInputError, ConfigError
+from selfgeom.errors import ArtifactError, BadInputError, ConfigError, MissingUpstreamError
+from selfgeom.pipeline.digests import file_sha256
 from selfgeom.pipeline.layout import MARKER_NAME, RunLayout, StageName, check_stage
 from selfgeom.pipeline.lock import LockMode, SceneLock, scene_lock
 from selfgeom.schemas.artifacts import atomic_write_bytes, fsync_dir, fsync_tree
@@ -79,9 +83,9 @@ WriteFn = Callable[[Path], "Mapping[str, float] | None"]
 # --------------------------------------------------------------------------------------------
 
 
-def fingerprint_inputs(paths: Iterable[str | Path]) -> tuple[tuple[str, int, int], ...]:
-    """``(absolute path, size, mtime_ns)`` of each file; directories contribute all files below them."""
-    out: list[tuple[str, int, int]] = []
+def fingerprint_inputs(paths: Iterable[str | Path]) -> tuple[tuple[str, int, str], ...]:
+    """``(absolute path, size, sha256)`` of each file; directories contribute all files below them."""
+    out: list[tuple[str, int, str]] = []
     for raw in paths:
         p = Path(raw).expanduser().absolute()
         if p.is_dir():
@@ -91,8 +95,8 @@ def fingerprint_inputs(paths: Iterable[str | Path]) -> tuple[tuple[str, int, int
         else:
             raise BadInputError("raw input does not exist", path=p, fix="check the dataset path")
         for f in files:
-            st = f.stat()
-            out.append((str(f), st.st_size, st.st_mtime_ns))
+            size, digest = file_sha256(f)
+            out.append((str(f), size, digest))
     return tuple(sorted(set(out)))
 
 
@@ -110,7 +114,7 @@ class StageKey:
     code_version: str
     config_json: str
     upstream_keys: tuple[str, ...]
-    raw_inputs: tuple[tuple[str, int, int], ...]
+    raw_inputs: tuple[tuple[str, int, str], ...]
 
     @property
     def digest(self) -> str:
@@ -183,6 +187,8 @@ class StageMarker:
     host: str
     pid: int
     schema_version: int = MARKER_SCHEMA_VERSION
+    raw_inputs: tuple[tuple[str, int, str], ...] | None = None
+    """``(path, size, sha256)`` of the raw input files in the key (None: markers written before)."""
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True, indent=1, ensure_ascii=False)
@@ -193,8 +199,14 @@ class StageMarker:
             data = json.loads(text)
             if data.get("schema_version") != MARKER_SCHEMA_VERSION:
                 raise ArtifactError(f"{path}: marker schema_version {data.get('schema_version')!r}")
-            ups = data["upstream_keys"]
-            return cls(**{**data, "upstream_keys": None if ups is None else tuple(ups)})
+            ups, raw = data["upstream_keys"], data.get("raw_inputs")
+            return cls(
+                **{
+                    **data,
+                    "upstream_keys": None if ups is None else tuple(ups),
+                    "raw_inputs": None if raw is None else tuple(tuple(r) for r in raw),
+                }
+            )
         except ArtifactError:
             raise
         except (json.JSONDecodeError, AttributeError, KeyError, TypeError) as exc:
@@ -266,10 +278,13 @@ def is_complete(layout: RunLayout, scene: str, stage: StageName, key: StageKey |
 
 
 def upstream_key(layout: RunLayout, scene: str, stage: StageName) -> str:
-    """The key of a completed upstream stage (to pass in ``upstream_keys``); ArtifactError if absent."""
+    """The key of a completed upstream stage (to pass in ``upstream_keys``); :class:`MissingUpstreamError` if absent.
+
+    The runners record a stage that stops here as ``blocked`` by ``stage``, not as failed.
+    """
     marker = read_marker(layout, scene, stage)
     if marker is None:
-        raise ArtifactError(f"scene {scene!r}: stage {stage!r} has no complete output; run it first")
+        raise MissingUpstreamError(scene, stage)
     return marker.key
 
 
@@ -340,6 +355,7 @@ def _marker_for(
         versions=dict(_versions()),
         host=socket.gethostname(),
         pid=os.getpid(),
+        raw_inputs=None if info is None else info.raw_inputs,
     )
 
 

@@ -20,6 +20,7 @@ import io
 import json
 import logging
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -28,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from selfgeom import progress
 from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import SchemaError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
@@ -46,6 +48,12 @@ from selfgeom.tta.loop import FileCheckpoint, TTAResult, run_tta
 from selfgeom.tta.objectives import MatchPair, TTAScene
 
 logger = logging.getLogger(__name__)
+
+
+def _losses(row: Mapping[str, Any]) -> str:
+    """The finite ``loss_*`` terms of a history row, for a progress display."""
+    terms = [(k[5:], v) for k, v in row.items() if k.startswith("loss_") and isinstance(v, float) and math.isfinite(v)]
+    return " ".join(f"{k}={v:.3g}" for k, v in terms) or str(row.get("skipped") or "")
 
 __all__ = [
     "CODE_VERSION",
@@ -245,7 +253,10 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         scene=scene, view_names=names, pairs=tuple(pairs), images=images.to(config.device), target=target
     )
     ckpt = FileCheckpoint(work.dir)
-    result: TTAResult = run_tta(adapter, inputs, tta_scene, config.tta, baseline=baseline, checkpoint=ckpt)
+    result: TTAResult = run_tta(
+        adapter, inputs, tta_scene, config.tta, baseline=baseline, checkpoint=ckpt,
+        on_iteration=lambda done, total, row: progress.report("adapt", done, total, scene=scene, info=_losses(row)),
+    )  # fmt: skip
     save_lora(adapter.module, layout.lora_dir(scene, within=work.dir))
     _write_history(layout.adapt_history(scene, within=work.dir), result.history, key.digest, config.to_json())
     record = AdaptRecord(

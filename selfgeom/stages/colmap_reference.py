@@ -31,6 +31,7 @@ from typing import Any, ClassVar, Literal
 
 import pycolmap
 
+from selfgeom import progress
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
@@ -136,10 +137,20 @@ def _quiet_colmap() -> Iterator[None]:
 
 
 def _reconstruct(
-    config: ColmapReferenceConfig, image_root: Path, names: list[str], work: Path
+    config: ColmapReferenceConfig, image_root: Path, names: list[str], work: Path, *, scene: str | None = None
 ) -> tuple[dict[int, pycolmap.Reconstruction], dict[str, float], int]:
-    """Run extraction, matching and mapping in ``work``; returns the models, timings and verified pairs."""
+    """Run extraction, matching and mapping in ``work``; returns the models, timings and verified pairs.
+
+    Progress (:mod:`selfgeom.progress`, task ``colmap_reference``): one step each for extraction
+    and matching, then one per image the incremental mapper registers (global mapping: at the end).
+    """
+    total = len(names) + 2
+
+    def step(done: int, info: str) -> None:
+        progress.report("colmap_reference", min(done, total), total, scene=scene, info=info)
+
     db = work / "database.db"
+    step(0, "extracting SIFT features")
     pycolmap.set_random_seed(config.seed)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
@@ -153,6 +164,7 @@ def _reconstruct(
         extraction_options=extraction, device=pycolmap.Device.cpu,
     )  # fmt: skip
     t1 = time.monotonic()
+    step(1, "matching all pairs")
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = config.num_threads
     pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
@@ -173,8 +185,18 @@ def _reconstruct(
     options.min_model_size = config.min_model_size
     options.num_threads = config.num_threads
     options.random_seed = config.seed
-    mapping = pycolmap.incremental_mapping if config.mapper == "incremental" else pycolmap.global_mapping
-    models = mapping(db, image_root, out, options=options)
+    step(2, f"{config.mapper} mapping")
+    if config.mapper == "incremental":
+        registered = [0]
+
+        def next_image() -> None:
+            registered[0] += 1
+            step(2 + registered[0], f"incremental mapping: {registered[0]} images registered")
+
+        models = pycolmap.incremental_mapping(db, image_root, out, options=options, next_image_callback=next_image)
+    else:
+        models = pycolmap.global_mapping(db, image_root, out, options=options)
+    step(total, "mapped")
     timings = {"extract_s": t1 - t0, "match_s": t2 - t1, "map_s": time.monotonic() - t2}
     return dict(models), timings, verified
 
@@ -191,7 +213,7 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
         image_root, names = _image_names(paths, scene)
         view_of = dict(zip(names, manifest.view_names, strict=True))
         with tempfile.TemporaryDirectory(prefix="selfgeom-colmap-") as tmp, _quiet_colmap():
-            models, timings, verified = _reconstruct(config, image_root, names, Path(tmp))
+            models, timings, verified = _reconstruct(config, image_root, names, Path(tmp), scene=scene)
         if not models:
             raise ReferenceReconstructionError(
                 f"COLMAP ({config.mapper} mapping) reconstructed no model of {len(names)} images "

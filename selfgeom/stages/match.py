@@ -8,8 +8,11 @@ as the paper does. The key covers the matcher config and, for LightGlue, its wei
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
+from selfgeom import progress
 from selfgeom.matching import create_matcher
 from selfgeom.matching.base import MatcherConfig, SceneMatches
 from selfgeom.matching.storage import read_scene_matches, write_scene_matches
@@ -35,11 +38,33 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
     )
 
     def write(out: Path) -> dict[str, float]:
+        if progress.listening_now():
+            _report_pairs(matcher, scene, config.batch_size)
         scene_matches = matcher.match_manifest(manifest)
         write_scene_matches(out, scene_matches, stage_key=key.digest)
         return {}
 
     return run_stage(layout, scene, "match", key, write)
+
+
+def _report_pairs(matcher: Any, scene: str, batch_size: int) -> None:
+    """Make ``matcher`` match pairs in chunks of whole batches and report progress after each chunk.
+
+    Pairs are matched independently and in the same order and batches, so the matches are unchanged.
+    """
+    inner = matcher.match_features
+
+    def match_features(features: Sequence[Any], pairs: Sequence[tuple[int, int]]) -> list[Any]:
+        batch = max(1, batch_size)
+        chunk = batch * max(1, len(pairs) // (50 * batch))  # about 50 updates
+        out: list[Any] = []
+        progress.report("match", 0, len(pairs), scene=scene, info="pairs")
+        for start in range(0, len(pairs), chunk):
+            out += inner(features, pairs[start : start + chunk])
+            progress.report("match", len(out), len(pairs), scene=scene, info="pairs")
+        return out
+
+    matcher.match_features = match_features
 
 
 def read_matches(layout: RunLayout, scene: str) -> SceneMatches:

@@ -31,7 +31,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -331,6 +331,7 @@ def run_tta(
     baseline: VFMOutput,
     checkpoint: CheckpointIO | None = None,
     objective: Objective | None = None,
+    on_iteration: Callable[[int, int, Mapping[str, Any]], None] | None = None,
 ) -> TTAResult:
     """Adapt ``adapter`` to ``scene`` (Algorithm 1; rules in the module docstring).
 
@@ -342,6 +343,7 @@ def run_tta(
         baseline: the frozen model's all-view prediction (detached).
         checkpoint: resumable state store (saved every ``config.checkpoint_every`` iterations).
         objective: default :func:`selfgeom.tta.objectives.make_objective` of ``config``.
+        on_iteration: called after each iteration with (iterations done, total, its history row).
 
     Returns:
         :class:`TTAResult`; the module holds the best LoRA state afterwards.
@@ -466,6 +468,8 @@ def run_tta(
                 row["is_best"] = True
             history.append(row)
             done = t + 1
+            if on_iteration is not None:
+                on_iteration(done, oc.iterations, row)
             if checkpoint is not None and done % config.checkpoint_every == 0 and done < oc.iterations:
                 checkpoint.save(
                     {

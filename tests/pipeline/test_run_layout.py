@@ -60,6 +60,7 @@ def test_every_public_artifact_method_is_covered() -> None:
         "scene_dir",
         "lock",
         "logs",
+        "run_logs",
         "stage_dir",
         "marker",
         "stage_tmp",

@@ -55,9 +55,15 @@ def test_key_changes_iff_its_inputs_change(tmp_path: Path) -> None:
     ]
     raw.write_bytes(b"pixels!")  # size (and mtime) change
     changed.append(store.stage_key(**base))
-    os.utime(raw, ns=(1, 1))  # mtime alone
+    raw.write_bytes(b"pixelz!")  # content alone: same size
+    os.utime(raw, ns=(2, 2))
     changed.append(store.stage_key(**base))
     assert len({k0, *changed}) == len(changed) + 1
+    # The key covers content, not the time stamp: the same bytes copied back keep the key.
+    raw.write_bytes(b"pixels")
+    assert store.stage_key(**base) == k0
+    os.utime(raw, ns=(1, 1))  # mtime alone
+    assert store.stage_key(**base) == k0
 
 
 def test_mapping_configs_are_canonical() -> None:
