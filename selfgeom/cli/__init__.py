@@ -142,12 +142,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _quiet_libraries(verbose: int) -> None:
-    """Prefect and Dask log at selfgeom's level; set before Prefect is imported (it reads the env then)."""
+    """Prefect and Dask log warnings only unless ``-v`` (INFO) or ``-vv`` (DEBUG).
+
+    Set through the environment before either is imported (both read it then), so Dask worker
+    processes and Prefect's own logging configuration inherit it; the user's own settings win.
+    """
     level = {0: "WARNING", 1: "INFO"}.get(verbose, "DEBUG")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", level)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    for name in ("distributed", "prefect", "httpx"):
-        logging.getLogger(name).setLevel(level if verbose else "WARNING")
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", level.lower())
+    for name in ("distributed", "prefect", "httpx", "httpcore"):
+        logging.getLogger(name).setLevel(level)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
