@@ -179,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SelfGeomError as exc:
         if verbose:
             logger.exception("failed")
-        print(f"selfgeom {args.command}: error: {exc}", file=sys.stderr)
+        print(f"selfgeom {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 
 

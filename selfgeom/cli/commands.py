@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 from rich import box
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -143,16 +144,18 @@ def _legend(console: Console) -> None:
 
 
 def _where(path: str | None, message: str | None) -> str:
-    return f" [dim](file: {path})[/dim]" if path and path not in (message or "") else ""
+    return f" [dim](file: {escape(path)})[/dim]" if path and path not in (message or "") else ""
 
 
 def _print_failures(
     console: Console, failures: Sequence[tuple[str, str, str | None, str | None, str | None, str | None]]
 ) -> None:
+    """One paragraph per failure. Messages are escaped: their ``[scene 'x', file ...]`` prefix is not markup."""
     for scene, stage, error_type, message, fix, path in failures:
-        console.print(f"[red]{scene} / {stage}[/red]: {error_type}: {message}{_where(path, message)}", soft_wrap=False)
+        text = escape(message or "")
+        console.print(f"[red]{escape(scene)} / {stage}[/red]: {error_type}: {text}{_where(path, message)}")
         if fix and fix not in (message or ""):
-            console.print(f"    fix: {fix}")
+            console.print(f"    fix: {escape(fix)}")
 
 
 def print_status(console: Console, layout: RunLayout, statuses: Sequence[SceneStatus]) -> None:
@@ -167,7 +170,9 @@ def print_status(console: Console, layout: RunLayout, statuses: Sequence[SceneSt
     for s in statuses:
         for st in s.stages.values():
             if st.state == "stale":
-                console.print(f"[yellow]{s.scene} / {st.stage}[/yellow]: stale: {st.reason}; the next run recomputes it")
+                console.print(
+                    f"[yellow]{s.scene} / {st.stage}[/yellow]: stale: {escape(st.reason or '')}; the next run recomputes it"
+                )
             elif st.state == "blocked":
                 console.print(
                     f"[yellow]{s.scene} / {st.stage}[/yellow]: blocked ({st.cause}); waits for {', '.join(st.blocked_by)}"
@@ -210,7 +215,7 @@ def print_batch(console: Console, config: RunConfig, report: BatchReport) -> Non
             console.print(f"[yellow]{s.scene}[/yellow]: {', '.join(blocked)} blocked ({'; '.join(causes)})")
     for name in report.folders_without_scene:
         kind = config.dataset.kind if config.dataset is not None else "dataset"
-        console.print(f"[yellow]folder {name}[/yellow]: no {kind} scene in it (empty, or no images); skipped")
+        console.print(f"[yellow]folder {escape(name)}[/yellow]: no {kind} scene in it (empty, or no images); skipped")
     n_bad = len(report.failed_scenes())
     console.print(
         f"{len(report.scenes) - n_bad} of {len(report.scenes)} scenes complete; outputs under {config.work_dir}"
@@ -331,7 +336,7 @@ def run_pipeline_command(config: StageConfig) -> int:
         with stage_progress(console) as observe:
             report = run_batch(config, observer=observe)
     if not report.scenes:
-        console.print(f"[yellow]no scenes found (dataset {config.dataset}, work dir {config.work_dir})")
+        console.print(f"[yellow]no scenes found (dataset {escape(str(config.dataset))}, work dir {escape(config.work_dir)})")
         return 1
     print_batch(console, config, report)
     return 0 if report.ok else 1

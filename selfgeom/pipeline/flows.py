@@ -283,14 +283,16 @@ def _flush_clients() -> None:
 
 
 @contextlib.contextmanager
-def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] = STARTUP_TIMEOUTS_S) -> Iterator[PrefectAPI]:
+def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None) -> Iterator[PrefectAPI]:
     """The Prefect API for one batch: ``PREFECT_API_URL`` when set (checked), else a temporary local server.
 
-    The temporary server is started with one wait per ``timeouts_s`` entry before giving up with
-    :class:`~selfgeom.errors.PrefectStartupError`; it is stopped when the block ends.
+    The temporary server is started with one wait per ``timeouts_s`` entry (default
+    :data:`STARTUP_TIMEOUTS_S`) before giving up with :class:`~selfgeom.errors.PrefectStartupError`;
+    it is stopped when the block ends.
     """
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
+    timeouts_s = STARTUP_TIMEOUTS_S if timeouts_s is None else timeouts_s
     url = PREFECT_API_URL.value()
     if url:
         yield PrefectAPI(str(url), started=False, seconds=_check_running(str(url), (10.0, 20.0, 30.0)))
