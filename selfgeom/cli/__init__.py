@@ -73,10 +73,43 @@ def _train_config() -> type[StageConfig]:
     return TrainTinyConfig
 
 
+class _TrainingBar(logging.Handler):
+    """A rich progress bar driven by the trainer's ``step N/M ...`` log records (logged every 10 steps)."""
+
+    def __init__(self, display: object, *, echo: bool) -> None:
+        super().__init__(logging.INFO)
+        self.display = display
+        self.echo = echo
+        self.bar = display.add_task("sg-tiny training", total=None)  # type: ignore[attr-defined]
+
+    def emit(self, record: logging.LogRecord) -> None:
+        args = record.args if isinstance(record.args, tuple) else ()
+        if record.msg.startswith("step %d/%d") and len(args) >= 3:
+            step, steps, losses = args[:3]
+            self.display.update(self.bar, completed=step, total=steps, description=f"sg-tiny training {losses}")  # type: ignore[attr-defined]
+        elif self.echo:  # validation results, resumption: kept visible without -v
+            self.display.console.print(record.getMessage(), markup=False, highlight=False)  # type: ignore[attr-defined]
+
+
 def _run_train_tiny(config: StageConfig) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from selfgeom.models.sg_tiny.train import train_tiny
 
-    path = train_tiny(config)  # type: ignore[arg-type]
+    train_log = logging.getLogger("selfgeom.models.sg_tiny.train")
+    level, propagate = train_log.level, train_log.propagate
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()) as display:
+        verbose = logging.getLogger().getEffectiveLevel() <= logging.INFO
+        bar = _TrainingBar(display, echo=not verbose)
+        train_log.addHandler(bar)
+        train_log.setLevel(min(logging.INFO, logging.getLogger().getEffectiveLevel()))
+        train_log.propagate = verbose  # -v: the log lines as well
+        try:
+            path = train_tiny(config)  # type: ignore[arg-type]
+        finally:
+            train_log.removeHandler(bar)
+            train_log.setLevel(level)
+            train_log.propagate = propagate
     print(f"sg-tiny weights: {path}")
     return 0
 

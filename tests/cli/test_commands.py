@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -91,3 +92,22 @@ def test_deploy_without_serving(tmp_path, scene_dir, capsys) -> None:
     assert code == 0
     out = capsys.readouterr().out
     assert "selfgeom-batch/selfgeom-nightly" in out and "15 3 * * 1" in out
+
+
+def test_train_tiny_progress_follows_the_trainers_step_lines() -> None:
+    import inspect
+    import logging
+
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from selfgeom.cli import _TrainingBar
+    from selfgeom.models.sg_tiny import train
+
+    assert '"step %d/%d %s (%.0f s)"' in inspect.getsource(train)  # the records the bar reads
+    with Progress(console=Console(file=open(os.devnull, "w"))) as display:  # noqa: SIM115
+        bar = _TrainingBar(display, echo=False)
+        record = logging.LogRecord("t", logging.INFO, "", 0, "step %d/%d %s (%.0f s)", (30, 3500, "total=0.5", 12.0), None)
+        bar.handle(record)
+        (task,) = display.tasks
+        assert (task.completed, task.total) == (30, 3500) and "total=0.5" in task.description
