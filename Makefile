@@ -8,13 +8,17 @@ STAMP  := $(VENV)/.selfgeom-env
 TORCH  ?= torch==2.13.0
 CONSTRAINTS := requirements/constraints.txt
 
-.PHONY: demo test env lock clean-env bench
+.PHONY: demo test test-fast env lock clean-env bench
 
 demo: $(STAMP)
 	$(VENV)/bin/selfgeom demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The inner loop: every test not marked slow (tests/conftest.py lists the slow ones); about 3 minutes here.
+test-fast: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow"
 
 env: $(STAMP)
 

@@ -42,3 +42,82 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+# ``make test-fast`` runs ``-m "not slow"``: besides the tests marked slow in their modules, these are marked
+# here (each took 2 s or more on the shared 2-core machine: end-to-end stage and pipeline runs, TTA and
+# training runs, Prefect, Dask, subprocess crash matrices, real-data and DA3 cross-checks, and every test
+# that starts the Prefect server). ``make test`` (CI) runs everything.
+SLOW_FILES = frozenset(
+    {
+        "tests/benchmarks/test_bench_peers.py",
+        "tests/benchmarks/test_bench_smoke.py",
+        "tests/cli/test_commands.py",
+        "tests/datasets/test_real_data.py",
+        "tests/datasets/test_synthetic_scene.py",
+        "tests/eval/test_da3_crosscheck.py",
+        "tests/eval/test_gt_manifest.py",
+        "tests/matching/test_filter_ablation.py",
+        "tests/models/test_da3.py",
+        "tests/pipeline/test_dask.py",
+        "tests/pipeline/test_faults.py",
+        "tests/pipeline/test_runner.py",
+        "tests/pipeline/test_stage_crash.py",
+        "tests/report/test_plots.py",
+        "tests/report/test_report.py",
+        "tests/stages/test_adapt_stage.py",
+        "tests/stages/test_colmap_reference_stage.py",
+        "tests/stages/test_demo_stages.py",
+        "tests/stages/test_evaluate_stage.py",
+        "tests/stages/test_export_stage.py",
+        "tests/stages/test_filter_stage.py",
+        "tests/stages/test_predict_stage.py",
+        "tests/stages/test_select_views_stage.py",
+        "tests/test_demo.py",
+        "tests/tta/test_e2e.py",
+        "tests/tta/test_peers.py",
+    }
+)
+SLOW_TESTS = frozenset(
+    {
+        "tests/datasets/test_synthetic_render.py::test_tilted_plane_depth_matches_closed_form",
+        "tests/matching/test_lightglue.py::test_batching_does_not_change_results",
+        "tests/matching/test_lightglue.py::test_loaded_weights_take_the_same_path_as_random_init",
+        "tests/models/test_loading.py::test_loading_after_lora_injection_or_into_meta_is_refused",
+        "tests/models/test_registry.py::test_da3_by_name_on_the_meta_device",
+        "tests/models/test_sg_tiny.py::test_clip_targets_are_geometrically_consistent",
+        "tests/models/test_sg_tiny.py::test_resume_is_bit_identical",
+        "tests/models/test_sg_tiny.py::test_shipped_weights_load_and_beat_random_init",
+        "tests/models/test_sg_tiny.py::test_smoke_training_lowers_the_loss_and_writes_a_card",
+        "tests/models/test_sg_tiny.py::test_warm_start_into_a_new_module_trains_it_at_its_own_rate",
+        "tests/models/test_sg_tiny.py::test_warm_start_records_the_file_and_its_lineage",
+        "tests/pipeline/test_fault_matrix.py::test_bad_images_fail_typed_with_file_names_blocked_stays_blocked",
+        "tests/pipeline/test_fault_matrix.py::test_prefect_start_up_timeout_ends_in_a_typed_error",
+        "tests/pipeline/test_fault_matrix.py::test_prefect_start_up_timeout_is_retried_with_longer_waits",
+        "tests/pipeline/test_fault_matrix.py::test_status_follows_the_keys_content_not_mtime",
+        "tests/pipeline/test_fault_matrix.py::test_an_unreachable_prefect_api_url_is_a_typed_error",
+        "tests/pipeline/test_run_layout.py::test_any_sanitised_id_is_one_directory_below_root",
+        "tests/tta/test_loop.py::test_chunked_forward_for_sg_tiny_agrees_where_the_chunks_share_views",
+        "tests/tta/test_loop.py::test_different_seed_changes_the_run",
+        "tests/tta/test_loop.py::test_guard_split_never_trains_on_holdout",
+        "tests/tta/test_loop.py::test_history_columns_determinism_and_best_state",
+        "tests/tta/test_loop.py::test_in_process_resume_equals_uninterrupted",
+        "tests/tta/test_losses.py::test_gradcheck_mvc_ec_bdc",
+    }
+)
+SLOW_FIXTURES = frozenset({"prefect_server"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        rel = item.path.relative_to(REPO).as_posix() if item.path.is_relative_to(REPO) else ""
+        node = f"{rel}::{item.originalname}" if hasattr(item, "originalname") else ""
+        if rel in SLOW_FILES or node in SLOW_TESTS or SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """Under ``-m "not slow"`` the slow modules are not even imported (their imports cost seconds)."""
+    if config.getoption("markexpr", "") != "not slow" or not collection_path.is_relative_to(REPO):
+        return None
+    return True if collection_path.relative_to(REPO).as_posix() in SLOW_FILES else None

@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from selfgeom.cli.configargs import add_config_arguments, bool_values_as_flags, config_from_args
 from selfgeom.errors import ConfigError, SelfGeomError
@@ -188,6 +189,18 @@ def _quiet_libraries(verbose: int) -> None:
         logging.getLogger(name).setLevel(level)
 
 
+class _CurrentStderr(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler on whatever ``sys.stderr`` is when a record comes (callers that swap it, e.g. tests, get theirs)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
@@ -200,7 +213,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     args = parser.parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", handlers=[_CurrentStderr()]
+    )
     verbose = args.verbose
     del args.verbose
     cmd = _commands()[args.command]

@@ -140,7 +140,9 @@ def _state_table(title: str, rows: Sequence[tuple[str, Mapping[str, str]]], widt
 def _legend(console: Console) -> None:
     if console.width < WIDE_COLUMNS:
         stages = ", ".join(f"{_ABBREV[s]}={s}" for s in STAGE_ORDER)
-        console.print(f"[dim]{stages}; cache=cached (skipped, key unchanged), block=blocked, intr=interrupted, -=not run")
+        console.print(
+            f"[dim]{stages}; cache=cached (skipped, key unchanged), block=blocked, intr=interrupted, -=not run"
+        )
 
 
 def _where(path: str | None, message: str | None) -> str:
@@ -178,7 +180,9 @@ def print_status(console: Console, layout: RunLayout, statuses: Sequence[SceneSt
                     f"[yellow]{s.scene} / {st.stage}[/yellow]: blocked ({st.cause}); waits for {', '.join(st.blocked_by)}"
                 )
             elif st.state == "interrupted":
-                console.print(f"[magenta]{s.scene} / {st.stage}[/magenta]: interrupted (its run was killed); rerun to resume")
+                console.print(
+                    f"[magenta]{s.scene} / {st.stage}[/magenta]: interrupted (its run was killed); rerun to resume"
+                )
     bad = [s.scene for s in statuses if not s.ok]
     if bad:
         console.print(f"{len(bad)} of {len(statuses)} scenes need attention: {', '.join(bad)}")
@@ -336,7 +340,9 @@ def run_pipeline_command(config: StageConfig) -> int:
         with stage_progress(console) as observe:
             report = run_batch(config, observer=observe)
     if not report.scenes:
-        console.print(f"[yellow]no scenes found (dataset {escape(str(config.dataset))}, work dir {escape(config.work_dir)})")
+        console.print(
+            f"[yellow]no scenes found (dataset {escape(str(config.dataset))}, work dir {escape(config.work_dir)})"
+        )
         return 1
     print_batch(console, config, report)
     return 0 if report.ok else 1

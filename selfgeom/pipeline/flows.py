@@ -40,8 +40,8 @@ from prefect.futures import PrefectFuture, as_completed
 
 from selfgeom.errors import PrefectStartupError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
-from selfgeom.pipeline.faults import typed_storage_error
 from selfgeom.pipeline.dask import gpu_annotation, make_task_runner, scene_slots
+from selfgeom.pipeline.faults import typed_storage_error
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import (
     BatchReport,
@@ -226,6 +226,9 @@ class PrefectAPI:
 STARTUP_TIMEOUTS_S: tuple[float, ...] = (30.0, 60.0, 90.0)
 """Waits for a temporary server to answer, one per attempt (the retry budget)."""
 
+RETRY_PAUSE_S = 2.0
+"""Pause between two health checks of the server ``PREFECT_API_URL`` names."""
+
 _FIX = (
     "start one server and reuse it: `prefect server start` in another shell, then "
     "`export PREFECT_API_URL=http://127.0.0.1:4200/api` (docs/pipeline.md); or run with --engine plain"
@@ -245,7 +248,7 @@ def _check_running(url: str, timeouts: Sequence[float]) -> float:
             error = RuntimeError(f"HTTP {response.status_code}")
         except httpx.HTTPError as exc:
             error = exc
-        time.sleep(min(timeout, 2.0))
+        time.sleep(RETRY_PAUSE_S)
     raise PrefectStartupError(
         f"the Prefect server at {url} (PREFECT_API_URL) does not answer ({error}) after "
         f"{len(timeouts)} tries in {time.monotonic() - t0:.0f} s.",

@@ -281,7 +281,10 @@ class SceneRun:
         if isinstance(exc, MissingUpstreamError):
             self.block(spec, (exc.stage,))
             return
-        exc = typed_storage_error(exc, self.layout, scene=self.scene, where=self.layout.stage_dir(self.scene, spec.name)) or exc
+        exc = (
+            typed_storage_error(exc, self.layout, scene=self.scene, where=self.layout.stage_dir(self.scene, spec.name))
+            or exc
+        )
         started = self.report.stages[spec.name].started_at if spec.name in self.report.stages else _now()
         rec = StageRecord(
             spec.name,

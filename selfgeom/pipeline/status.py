@@ -159,7 +159,9 @@ def _staleness(
     return _raw_inputs_changed(marker)
 
 
-def _cause(stage: str, stages: dict[str, StageStatus], records: dict[str, Any], seen: frozenset[str] = frozenset()) -> str:
+def _cause(
+    stage: str, stages: dict[str, StageStatus], records: dict[str, Any], seen: frozenset[str] = frozenset()
+) -> str:
     """The root of a block: the failed (or never run) stage the chain of ``blocked_by`` ends at."""
     causes = []
     for up in (records.get(stage) or {}).get("blocked_by", ()):

@@ -244,7 +244,7 @@ def _kv_table(data: Mapping[str, Any], caption: str | None = None) -> _Html:
 @dataclasses.dataclass(frozen=True)
 class StageState:
     """One stage of a scene: ``state`` as :func:`selfgeom.pipeline.status.scene_status` says
-    (done, failed, blocked, running, interrupted, pending) and a one-line ``detail``: the output's
+    (done, stale, failed, blocked, running, interrupted, pending) and a one-line ``detail``: the output's
     key and duration, or the recorded error."""
 
     stage: StageName
@@ -270,7 +270,9 @@ def stage_states(layout: RunLayout, scene: str) -> list[StageState]:
                 continue
             detail = "" if marker is None else f"key {marker.key[:12]}, {marker.duration_s:.1f} s"
         elif st.state == "blocked":
-            detail = f"blocked by {', '.join(st.blocked_by)}"
+            detail = f"blocked by {', '.join(st.blocked_by)} ({st.cause})"
+        elif st.state == "stale":
+            detail = f"stale: {st.reason}; the next run recomputes it"
         else:
             detail = {"pending": "not run", "running": "running now", "interrupted": "its run was killed"}.get(
                 st.state, st.state
@@ -304,7 +306,7 @@ class _Scene:
         state = self.states[stage]
         if state.state == "failed":
             raise _Unavailable(f"No {what}: the {stage} stage failed: {state.detail}")
-        if state.state == "done":
+        if state.state in ("done", "stale"):
             raise _Unavailable(f"No {what}: the {stage} stage's output has no {path.name}")
         if state.state == "pending":
             raise _Unavailable(f"No {what}: the {stage} stage has not run")
@@ -342,7 +344,7 @@ class _Scene:
         return self._predictions[stage]
 
     def has(self, stage: StageName, path: Path) -> bool:
-        return path.exists() and self.states[stage].state == "done"
+        return path.exists() and self.states[stage].state in ("done", "stale")  # stale: published, inputs changed
 
     @functools.cached_property
     def selection(self) -> Any:

@@ -55,6 +55,7 @@ def _losses(row: Mapping[str, Any]) -> str:
     terms = [(k[5:], v) for k, v in row.items() if k.startswith("loss_") and isinstance(v, float) and math.isfinite(v)]
     return " ".join(f"{k}={v:.3g}" for k, v in terms) or str(row.get("skipped") or "")
 
+
 __all__ = [
     "CODE_VERSION",
     "HISTORY_SCHEMA",

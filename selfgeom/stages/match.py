@@ -33,7 +33,9 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
     matcher = create_matcher(config)
     weight_ids = getattr(matcher, "weight_ids", None)
     key = make_stage_key(
-        "match", CODE_VERSION, {"matcher": config.to_dict(), "weights": weight_ids},
+        "match",
+        CODE_VERSION,
+        {"matcher": config.to_dict(), "weights": weight_ids},
         upstream_keys=[upstream_key(layout, scene, "ingest")],
     )
 

@@ -105,9 +105,11 @@ def test_train_tiny_progress_follows_the_trainers_step_lines() -> None:
     from selfgeom.models.sg_tiny import train
 
     assert '"step %d/%d %s (%.0f s)"' in inspect.getsource(train)  # the records the bar reads
-    with Progress(console=Console(file=open(os.devnull, "w"))) as display:  # noqa: SIM115
+    with Progress(console=Console(file=open(os.devnull, "w"))) as display:
         bar = _TrainingBar(display, echo=False)
-        record = logging.LogRecord("t", logging.INFO, "", 0, "step %d/%d %s (%.0f s)", (30, 3500, "total=0.5", 12.0), None)
+        record = logging.LogRecord(
+            "t", logging.INFO, "", 0, "step %d/%d %s (%.0f s)", (30, 3500, "total=0.5", 12.0), None
+        )
         bar.handle(record)
         (task,) = display.tasks
         assert (task.completed, task.total) == (30, 3500) and "total=0.5" in task.description

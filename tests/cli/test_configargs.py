@@ -50,8 +50,23 @@ def test_defaults_equal_the_config_defaults() -> None:
 
 def test_every_field_reaches_the_config() -> None:
     cfg = parse(
-        ["--name", "x", "--mode", "b", "--flag", "--sizes", "3", "4", "5", "--limit", "7",
-         "--inner.lr", "0.5", "--inner.steps", "3"]
+        [
+            "--name",
+            "x",
+            "--mode",
+            "b",
+            "--flag",
+            "--sizes",
+            "3",
+            "4",
+            "5",
+            "--limit",
+            "7",
+            "--inner.lr",
+            "0.5",
+            "--inner.steps",
+            "3",
+        ]
     )
     assert cfg == Outer(name="x", mode="b", flag=True, sizes=(3, 4, 5), limit=7, inner=Inner(lr=0.5, steps=3))
 

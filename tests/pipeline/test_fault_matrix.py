@@ -149,7 +149,9 @@ def test_disk_full_while_writing_an_artifact_is_typed_recorded_and_resumes(
         target = out / "matches.parquet"
         if fault == "ENOSPC":
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(target))
-        raise SafetensorError('Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: "No space left on device" })')  # noqa: E501
+        raise SafetensorError(
+            'Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: "No space left on device" })'
+        )
 
     monkeypatch.setattr(match_stage, "write_scene_matches", full)
     (scene,) = run_batch(cfg).scenes
@@ -211,7 +213,7 @@ def _patch_server(monkeypatch, fail_times: int) -> list:
     """Prefect's temporary server times out ``fail_times`` times, then "starts" (no process: nothing calls it)."""
     from prefect.server.api.server import SubprocessASGIServer
 
-    import selfgeom.pipeline.flows as flows
+    from selfgeom.pipeline import flows
 
     calls: list = []
 
@@ -244,12 +246,13 @@ def test_prefect_start_up_timeout_is_retried_with_longer_waits(tmp_path, monkeyp
 
 @pytest.mark.usefixtures("no_api_url")
 def test_prefect_start_up_timeout_ends_in_a_typed_error(tmp_path, tiny_scene_dir, monkeypatch, capsys) -> None:
-    import selfgeom.pipeline.flows as flows
+    from selfgeom.pipeline import flows
 
     calls = _patch_server(monkeypatch, fail_times=99)
     monkeypatch.setattr(flows, "STARTUP_TIMEOUTS_S", (1, 2, 3))
-    with pytest.raises(PrefectStartupError, match="did not start in 2 tries"), flows.prefect_api(
-        RunLayout(tmp_path), timeouts_s=(1, 2)
+    with (
+        pytest.raises(PrefectStartupError, match="did not start in 2 tries"),
+        flows.prefect_api(RunLayout(tmp_path), timeouts_s=(1, 2)),
     ):
         pass
     calls.clear()
@@ -266,18 +269,19 @@ def test_an_unreachable_prefect_api_url_is_a_typed_error(monkeypatch) -> None:
 
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    import selfgeom.pipeline.flows as flows
+    from selfgeom.pipeline import flows
 
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    monkeypatch.setattr(flows.time, "sleep", lambda s: None)
+    monkeypatch.setattr(flows, "RETRY_PAUSE_S", 0.01)
     url = f"http://127.0.0.1:{port}/api"
-    with temporary_settings(updates={PREFECT_API_URL: url}):
-        with pytest.raises(PrefectStartupError, match=f"the Prefect server at {url}"), flows.prefect_api(
-            RunLayout(Path("unused"))
-        ):
-            pass
+    with (
+        temporary_settings(updates={PREFECT_API_URL: url}),
+        pytest.raises(PrefectStartupError, match=f"the Prefect server at {url}"),
+        flows.prefect_api(RunLayout(Path("unused"))),
+    ):
+        pass
 
 
 # ---- bad input ------------------------------------------------------------------------------------
@@ -393,9 +397,7 @@ def test_status_follows_the_keys_content_not_mtime(tmp_path, tiny_scene_dir, cap
     assert main(["status", str(work)]) == 0
     capsys.readouterr()
     assert main(["run", str(data), "--stages", "filter", *args]) == 0
-    assert set(read_run_record(layout, scene)["stages"][s]["state"] for s in ("ingest", "match", "filter")) == {
-        "skipped"
-    }
+    assert {read_run_record(layout, scene)["stages"][s]["state"] for s in ("ingest", "match", "filter")} == {"skipped"}
 
     pixels = np.array(Image.open(image))
     pixels[:8] = 255 - pixels[:8]
