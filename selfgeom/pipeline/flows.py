@@ -285,6 +285,52 @@ def _flush_clients() -> None:
             logger.debug("draining %s failed: %s", worker.__name__, exc)
 
 
+def _healthy_within(url: str, seconds: float) -> bool:
+    import httpx
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/health", timeout=max(1.0, deadline - time.monotonic())).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    return False
+
+
+def _start_server(log: Path, timeouts_s: Sequence[float]) -> Any:
+    """A started temporary server (Prefect's ``SubprocessASGIServer``), or None after ``len(timeouts_s)`` tries.
+
+    A server that is still starting when a wait ends is given the next wait (a loaded machine is slow,
+    and a restart would begin again); one whose process died is started again.
+    """
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = None
+    for attempt, timeout in enumerate(timeouts_s, 1):
+        process = None if server is None else server.server_process
+        if process is not None and process.poll() is None:  # still starting: wait on it
+            if _healthy_within(server.api_url, timeout):
+                server.running = True
+                return server
+            error = f"no answer from {server.api_url} within {timeout:.0f} s more"
+        else:
+            if server is not None:
+                server.stop()
+            server = SubprocessASGIServer()
+            try:
+                with _child_output_to(log):
+                    server.start(timeout=int(timeout))
+                return server
+            except RuntimeError as exc:
+                error = str(exc).split(" stdout:")[0]
+        logger.warning("Prefect server start-up: try %d of %d failed: %s", attempt, len(timeouts_s), error)
+    if server is not None:
+        server.stop()
+    return None
+
+
 @contextlib.contextmanager
 def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None) -> Iterator[PrefectAPI]:
     """The Prefect API for one batch: ``PREFECT_API_URL`` when set (checked), else a temporary local server.
@@ -300,27 +346,14 @@ def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None)
     if url:
         yield PrefectAPI(str(url), started=False, seconds=_check_running(str(url), (10.0, 20.0, 30.0)))
         return
-    from prefect.server.api.server import SubprocessASGIServer
 
     log = layout.run_logs() / "prefect-server.log"
     t0 = time.monotonic()
-    server = None
-    errors = []
-    for attempt, timeout in enumerate(timeouts_s, 1):
-        server = SubprocessASGIServer()
-        try:
-            with _child_output_to(log):
-                server.start(timeout=int(timeout))
-            break
-        except RuntimeError as exc:
-            errors.append(str(exc).split(" stdout:")[0])
-            logger.warning("Prefect server start-up attempt %d of %d failed: %s", attempt, len(timeouts_s), errors[-1])
-            server.stop()
-            server = None
+    server = _start_server(log, timeouts_s)
     if server is None:
         raise PrefectStartupError(
             f"a temporary Prefect server did not start in {len(timeouts_s)} tries "
-            f"({time.monotonic() - t0:.0f} s; last: {errors[-1] if errors else 'no attempt'}; its log: {log}).",
+            f"({time.monotonic() - t0:.0f} s; its log: {log}).",
             fix=_FIX,
         )
     info = PrefectAPI(server.api_url, started=True, seconds=time.monotonic() - t0, log=log)

@@ -245,6 +245,31 @@ def test_prefect_start_up_timeout_is_retried_with_longer_waits(tmp_path, monkeyp
 
 
 @pytest.mark.usefixtures("no_api_url")
+def test_a_server_still_starting_after_a_timeout_is_waited_for_not_restarted(tmp_path, monkeypatch) -> None:
+    from prefect.server.api.server import SubprocessASGIServer
+
+    from selfgeom.pipeline import flows
+
+    calls = _patch_server(monkeypatch, fail_times=99)
+    real_start = SubprocessASGIServer.start
+
+    class Starting:  # the uvicorn process: alive, not answering yet
+        def poll(self):
+            return None
+
+    def start(self, timeout=None):
+        self.port, self.server_process = 4998, Starting()
+        real_start(self, timeout)
+
+    monkeypatch.setattr(SubprocessASGIServer, "start", start)
+    waits: list[float] = []
+    monkeypatch.setattr(flows, "_healthy_within", lambda url, s: waits.append(s) or len(waits) == 2)
+    with flows.prefect_api(RunLayout(tmp_path), timeouts_s=(1, 2, 3)) as api:
+        assert api.url == "http://127.0.0.1:4998/api"
+    assert calls == [1, "flush", "stop"] and waits == [2, 3]  # started once, then waited on
+
+
+@pytest.mark.usefixtures("no_api_url")
 def test_prefect_start_up_timeout_ends_in_a_typed_error(tmp_path, tiny_scene_dir, monkeypatch, capsys) -> None:
     from selfgeom.pipeline import flows
 
@@ -419,3 +444,16 @@ def test_status_follows_the_keys_content_not_mtime(tmp_path, tiny_scene_dir, cap
     assert doc["ok"] is False and doc["stages"]["baseline"]["state"] == "stale"
     assert main(["run", str(data), "--stages", "filter", *args]) == 0
     assert main(["status", str(work)]) == 0
+
+
+@pytest.mark.usefixtures("no_api_url")
+def test_a_prefect_run_on_a_temporary_server_ends_quietly(tmp_path, tiny_scene_dir, capfd) -> None:
+    """Before: ~150 lines of "Error flushing events" / CancelledError tracebacks after a successful run."""
+    work = tmp_path / "work"
+    argv = ["run", str(tiny_scene_dir), "--work-dir", str(work), "--stages", "ingest", "--engine", "prefect"]
+    assert main([*argv, *SMOKE]) == 0
+    out, err = capfd.readouterr()
+    assert squash("Prefect: started a temporary server") in squash(out)
+    assert "[1/1]" in out and squash("1 of 1 scenes complete") in squash(out)
+    assert "Traceback" not in err and "Error flushing" not in err and "CancelledError" not in err, err
+    assert (work / "_logs" / "prefect-server.log").is_file()
