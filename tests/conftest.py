@@ -61,6 +61,7 @@ SLOW_FILES = frozenset(
         "tests/models/test_da3.py",
         "tests/pipeline/test_dask.py",
         "tests/pipeline/test_faults.py",
+        "tests/pipeline/test_progress.py",
         "tests/pipeline/test_runner.py",
         "tests/pipeline/test_stage_crash.py",
         "tests/report/test_plots.py",

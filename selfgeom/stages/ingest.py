@@ -1,8 +1,9 @@
 """Ingest stage: validate a scene's images and GT files and freeze its manifest in the run.
 
 Output: ``<scene>/ingest/manifest.json`` with an absolute ``root``. The key covers the config, the
-manifest's content and a fingerprint (path, size, mtime) of every image and GT file, so an edited
-input or manifest re-ingests and everything downstream recomputes.
+manifest's content and the content digest (path, size, sha256) of every image and GT file, so an
+edited input or manifest re-ingests and everything downstream recomputes, while a file copied
+back unchanged (a new mtime) keeps every key.
 """
 
 from __future__ import annotations
