@@ -7,6 +7,7 @@ terminal through ``rich``; library code underneath only logs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -330,12 +331,16 @@ def run_pipeline_command(config: StageConfig) -> int:
     _expect(config, RunConfig)
     console = Console()
     if config.engine == "prefect":
-        from selfgeom.pipeline.flows import run_prefect_batch
+        from selfgeom.pipeline.flows import PrefectAPI, run_prefect_batch
 
         layout = config.layout()
         total = len(batch_scene_names(config, layout))
-        with scene_progress(console, layout, total):
-            report = run_prefect_batch(config, announce=lambda api: console.print(api.describe()))
+
+        def display(api: PrefectAPI) -> contextlib.AbstractContextManager[None]:
+            console.print(api.describe())
+            return scene_progress(console, layout, total)
+
+        report = run_prefect_batch(config, display=display)
     else:
         with stage_progress(console) as observe:
             report = run_batch(config, observer=observe)

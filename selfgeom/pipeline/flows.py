@@ -365,10 +365,13 @@ def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None)
         server.stop()
 
 
-def run_prefect_batch(config: RunConfig, *, announce: Callable[[PrefectAPI], None] | None = None) -> BatchReport:
+def run_prefect_batch(
+    config: RunConfig, *, display: Callable[[PrefectAPI], contextlib.AbstractContextManager[Any]] | None = None
+) -> BatchReport:
     """:func:`batch_flow` over ``config``'s scenes, as a :class:`~selfgeom.pipeline.scene.BatchReport`.
 
-    ``announce`` is told which Prefect API the batch uses before it starts.
+    ``display(api)`` (e.g. a progress display) is entered once the Prefect API is ready (a temporary
+    server writes to the terminal's file descriptors while it starts) and left when the batch ends.
     """
     from selfgeom.pipeline.scene import check_work_dir_writable, folders_without_scene
 
@@ -377,8 +380,7 @@ def run_prefect_batch(config: RunConfig, *, announce: Callable[[PrefectAPI], Non
     skipped = folders_without_scene(config)
     with prefect_api(layout) as api:
         logger.info("%s", api.describe())
-        if announce is not None:
-            announce(api)
-        report = BatchReport.from_dict(batch_flow(config.to_dict()))
+        with display(api) if display is not None else contextlib.nullcontext():
+            report = BatchReport.from_dict(batch_flow(config.to_dict()))
     report.folders_without_scene = skipped
     return report
