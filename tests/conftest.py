@@ -102,6 +102,7 @@ SLOW_TESTS = frozenset(
         "tests/pipeline/test_fault_matrix.py::test_a_black_scene_evaluate_is_blocked_by_its_failed_colmap_reference",
         "tests/pipeline/test_fault_matrix.py::test_a_prefect_run_on_a_temporary_server_ends_quietly",
         "tests/pipeline/test_fault_matrix.py::test_a_server_still_starting_after_a_timeout_is_waited_for_not_restarted",
+        "tests/pipeline/test_fault_matrix.py::test_a_temporary_server_this_process_already_runs_is_reused",
         "tests/pipeline/test_fault_matrix.py::test_an_unreachable_prefect_api_url_is_a_typed_error",
         "tests/pipeline/test_fault_matrix.py::test_bad_images_fail_typed_with_file_names_blocked_stays_blocked",
         "tests/pipeline/test_fault_matrix.py::test_nan_ground_truth",

@@ -213,10 +213,12 @@ class PrefectAPI:
     started: bool
     seconds: float
     log: Path | None = None
+    source: str = "PREFECT_API_URL"
+    """Where a server not started here comes from."""
 
     def describe(self) -> str:
         if not self.started:
-            return f"Prefect: using the running server at {self.url} (PREFECT_API_URL)"
+            return f"Prefect: using the running server at {self.url} ({self.source})"
         return (
             f"Prefect: started a temporary server at {self.url} in {self.seconds:.1f} s (its log: {self.log}); "
             "set PREFECT_API_URL to reuse a running server (docs/pipeline.md)"
@@ -347,6 +349,12 @@ def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None)
         yield PrefectAPI(str(url), started=False, seconds=_check_running(str(url), (10.0, 20.0, 30.0)))
         return
 
+    from prefect.server.api.server import SubprocessASGIServer
+
+    current = SubprocessASGIServer()  # Prefect keeps one temporary server per process
+    if current.running:  # started before in this process: use it and leave it running
+        yield PrefectAPI(current.api_url, started=False, seconds=0.0, source="this process's temporary server")
+        return
     log = layout.run_logs() / "prefect-server.log"
     t0 = time.monotonic()
     server = _start_server(log, timeouts_s)

@@ -270,7 +270,7 @@ def stage_states(layout: RunLayout, scene: str) -> list[StageState]:
                 continue
             detail = "" if marker is None else f"key {marker.key[:12]}, {marker.duration_s:.1f} s"
         elif st.state == "blocked":
-            detail = f"blocked by {', '.join(st.blocked_by)} ({st.cause})"
+            detail = f"blocked by {', '.join(st.blocked_by)}"
         elif st.state == "stale":
             detail = f"stale: {st.reason}; the next run recomputes it"
         else:

@@ -202,8 +202,11 @@ def test_storage_errors_of_every_writer_are_typed(tmp_path) -> None:
 
 @pytest.fixture
 def no_api_url(monkeypatch) -> Iterator[None]:
+    """No PREFECT_API_URL and no temporary server of this process (the session's test server stays up)."""
+    from prefect.server.api.server import SubprocessASGIServer
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
+    monkeypatch.setattr(SubprocessASGIServer, "_instances", {})
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     with temporary_settings(updates={PREFECT_API_URL: None}):
         yield
@@ -225,7 +228,7 @@ def _patch_server(monkeypatch, fail_times: int) -> list:
 
     def stop(self):
         calls.append("stop")
-        SubprocessASGIServer._instances.clear()
+        SubprocessASGIServer._instances.clear()  # the fixture's empty dict
 
     monkeypatch.setattr(SubprocessASGIServer, "start", start)
     monkeypatch.setattr(SubprocessASGIServer, "stop", stop)
@@ -267,6 +270,20 @@ def test_a_server_still_starting_after_a_timeout_is_waited_for_not_restarted(tmp
     with flows.prefect_api(RunLayout(tmp_path), timeouts_s=(1, 2, 3)) as api:
         assert api.url == "http://127.0.0.1:4998/api"
     assert calls == [1, "flush", "stop"] and waits == [2, 3]  # started once, then waited on
+
+
+@pytest.mark.usefixtures("no_api_url")
+def test_a_temporary_server_this_process_already_runs_is_reused(tmp_path, monkeypatch) -> None:
+    from prefect.server.api.server import SubprocessASGIServer
+
+    from selfgeom.pipeline import flows
+
+    calls = _patch_server(monkeypatch, fail_times=0)
+    server = SubprocessASGIServer()
+    server.port, server.running = 4997, True
+    with flows.prefect_api(RunLayout(tmp_path)) as api:
+        assert not api.started and api.url == "http://127.0.0.1:4997/api" and "this process" in api.describe()
+    assert calls == [] and server.running  # neither started nor stopped here
 
 
 @pytest.mark.usefixtures("no_api_url")
