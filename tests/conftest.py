@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+
+# The content-digest cache of input files (selfgeom.pipeline.digests) lives in a temporary directory for
+# the session, not in the user's ~/.cache (subprocesses of the tests inherit it).
+os.environ.setdefault("SELFGEOM_CACHE_DIR", tempfile.mkdtemp(prefix="selfgeom-digests-"))
 
 settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
 settings.register_profile("dev", max_examples=60, deadline=None)
