@@ -11,16 +11,18 @@ Tasks return small values only (keys, timings), never arrays.
 ``batch_flow(config, dataset)`` lists the dataset's scenes at each run, then runs a sub-flow
 whose task runner comes from the config (threads, a local Dask cluster, or a Dask scheduler,
 see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, at most
-``scene_slots`` at a time, and each scene task runs ``scene_flow``. A scene that fails is
-recorded (its stage and error) and never stops the others.
+``scene_slots`` at a time, and each scene task runs ``scene_flow``'s body (its stage tasks nest
+under the scene task). A scene that fails is recorded (its stage and error) and never stops the
+others.
 
 Flow parameters are JSON (``RunConfig.to_dict()``), so a deployment can carry them.
 
 :func:`run_prefect_batch` (the CLI's ``--engine prefect``) runs the batch against the server that
 ``PREFECT_API_URL`` names, after checking that it answers, or else against a temporary local
-server it starts itself (:func:`prefect_api`): start-up is retried with longer waits within a
-bounded budget, the server's own output goes to ``<work_dir>/_logs/prefect-server.log``, and
-client events are flushed before it is stopped.
+server it starts itself (:func:`prefect_api`; one this process already runs is reused):
+start-up is retried with longer waits within a bounded budget (a server still starting is
+waited on, not restarted), the server's own output goes to ``<work_dir>/_logs/prefect-server.log``,
+and client events are flushed before it is stopped.
 """
 
 from __future__ import annotations
