@@ -17,8 +17,9 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from selfgeom.cli.configargs import add_config_arguments, config_from_args
+from selfgeom.cli.configargs import add_config_arguments, bool_values_as_flags, config_from_args
 from selfgeom.errors import ConfigError, SelfGeomError
 from selfgeom.schemas.config import StageConfig
 
@@ -73,10 +74,43 @@ def _train_config() -> type[StageConfig]:
     return TrainTinyConfig
 
 
+class _TrainingBar(logging.Handler):
+    """A rich progress bar driven by the trainer's ``step N/M ...`` log records (logged every 10 steps)."""
+
+    def __init__(self, display: object, *, echo: bool) -> None:
+        super().__init__(logging.INFO)
+        self.display = display
+        self.echo = echo
+        self.bar = display.add_task("sg-tiny training", total=None)  # type: ignore[attr-defined]
+
+    def emit(self, record: logging.LogRecord) -> None:
+        args = record.args if isinstance(record.args, tuple) else ()
+        if record.msg.startswith("step %d/%d") and len(args) >= 3:
+            step, steps, losses = args[:3]
+            self.display.update(self.bar, completed=step, total=steps, description=f"sg-tiny training {losses}")  # type: ignore[attr-defined]
+        elif self.echo:  # validation results, resumption: kept visible without -v
+            self.display.console.print(record.getMessage(), markup=False, highlight=False)  # type: ignore[attr-defined]
+
+
 def _run_train_tiny(config: StageConfig) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from selfgeom.models.sg_tiny.train import train_tiny
 
-    path = train_tiny(config)  # type: ignore[arg-type]
+    train_log = logging.getLogger("selfgeom.models.sg_tiny.train")
+    level, propagate = train_log.level, train_log.propagate
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()) as display:
+        verbose = logging.getLogger().getEffectiveLevel() <= logging.INFO
+        bar = _TrainingBar(display, echo=not verbose)
+        train_log.addHandler(bar)
+        train_log.setLevel(min(logging.INFO, logging.getLogger().getEffectiveLevel()))
+        train_log.propagate = verbose  # -v: the log lines as well
+        try:
+            path = train_tiny(config)  # type: ignore[arg-type]
+        finally:
+            train_log.removeHandler(bar)
+            train_log.setLevel(level)
+            train_log.propagate = propagate
     print(f"sg-tiny weights: {path}")
     return 0
 
@@ -119,12 +153,22 @@ def _prepare_source(args: argparse.Namespace) -> None:
         args.dataset__scenes = list(detected.scenes)
 
 
+_OPTIONS_NOTE = (
+    "Every option is a config field (nested ones as --outer.inner); a yes/no option is --x / --no-x or "
+    "--x true|false, a list option takes several values, 'none' unsets an optional one."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="selfgeom", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, cmd in _commands().items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        lead = f" {cmd.positional.upper()}" if cmd.positional else " [SOURCE]" if cmd.add_args else ""
+        p = sub.add_parser(
+            name, help=cmd.help, description=f"{cmd.help}. {_OPTIONS_NOTE}",
+            usage=f"selfgeom {name}{lead} [options]",
+        )  # fmt: skip
         if cmd.positional is not None:
             p.add_argument(cmd.positional, help=f"sets --{cmd.positional.replace('_', '-')}")
         if cmd.add_args is not None:
@@ -134,12 +178,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _quiet_libraries(verbose: int) -> None:
-    """Prefect and Dask log at selfgeom's level; set before Prefect is imported (it reads the env then)."""
+    """Prefect and Dask log warnings only unless ``-v`` (INFO) or ``-vv`` (DEBUG).
+
+    Set through the environment before either is imported (both read it then), so Dask worker
+    processes and Prefect's own logging configuration inherit it; the user's own settings win.
+    """
     level = {0: "WARNING", 1: "INFO"}.get(verbose, "DEBUG")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", level)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    for name in ("distributed", "prefect", "httpx"):
-        logging.getLogger(name).setLevel(level if verbose else "WARNING")
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", level.lower())
+    for name in ("distributed", "prefect", "httpx", "httpcore"):
+        logging.getLogger(name).setLevel(level)
+
+
+class _CurrentStderr(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler on whatever ``sys.stderr`` is when a record comes (callers that swap it, e.g. tests, get theirs)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -148,9 +209,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     pre.add_argument("-v", "--verbose", action="count", default=0)
     _quiet_libraries(pre.parse_known_args(argv)[0].verbose)
     parser = build_parser()
+    try:
+        argv = bool_values_as_flags(argv, parser)
+    except ConfigError as exc:
+        parser.error(str(exc))
     args = parser.parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", handlers=[_CurrentStderr()]
+    )
     verbose = args.verbose
     del args.verbose
     cmd = _commands()[args.command]
@@ -162,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SelfGeomError as exc:
         if verbose:
             logger.exception("failed")
-        print(f"selfgeom {args.command}: error: {exc}", file=sys.stderr)
+        print(f"selfgeom {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 
 

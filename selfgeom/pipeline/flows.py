@@ -11,16 +11,28 @@ Tasks return small values only (keys, timings), never arrays.
 ``batch_flow(config, dataset)`` lists the dataset's scenes at each run, then runs a sub-flow
 whose task runner comes from the config (threads, a local Dask cluster, or a Dask scheduler,
 see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, at most
-``scene_slots`` at a time, and each scene task runs ``scene_flow``. A scene that fails is
-recorded (its stage and error) and never stops the others.
+``scene_slots`` at a time, and each scene task runs ``scene_flow``'s body (its stage tasks nest
+under the scene task). A scene that fails is recorded (its stage and error) and never stops the
+others.
 
 Flow parameters are JSON (``RunConfig.to_dict()``), so a deployment can carry them.
+
+:func:`run_prefect_batch` (the CLI's ``--engine prefect``) runs the batch against the server that
+``PREFECT_API_URL`` names, after checking that it answers, or else against a temporary local
+server it starts itself (:func:`prefect_api`; one this process already runs is reused):
+start-up is retried with longer waits within a bounded budget (a server still starting is
+waited on, not restarted), the server's own output goes to ``<work_dir>/_logs/prefect-server.log``,
+and client events are flushed before it is stopped.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
+import os
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +40,10 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture, as_completed
 
-from selfgeom.errors import SelfGeomError
+from selfgeom.errors import PrefectStartupError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
 from selfgeom.pipeline.dask import gpu_annotation, make_task_runner, scene_slots
+from selfgeom.pipeline.faults import typed_storage_error
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import (
     BatchReport,
@@ -48,7 +61,7 @@ from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
 
-__all__ = ["batch_flow", "run_prefect_batch", "scene_flow", "scene_task", "stage_task"]
+__all__ = ["PrefectAPI", "batch_flow", "prefect_api", "run_prefect_batch", "scene_flow", "scene_task", "stage_task"]
 
 logger = logging.getLogger(__name__)
 
@@ -67,11 +80,15 @@ def stage_task(
     from prefect.runtime import task_run
 
     attempt = int(task_run.run_count or 1)
+    layout = RunLayout(root)
     try:
-        return call_stage(get_spec(stage), config, RunLayout(root), scene, manifest), attempt
-    except Exception as exc:
+        return call_stage(get_spec(stage), config, layout, scene, manifest), attempt
+    except Exception as raw:
+        exc = typed_storage_error(raw, layout, scene=scene, where=layout.stage_dir(scene, stage)) or raw  # type: ignore[arg-type]
         exc.attempts = attempt  # type: ignore[attr-defined]
-        raise
+        if exc is raw:
+            raise
+        raise exc from raw
 
 
 def _as_config(config: RunConfig | dict[str, Any]) -> RunConfig:
@@ -136,8 +153,12 @@ def scene_flow(config: dict[str, Any], scene: str) -> dict[str, Any]:
 
 @task(name="scene", task_run_name="scene-{scene}", cache_policy=NO_CACHE)
 def scene_task(config: dict[str, Any], scene: str) -> dict[str, Any]:
-    """``scene_flow`` as a task, so a task runner (threads, Dask) can run scenes side by side."""
-    return scene_flow(config, scene)
+    """``scene_flow``'s body as a task, so a task runner (threads, Dask) can run scenes side by side.
+
+    The stage tasks nest under this task; a sub-flow run per scene would cost one more round of
+    API calls per scene (the server's flow-run creation dominated a cached batch).
+    """
+    return scene_flow.fn(config, scene)
 
 
 @flow(name="selfgeom-scenes", validate_parameters=False)
@@ -186,6 +207,190 @@ def batch_flow(config: dict[str, Any], dataset: dict[str, Any] | None = None) ->
     return _scenes_flow.with_options(task_runner=runner)(cfg.to_dict(), names)
 
 
-def run_prefect_batch(config: RunConfig) -> BatchReport:
-    """:func:`batch_flow` over ``config``'s scenes, as a :class:`~selfgeom.pipeline.scene.BatchReport`."""
-    return BatchReport.from_dict(batch_flow(config.to_dict()))
+@dataclasses.dataclass(frozen=True)
+class PrefectAPI:
+    """The Prefect API a batch reports to: ``started`` (a temporary server of this process) or not."""
+
+    url: str
+    started: bool
+    seconds: float
+    log: Path | None = None
+    source: str = "PREFECT_API_URL"
+    """Where a server not started here comes from."""
+
+    def describe(self) -> str:
+        if not self.started:
+            return f"Prefect: using the running server at {self.url} ({self.source})"
+        return (
+            f"Prefect: started a temporary server at {self.url} in {self.seconds:.1f} s (its log: {self.log}); "
+            "set PREFECT_API_URL to reuse a running server (docs/pipeline.md)"
+        )
+
+
+STARTUP_TIMEOUTS_S: tuple[float, ...] = (30.0, 60.0, 90.0)
+"""Waits for a temporary server to answer, one per attempt (the retry budget)."""
+
+RETRY_PAUSE_S = 2.0
+"""Pause between two health checks of the server ``PREFECT_API_URL`` names."""
+
+_FIX = (
+    "start one server and reuse it: `prefect server start` in another shell, then "
+    "`export PREFECT_API_URL=http://127.0.0.1:4200/api` (docs/pipeline.md); or run with --engine plain"
+)
+
+
+def _check_running(url: str, timeouts: Sequence[float]) -> float:
+    import httpx
+
+    t0 = time.monotonic()
+    error: Exception | None = None
+    for timeout in timeouts:
+        try:
+            response = httpx.get(url.rstrip("/") + "/health", timeout=timeout)
+            if response.status_code == 200:
+                return time.monotonic() - t0
+            error = RuntimeError(f"HTTP {response.status_code}")
+        except httpx.HTTPError as exc:
+            error = exc
+        time.sleep(RETRY_PAUSE_S)
+    raise PrefectStartupError(
+        f"the Prefect server at {url} (PREFECT_API_URL) does not answer ({error}) after "
+        f"{len(timeouts)} tries in {time.monotonic() - t0:.0f} s.",
+        fix="start it (`prefect server start`), correct PREFECT_API_URL, or unset it to use a temporary server",
+    )
+
+
+@contextlib.contextmanager
+def _child_output_to(path: Path) -> Iterator[None]:
+    """Processes started in the block write their stdout and stderr to ``path`` (fds 1 and 2 are redirected)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "ab") as log:
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(log.fileno(), 1)
+            os.dup2(log.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+
+
+def _flush_clients() -> None:
+    """Send queued events and logs while the server still answers (else it logs errors as it stops)."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (EventsWorker, APILogWorker):
+        try:
+            worker.drain_all(timeout=10)
+        except Exception as exc:  # noqa: BLE001 - shutting down; nothing to recover
+            logger.debug("draining %s failed: %s", worker.__name__, exc)
+
+
+def _healthy_within(url: str, seconds: float) -> bool:
+    import httpx
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/health", timeout=max(1.0, deadline - time.monotonic())).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    return False
+
+
+def _start_server(log: Path, timeouts_s: Sequence[float]) -> Any:
+    """A started temporary server (Prefect's ``SubprocessASGIServer``), or None after ``len(timeouts_s)`` tries.
+
+    A server that is still starting when a wait ends is given the next wait (a loaded machine is slow,
+    and a restart would begin again); one whose process died is started again.
+    """
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = None
+    for attempt, timeout in enumerate(timeouts_s, 1):
+        process = None if server is None else server.server_process
+        if process is not None and process.poll() is None:  # still starting: wait on it
+            if _healthy_within(server.api_url, timeout):
+                server.running = True
+                return server
+            error = f"no answer from {server.api_url} within {timeout:.0f} s more"
+        else:
+            if server is not None:
+                server.stop()
+            server = SubprocessASGIServer()
+            try:
+                with _child_output_to(log):
+                    server.start(timeout=int(timeout))
+                return server
+            except RuntimeError as exc:
+                error = str(exc).split(" stdout:")[0]
+        logger.warning("Prefect server start-up: try %d of %d failed: %s", attempt, len(timeouts_s), error)
+    if server is not None:
+        server.stop()
+    return None
+
+
+@contextlib.contextmanager
+def prefect_api(layout: RunLayout, *, timeouts_s: Sequence[float] | None = None) -> Iterator[PrefectAPI]:
+    """The Prefect API for one batch: ``PREFECT_API_URL`` when set (checked), else a temporary local server.
+
+    The temporary server is started with one wait per ``timeouts_s`` entry (default
+    :data:`STARTUP_TIMEOUTS_S`) before giving up with :class:`~selfgeom.errors.PrefectStartupError`;
+    it is stopped when the block ends.
+    """
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    timeouts_s = STARTUP_TIMEOUTS_S if timeouts_s is None else timeouts_s
+    url = PREFECT_API_URL.value()
+    if url:
+        yield PrefectAPI(str(url), started=False, seconds=_check_running(str(url), (10.0, 20.0, 30.0)))
+        return
+
+    from prefect.server.api.server import SubprocessASGIServer
+
+    current = SubprocessASGIServer()  # Prefect keeps one temporary server per process
+    if current.running:  # started before in this process: use it and leave it running
+        yield PrefectAPI(current.api_url, started=False, seconds=0.0, source="this process's temporary server")
+        return
+    log = layout.run_logs() / "prefect-server.log"
+    t0 = time.monotonic()
+    server = _start_server(log, timeouts_s)
+    if server is None:
+        raise PrefectStartupError(
+            f"a temporary Prefect server did not start in {len(timeouts_s)} tries "
+            f"({time.monotonic() - t0:.0f} s; its log: {log}).",
+            fix=_FIX,
+        )
+    info = PrefectAPI(server.api_url, started=True, seconds=time.monotonic() - t0, log=log)
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: server.api_url}):
+            yield info
+            _flush_clients()
+    finally:
+        server.stop()
+
+
+def run_prefect_batch(
+    config: RunConfig, *, display: Callable[[PrefectAPI], contextlib.AbstractContextManager[Any]] | None = None
+) -> BatchReport:
+    """:func:`batch_flow` over ``config``'s scenes, as a :class:`~selfgeom.pipeline.scene.BatchReport`.
+
+    ``display(api)`` (e.g. a progress display) is entered once the Prefect API is ready (a temporary
+    server writes to the terminal's file descriptors while it starts) and left when the batch ends.
+    """
+    from selfgeom.pipeline.scene import check_work_dir_writable, folders_without_scene
+
+    layout = config.layout()
+    check_work_dir_writable(layout)
+    skipped = folders_without_scene(config)
+    with prefect_api(layout) as api:
+        logger.info("%s", api.describe())
+        with display(api) if display is not None else contextlib.nullcontext():
+            report = BatchReport.from_dict(batch_flow(config.to_dict()))
+    report.folders_without_scene = skipped
+    return report
