@@ -318,6 +318,7 @@ def scene_progress(console: Console, layout: RunLayout, total: int, *, poll_s: f
 
         def poll() -> None:
             while True:
+                last_pass = stop.is_set()  # one more scan after the batch ends: scenes that just finished
                 running = []
                 for scene in layout.scene_ids():
                     record = read_run_record(layout, scene)
@@ -332,8 +333,9 @@ def scene_progress(console: Console, layout: RunLayout, total: int, *, poll_s: f
                         now = [n for n, r in (record or {}).get("stages", {}).items() if r.get("state") == "running"]
                         running.append(f"{scene}: {now[0]}" if now else scene)
                 display.update(bar, description=f"batch ({', '.join(running)})" if running else "batch")
-                if stop.wait(poll_s):
+                if last_pass:
                     return
+                stop.wait(poll_s)
 
         thread = threading.Thread(target=poll, name="selfgeom-scene-progress", daemon=True)
         thread.start()
