@@ -69,14 +69,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
 
-ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "colmap")
+ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "free-bound", "colmap")
 ROW_LABELS = {
     "baseline": "sg-tiny (baseline)",
     "self-geometry": "+Self-Geometry",
     "self-geometry+guard": "+SG + guard",
     "self-geometry-paper-hp": "+SG, paper lr 5e-5 / r 64",
+    "free-bound": "free-parameter bound",
     "colmap": "COLMAP",
 }
+REFERENCE_MIN_REGISTERED = 0.8
+"""The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the views."""
 PAPER_HP = {"lora": {"r": 64, "alpha": 64.0}, "optim": {"lr": 5e-5}}
 """The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (pass 3's row)."""
 PIPELINE_STAGES = (
@@ -161,6 +164,8 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         }
     except OSError:
         adapt_info = None
+    bound = free_parameter_bound(config, layout, scene, manifest)
+    reference_guard = reference_guard_decision(layout, scene)
     m3: dict[str, Any] = {}
     run3: dict[str, Any] = {"stages": {}}
     paper_s: dict[str, float | None] = {}
@@ -185,6 +190,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "self-geometry": m1.get("self-geometry"),
             "self-geometry+guard": m2.get("self-geometry"),
             "self-geometry-paper-hp": m3.get("self-geometry"),
+            "free-bound": bound["metrics"] if bound else None,
             "colmap": m1.get("colmap"),
         },
         "time_s": {
@@ -194,10 +200,12 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "self-geometry-paper-hp": (
                 float(sum(paper_s.values())) if paper_hp and None not in paper_s.values() else None
             ),
+            "free-bound": bound["seconds"] if bound else None,
             "colmap": secs(["colmap_reference"]),
             "evaluate": secs(["evaluate"]),
         },
         "guard": guard,
+        "guard_reference": reference_guard,
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
         "stages": {"pass1": run1["stages"], "pass2": run2["stages"], "pass3": run3["stages"]},
@@ -206,6 +214,77 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         ),
         "wall_s": time.perf_counter() - t0,
     }
+
+
+def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) -> dict[str, Any] | None:
+    """The objective's ceiling on one scene (:func:`selfgeom.tta.bound.optimise_free_parameters`:
+    the adapt stage's TTA terms over free per-view pose, focal and depth, L-BFGS, every usable
+    pair), scored like the other rows (the evaluate stage's preset and modes, less the recon ones)."""
+    import torch
+
+    from selfgeom.eval.gt import ground_truth_from_manifest
+    from selfgeom.eval.scene import PredictedScene, evaluate_scene
+    from selfgeom.models.registry import get_adapter
+    from selfgeom.stages.adapt import baseline_output, load_scene_inputs, match_pairs, weights_path
+    from selfgeom.stages.baseline import read_predictions
+    from selfgeom.stages.filter import read_filtered
+    from selfgeom.tta.bound import FreeParameterConfig, optimise_free_parameters
+    from selfgeom.tta.objectives import TTAScene
+
+    try:
+        adapter = get_adapter(config.adapt.model, weights=weights_path(config.adapt.model, config.adapt.weights))
+        inputs, images, names = load_scene_inputs(layout, scene, adapter)
+        baseline = baseline_output(read_predictions(layout, scene, "baseline"))
+        pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
+    except OSError as exc:  # an upstream stage failed: no row
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    t0 = time.perf_counter()
+    tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images)
+    with torch.random.fork_rng(devices=[]):
+        res = optimise_free_parameters(inputs, tta_scene, baseline, config.adapt.tta, FreeParameterConfig())
+    seconds = time.perf_counter() - t0
+    modes = [m for m in config.evaluate.modes if not m.startswith("recon")]
+    gt = ground_truth_from_manifest(manifest, with_geometry=False, with_depth="depth" in modes)
+    p = res.prediction
+    evaluation = evaluate_scene(
+        PredictedScene(
+            cam_from_world=p.cam_from_world.double().numpy(), K=p.K.double().numpy(), depth=p.depth.double().numpy()
+        ),
+        gt,
+        config.evaluate.preset or manifest.gt.eval_preset,
+        modes=modes,
+    )
+    metrics = {f"{mode}/{k}": float(v) for mode, vals in evaluation.metrics.items() for k, v in vals.items()}
+    return {"metrics": metrics, "seconds": seconds, "metric_start": res.metric_start, "metric_end": res.metric_end}
+
+
+def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
+    """The COLMAP-agreement guard signal (:func:`selfgeom.tta.guard.reference_decision`) on the
+    baseline and the unguarded adapted predictions, where the reference registered enough views."""
+    import torch
+
+    from selfgeom.errors import ArtifactError
+    from selfgeom.eval.reference import predictions_from_reconstruction
+    from selfgeom.stages.adapt import baseline_output
+    from selfgeom.stages.baseline import read_predictions
+    from selfgeom.stages.colmap_reference import read_colmap_reference
+    from selfgeom.stages.ingest import read_manifest
+    from selfgeom.tta.guard import reference_decision
+
+    try:
+        reference = read_colmap_reference(layout, scene)
+        base = baseline_output(read_predictions(layout, scene, "baseline"))
+        adapted = baseline_output(read_predictions(layout, scene, "predict"))
+    except (ArtifactError, OSError):
+        return None
+    names = read_manifest(layout, scene).view_names
+    poses = predictions_from_reconstruction(reference.reconstruction, names)
+    if poses.registration_ratio < REFERENCE_MIN_REGISTERED:
+        return {"checked": False, "registered": poses.num_registered, "views": len(names)}
+    with torch.no_grad():
+        d = reference_decision(poses.cam_from_world, poses.indices, base, adapted)
+    return {"checked": True, "accepted": d.accepted, "registered": poses.num_registered, "views": len(names),
+            "reason": d.reason}  # fmt: skip
 
 
 def da3_timing(
@@ -273,10 +352,26 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["guard_accepted"] = sum(bool(g["accepted"]) for g in decided)
     out["guard_checked"] = len(decided)
     out["guard_vs_gt"] = guard_vs_gt(scenes)
+    out["guard_reference_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_reference")
+    out["bound_recovered"] = bound_recovered(out)
     return out
 
 
-def guard_vs_gt(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") -> dict[str, Any]:
+def bound_recovered(summary: Mapping[str, Any], key: str = "pose/auc30") -> dict[str, float | None]:
+    """Share of the free-parameter bound's mean gain over the baseline that each TTA row reaches."""
+    base = summary["baseline"]["metrics"].get(key)
+    bound = summary["free-bound"]["metrics"].get(key)
+    out: dict[str, float | None] = {"bound_gain": None if base is None or bound is None else bound - base}
+    for row in ("self-geometry", "self-geometry+guard"):
+        v = summary[row]["metrics"].get(key)
+        gain = out["bound_gain"]
+        out[row] = None if v is None or base is None or not gain or gain <= 0 else (v - base) / gain
+    return out
+
+
+def guard_vs_gt(
+    scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30", guard_key: str = "guard"
+) -> dict[str, Any]:
     """How the guard's GT-free decisions compare with GT ``key`` (higher is better) on the checked scenes.
 
     ``accepted_gain`` / ``accepted_loss`` / ``rejected_gain`` / ``rejected_loss`` / ``ties``: scene counts
@@ -287,7 +382,7 @@ def guard_vs_gt(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") ->
     counts = dict.fromkeys(("accepted_gain", "accepted_loss", "rejected_gain", "rejected_loss", "ties"), 0)
     base, adapted, guarded, oracle = [], [], [], []
     for s in scenes:
-        g, m = s.get("guard") or {}, s["metrics"]
+        g, m = s.get(guard_key) or {}, s["metrics"]
         b, a = (m.get("baseline") or {}).get(key), (m.get("self-geometry") or {}).get(key)
         if not g.get("checked") or b is None or a is None:
             continue
@@ -302,6 +397,7 @@ def guard_vs_gt(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") ->
         oracle.append(max(a, b))
     return {
         "metric": key,
+        "signal": guard_key,
         "n_scenes": len(base),
         **counts,
         "right": counts["accepted_gain"] + counts["rejected_loss"],
@@ -458,6 +554,8 @@ def main(argv: list[str] | None = None) -> int:
         s = suite["summary"]
         print(f"  guard kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} checked scenes")
         print(f"  {guard_vs_gt_line(s['guard_vs_gt'])}")
+        print(f"  COLMAP-agreement signal: {guard_vs_gt_line(s['guard_reference_vs_gt'])}")
+        print(f"  share of the free-parameter bound's AUC@30 gain reached: {s['bound_recovered']}")
     result = {
         "benchmark": "bench_quality",
         "small": args.small,

@@ -61,7 +61,7 @@ __all__ = [
     "weights_path",
 ]
 
-CODE_VERSION = "adapt-2"
+CODE_VERSION = "adapt-3"
 RESULT_FILE = "result.json"
 _RESULT_VERSION = 1
 
@@ -74,7 +74,7 @@ HISTORY_SCHEMA = pa.schema(
         ("raw_mvc_px", _F), ("raw_ec_px", _F),
         ("w_mvc", _F), ("w_ec", _F), ("w_pc", _F), ("w_eds", _F), ("w_bdc", _F),
         ("delta_mvc", _F), ("delta_ec", _F), ("delta_bdc", _F),
-        ("grad_cos", _F), ("grad_norm", _F), ("metric", _F), ("is_best", pa.bool_()),
+        ("grad_cos", _F), ("grad_norm", _F), ("metric", _F), ("select_metric", _F), ("is_best", pa.bool_()),
         ("skipped", pa.string()), ("time_s", _F), ("terms", pa.string()),
     ]
 )  # fmt: skip
@@ -172,7 +172,7 @@ def _history_table(history: list[dict[str, Any]]) -> pa.Table:
 
 def _write_history(path: Path, history: list[dict[str, Any]], key: str, config_json: str) -> None:
     table = _history_table(history).replace_schema_metadata(
-        {"kind": "adapt_history", "schema_version": "1", "stage_key": key, "config": config_json}
+        {"kind": "adapt_history", "schema_version": "2", "stage_key": key, "config": config_json}
     )
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
@@ -185,7 +185,7 @@ def read_history(layout: RunLayout, scene: str) -> pa.Table:
     table = pq.read_table(path)
     meta = table.schema.metadata or {}
     if meta.get(b"kind") != b"adapt_history" or not table.schema.remove_metadata().equals(HISTORY_SCHEMA):
-        raise SchemaError(f"{path}: not an adapt history table of schema version 1; re-run the adapt stage")
+        raise SchemaError(f"{path}: not an adapt history table of schema version 2; re-run the adapt stage")
     return table
 
 

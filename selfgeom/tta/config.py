@@ -50,6 +50,10 @@ class LossConfig(StageConfig):
     """Huber-robustify MVC, EC, PC and BDC (EDS is always plain)."""
     huber_drop_top: float = 0.1
     """Share of the largest baseline residuals ignored when the MVC/EC deltas are fixed."""
+    delta_mode: Literal["baseline", "reestimate"] = "baseline"
+    """MVC/EC Huber deltas: ``baseline`` (paper) fixed once from the baseline's residuals on the
+    training matches; ``reestimate`` from the current residuals of every iteration (as the PC and
+    BDC deltas), so they shrink as the predictions improve and outliers stay in the linear part."""
     bdc_q: float = 0.5
     """BDC uses the top-``q`` share of the baseline's confidence."""
     pc_alpha: float = 0.85
@@ -180,8 +184,20 @@ class TTAConfig(StageConfig):
     gd_scope: Literal["mvc", "mvc_aux"] = "mvc"
     """``mvc`` (paper): only the MVC gradient is disentangled, the auxiliary terms' gradient is added
     after; ``mvc_aux``: the auxiliary terms are summed with MVC before GD (one backward pass fewer)."""
+    supervision: Literal["target", "all_pairs"] = "target"
+    """Which matched pairs of an iteration's views MVC and EC supervise: ``target`` (paper) the
+    target-source pairs; ``all_pairs`` every training pair among the sampled views (both
+    orientations), so no sampled view is placed only through the model's own cross-view links."""
     fan: FANConfig = dataclasses.field(default_factory=FANConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    select: Literal["train_batch", "fixed_batch"] = "train_batch"
+    """How the kept (best) LoRA state is chosen: ``train_batch`` (paper) the lowest checkpoint
+    metric of the training forwards, each on the iteration's own views; ``fixed_batch`` the lowest
+    consistency of one fixed batch (all views, every training pair's filter-kept matches,
+    ``sqrt(median EC * median MVC)``), measured without gradient every ``select_every``
+    iterations and after the last, so every candidate is scored on the same views and matches."""
+    select_every: int = 5
+    """Iterations between ``fixed_batch`` evaluations."""
     refilter: bool = True
     """Re-filter the sampled target-source matches (EC then MVC) with the current predictions
     before every iteration (paper); off: use the filter stage's decision throughout."""
@@ -202,3 +218,5 @@ class TTAConfig(StageConfig):
             raise ConfigError(f"TTAConfig.checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.seed < 0:
             raise ConfigError(f"TTAConfig.seed must be >= 0, got {self.seed}")
+        if self.select_every < 1:
+            raise ConfigError(f"TTAConfig.select_every must be >= 1, got {self.select_every}")

@@ -32,21 +32,40 @@ from selfgeom.tta.objectives import MatchPair
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["GuardDecision", "guard_decision", "holdout_residuals", "split_holdout_pairs"]
+__all__ = [
+    "GuardDecision",
+    "guard_decision",
+    "holdout_residuals",
+    "reference_agreement",
+    "reference_decision",
+    "split_holdout_pairs",
+]
 
 
 def split_holdout_pairs(
-    pairs: Sequence[MatchPair], fraction: float, seed: int, *, min_pairs: int = 3
+    pairs: Sequence[MatchPair],
+    fraction: float,
+    seed: int,
+    *,
+    min_pairs: int = 3,
+    protected_view: int | None = None,
 ) -> tuple[list[MatchPair], list[MatchPair]]:
     """``(train, holdout)``: ``max(1, round(fraction * n))`` whole pairs held out, chosen by a seeded
     permutation of the pairs sorted by ``(i, j)``; nothing is held out when ``n < min_pairs``.
-    Both lists keep the ``(i, j)`` order."""
+
+    ``protected_view`` (the target, when training supervises only target-source pairs) is never
+    in a held-out pair, so the hold-out takes nothing the loop would train on; the share is then
+    of the other pairs. Both lists keep the ``(i, j)`` order."""
     ordered = sorted(pairs, key=lambda p: (p.i, p.j))
     n = len(ordered)
     if n < min_pairs:
         return ordered, []
-    k = min(n - 1, max(1, round(fraction * n)))
-    chosen = set(np.random.default_rng(seed).permutation(n)[:k].tolist())
+    candidates = [idx for idx, p in enumerate(ordered) if protected_view not in (p.i, p.j)]
+    if not candidates:
+        return ordered, []
+    k = min(n - 1, len(candidates), max(1, round(fraction * len(candidates))))
+    rng = np.random.default_rng(seed)
+    chosen = {candidates[c] for c in rng.permutation(len(candidates))[:k].tolist()}
     train = [p for idx, p in enumerate(ordered) if idx not in chosen]
     hold = [p for idx, p in enumerate(ordered) if idx in chosen]
     return train, hold
@@ -73,7 +92,10 @@ def holdout_residuals(pairs: Sequence[MatchPair], pred: VFMOutput) -> tuple[torc
 
 @dataclasses.dataclass(frozen=True)
 class GuardDecision:
-    """The guard's verdict and the held-out medians it was based on (px; ``nan`` without matches)."""
+    """The guard's verdict, the signal it used and the numbers it was based on.
+
+    ``signal``: ``holdout`` (held-out medians, px; ``nan`` without matches) or ``reference``
+    (pose AUC@``ref_threshold_deg`` against the COLMAP reference on its registered views)."""
 
     accepted: bool
     mvc_base: float
@@ -83,6 +105,11 @@ class GuardDecision:
     reason: str
     n_pairs: int = 0
     n_matches: int = 0
+    signal: str = "holdout"
+    ref_auc_base: float = float("nan")
+    ref_auc_adapted: float = float("nan")
+    ref_registered: int = 0
+    ref_threshold_deg: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -119,4 +146,55 @@ def guard_decision(holdout: Sequence[MatchPair], baseline: VFMOutput, adapted: V
         reason=reason,
         n_pairs=len(holdout),
         n_matches=n,
+    )
+
+
+def reference_agreement(
+    cam_from_world: torch.Tensor, reference_cam_from_world: np.ndarray, indices: np.ndarray, threshold_deg: int
+) -> float:
+    """Pose AUC@``threshold_deg`` (DA3 protocol) of ``cam_from_world[indices]`` with the reference
+    poses ``(R, 4, 4)`` of those views taken as GT."""
+    from selfgeom.eval.pose import auc_key, evaluate_poses
+
+    pred = cam_from_world.detach().double().cpu()[torch.as_tensor(indices, dtype=torch.long)]
+    metrics = evaluate_poses(pred, reference_cam_from_world, thresholds_deg=(threshold_deg,))
+    return float(metrics.auc[auc_key(threshold_deg)])
+
+
+def reference_decision(
+    reference_cam_from_world: np.ndarray,
+    indices: np.ndarray,
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    *,
+    threshold_deg: int = 30,
+    holdout: GuardDecision | None = None,
+) -> GuardDecision:
+    """Accept ``adapted`` iff its poses agree better with the reference's than the baseline's do
+    (pose AUC@``threshold_deg`` on the registered views ``indices``, ties rejected). The held-out
+    medians of ``holdout`` (if given) are recorded beside the verdict."""
+    a_b = reference_agreement(baseline.cam_from_world, reference_cam_from_world, indices, threshold_deg)
+    a_a = reference_agreement(adapted.cam_from_world, reference_cam_from_world, indices, threshold_deg)
+    accepted = a_a > a_b
+    reason = (
+        f"agreement with the COLMAP reference ({len(indices)} registered views, AUC@{threshold_deg}) "
+        f"{a_b:.3f} -> {a_a:.3f}"
+    )
+    logger.info("guard: %s (%s)", "accept" if accepted else "reject", reason)
+    nan = float("nan")
+    h = holdout
+    return GuardDecision(
+        accepted=accepted,
+        mvc_base=nan if h is None else h.mvc_base,
+        mvc_adapted=nan if h is None else h.mvc_adapted,
+        ec_base=nan if h is None else h.ec_base,
+        ec_adapted=nan if h is None else h.ec_adapted,
+        reason=reason,
+        n_pairs=0 if h is None else h.n_pairs,
+        n_matches=0 if h is None else h.n_matches,
+        signal="reference",
+        ref_auc_base=a_b,
+        ref_auc_adapted=a_a,
+        ref_registered=len(indices),
+        ref_threshold_deg=threshold_deg,
     )

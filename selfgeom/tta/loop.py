@@ -80,6 +80,7 @@ LOOP_COLUMNS: tuple[str, ...] = (
     "n_matches",
     "grad_norm",
     "metric",
+    "select_metric",
     "is_best",
     "skipped",
     "time_s",
@@ -273,6 +274,40 @@ def predict_all_views(adapter: VFMAdapter, inputs: ModelInput, *, chunk_size: in
         adapter.module.train(was_training)
 
 
+def consistency_metric(adapter: VFMAdapter, batch: Batch) -> float:
+    """``sqrt(median MVC * median EC)`` (px) of ``batch``'s filter-kept matches under the model's
+    prediction of its views (eval mode, no gradient); ``inf`` without a usable match."""
+    from selfgeom.tta.losses import ec_residuals_px, mvc_residuals_px
+
+    module = adapter.module
+    was_training = module.training
+    module.eval()
+    try:
+        with torch.no_grad():
+            out = adapter(batch.inputs)
+    except BadInputError:
+        return math.inf
+    finally:
+        module.train(was_training)
+    mvc, ec = [], []
+    for p in batch.pairs:
+        keep = p.keep.to(out.depth.device)
+        if not bool(keep.any()):
+            continue
+        ut = p.uv_tgt[keep].to(out.depth)[None]
+        us = p.uv_src[keep].to(out.depth)[None]
+        a, b = p.tgt, p.src
+        cams = (out.K[a][None], out.cam_from_world[a][None], out.K[b][None], out.cam_from_world[b][None])
+        r, v = mvc_residuals_px(ut, us, out.depth[b][None], cams[2], cams[3], cams[0], cams[1])
+        mvc.append(torch.where(v, r, torch.full_like(r, math.inf)).reshape(-1))
+        r, v = ec_residuals_px(ut, us, *cams)
+        ec.append(torch.where(v, r, torch.full_like(r, math.inf)).reshape(-1))
+    if not mvc:
+        return math.inf
+    m, e = float(torch.cat(mvc).median()), float(torch.cat(ec).median())
+    return math.sqrt(m * e) if math.isfinite(m) and math.isfinite(e) else math.inf
+
+
 # ---- the loop -----------------------------------------------------------------------------------
 
 
@@ -288,16 +323,28 @@ def _restore(module: nn.Module, state: Mapping[str, torch.Tensor]) -> None:
 
 
 def _batch(
-    scene: TTAScene, inputs: ModelInput, pairs: Mapping[tuple[int, int], MatchPair], views: list[int], t: int
+    scene: TTAScene,
+    inputs: ModelInput,
+    pairs: Mapping[tuple[int, int], MatchPair],
+    views: list[int],
+    t: int,
+    supervision: str = "target",
 ) -> Batch:
-    target = views[0]
+    """The batch of ``views`` (target first): its target-source pairs, or with ``supervision =
+    "all_pairs"`` every training pair among its views, in both orientations."""
     bp = []
-    for k, v in enumerate(views[1:], start=1):
-        p = pairs.get((min(target, v), max(target, v)))
-        if p is None:
-            continue
-        _, uv_t, uv_s = p.oriented(target)
-        bp.append(BatchPair(src=k, uv_tgt=uv_t, uv_src=uv_s, keep=p.keep))
+    targets = range(1) if supervision == "target" else range(len(views))
+    for a in targets:
+        for b in range(len(views)):
+            if b == a or (supervision != "target" and b < a):
+                continue
+            p = pairs.get((min(views[a], views[b]), max(views[a], views[b])))
+            if p is None:
+                continue
+            _, uv_a, uv_b = p.oriented(views[a])
+            bp.append(BatchPair(src=b, uv_tgt=uv_a, uv_src=uv_b, keep=p.keep, tgt=a))
+            if supervision != "target":
+                bp.append(BatchPair(src=a, uv_tgt=uv_b, uv_src=uv_a, keep=p.keep, tgt=b))
     idx = torch.as_tensor(views, dtype=torch.long)
     return Batch(
         iteration=t,
@@ -367,10 +414,22 @@ def run_tta(
         *(t.detach() for t in (baseline.cam_from_world, baseline.K, baseline.depth, baseline.depth_conf))
     )
 
+    t_fan = time.monotonic()
+    R = baseline.cam_from_world[:, :3, :3]
+    if scene.target is not None and config.fan.target == "grv":
+        target = scene.target
+    else:
+        target = resolve_target(R, config.fan)
+    fan_s = time.monotonic() - t_fan
+
     usable = [p for p in scene.pairs if bool(p.keep.any())]
     gc = config.guard
     if gc.enabled and len(usable) >= gc.min_usable_pairs:
-        train, hold = split_holdout_pairs(usable, gc.holdout_fraction, config.seed, min_pairs=gc.min_usable_pairs)
+        # with target-source supervision only, held-out target pairs would be lost to training
+        protected = target if config.supervision == "target" and config.fan.target != "dynamic" else None
+        train, hold = split_holdout_pairs(
+            usable, gc.holdout_fraction, config.seed, min_pairs=gc.min_usable_pairs, protected_view=protected
+        )
         guard_note = f"{len(hold)} of {len(usable)} usable pairs held out"
     else:
         train, hold = sorted(usable, key=lambda p: (p.i, p.j)), []
@@ -379,16 +438,11 @@ def run_tta(
             if not gc.enabled
             else f"guard disabled: {len(usable)} usable pairs < {gc.min_usable_pairs}"
         )
-    init_s = time.monotonic() - t_start
+    init_s = time.monotonic() - t_start - fan_s
 
     t_fan = time.monotonic()
-    R = baseline.cam_from_world[:, :3, :3]
-    if scene.target is not None and config.fan.target == "grv":
-        target = scene.target
-    else:
-        target = resolve_target(R, config.fan)
     sampler = AngularNeighborSampler(R, target, config.fan, _match_counts(n, train), seed=config.seed)
-    fan_s = time.monotonic() - t_fan
+    fan_s += time.monotonic() - t_fan
 
     t_setup = time.monotonic()
     ctx = TTAContext(
@@ -443,6 +497,9 @@ def run_tta(
     history: list[dict[str, Any]] = []
     best_state, best_metric, best_it = initial, math.inf, None
     start = 0
+    fixed = None
+    if config.select == "fixed_batch":
+        fixed = _batch(scene, inputs, pair_map, [target, *(v for v in range(n) if v != target)], -1, "all_pairs")
     t_gdo = time.monotonic()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
@@ -460,9 +517,14 @@ def run_tta(
             start = int(saved["next_iteration"])
             logger.info("scene %s: resuming TTA at iteration %d", scene.scene, start)
         for t in range(start, oc.iterations):
+            select = math.nan
+            if fixed is not None and t % config.select_every == 0:
+                select = consistency_metric(adapter, fixed)
             row, pre = _step(t, ctx, objective, sampler, dwa, optimizer, pair_map)
-            if row["skipped"] is None and row["metric"] < best_metric:
-                best_metric, best_state, best_it = row["metric"], pre, t
+            row["select_metric"] = select
+            score = row["metric"] if fixed is None else select
+            if (fixed is not None or row["skipped"] is None) and score < best_metric:
+                best_metric, best_state, best_it = score, pre, t
                 row["is_best"] = True
             history.append(row)
             done = t + 1
@@ -482,6 +544,10 @@ def run_tta(
                         "best_iteration": best_it,
                     }
                 )
+        if fixed is not None and history and history[-1]["skipped"] is None:
+            final = consistency_metric(adapter, fixed)  # the state after the last step
+            if final < best_metric:
+                best_metric, best_state, best_it = final, _snapshot(module), len(history)
     gdo_s = time.monotonic() - t_gdo
     stop = None
     if history and all(r["skipped"] is not None for r in history):
@@ -520,7 +586,7 @@ def _step(
             logger.info("TTA iteration %d skipped: %s", t, reason)
         return row, pre
 
-    batch = _batch(ctx.scene, ctx.inputs, pairs, views, t)
+    batch = _batch(ctx.scene, ctx.inputs, pairs, views, t, config.supervision)
     set_train_mode(module)
     try:
         out = ctx.adapter(batch.inputs)

@@ -145,12 +145,14 @@ class TTAContext:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class BatchPair:
-    """Matches of target (batch view 0) and the batch's view ``src`` (local index >= 1), model px."""
+    """Matches of the batch's views ``tgt`` and ``src`` (local indices; ``tgt`` is the batch's
+    target view 0 unless every matched pair is supervised, ``TTAConfig.supervision``), model px."""
 
     src: int
     uv_tgt: torch.Tensor
     uv_src: torch.Tensor
     keep: torch.Tensor
+    tgt: int = 0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -278,7 +280,7 @@ class SelfGeometry:
     def setup(self, ctx: TTAContext) -> None:
         """Fix the MVC/EC Huber deltas from the baseline residuals on the training matches."""
         lc = self.config.losses
-        if not lc.huber or not ctx.train_pairs:
+        if not lc.huber or lc.delta_mode != "baseline" or not ctx.train_pairs:
             return
         mvc, ec = [], []
         b = ctx.baseline
@@ -309,23 +311,22 @@ class SelfGeometry:
                 "Huber deltas from the baseline: MVC %.4f px, EC %.4f px", float(self.delta_mvc), float(self.delta_ec)
             )
 
-    def _select(self, batch: Batch, out: VFMOutput) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Padded ``uv_tgt``, ``uv_src`` ``(S, M, 2)``, ``mask`` ``(S, M)`` and source indices ``(S,)``
-        of the matches used: every match re-filtered (EC then MVC, thresholds per pair as the filter
-        stage's default) under the current detached predictions, or the filter stage's ``keep``."""
+    def _select(
+        self, batch: Batch, out: VFMOutput
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Padded ``uv_tgt``, ``uv_src`` ``(S, M, 2)``, ``mask`` ``(S, M)``, source and target indices
+        ``(S,)`` of the matches used: every match re-filtered (EC then MVC, thresholds per pair as
+        the filter stage's default) under the current detached predictions, or the filter stage's ``keep``."""
         dtype, device = out.depth.dtype, out.depth.device
         if not batch.pairs:
             e = torch.zeros(0, 0, 2, dtype=dtype, device=device)
-            return (
-                e,
-                e,
-                torch.zeros(0, 0, dtype=torch.bool, device=device),
-                torch.zeros(0, dtype=torch.long, device=device),
-            )
+            none = torch.zeros(0, dtype=torch.long, device=device)
+            return e, e, torch.zeros(0, 0, dtype=torch.bool, device=device), none, none
         src = torch.tensor([p.src for p in batch.pairs], dtype=torch.long, device=device)
+        tgt = torch.tensor([p.tgt for p in batch.pairs], dtype=torch.long, device=device)
         if not self.config.refilter:
             uv_t, uv_s, mask = _pad_pairs([(p.uv_tgt, p.uv_src, p.keep) for p in batch.pairs], dtype, device)
-            return uv_t, uv_s, mask, src
+            return uv_t, uv_s, mask, src, tgt
         with torch.no_grad():
             ones = [torch.ones_like(p.keep) for p in batch.pairs]
             uv_t, uv_s, mask = _pad_pairs(
@@ -334,12 +335,13 @@ class SelfGeometry:
             cam, K, depth = out.cam_from_world.detach(), out.K.detach(), out.depth.detach()
             flat = mask.reshape(-1)
             if not bool(flat.any()):
-                return uv_t, uv_s, mask, src
+                return uv_t, uv_s, mask, src, tgt
             d_src = sample_depth(depth[src], uv_s).reshape(-1)[flat]  # (S, M) -> selected
             s_idx = src[:, None].expand_as(mask).reshape(-1)[flat]
+            t_idx = tgt[:, None].expand_as(mask).reshape(-1)[flat]
             group = torch.arange(mask.shape[0], device=device)[:, None].expand_as(mask).reshape(-1)[flat]
             ut, us = uv_t.reshape(-1, 2)[flat], uv_s.reshape(-1, 2)[flat]
-            K_t, T_t = K[0].expand(ut.shape[0], 3, 3), cam[0].expand(ut.shape[0], 4, 4)
+            K_t, T_t = K[t_idx], cam[t_idx]
             K_s, T_s = K[s_idx], cam[s_idx]
             res = filter_matches(
                 ut,
@@ -355,7 +357,7 @@ class SelfGeometry:
             )
             new_mask = torch.zeros_like(flat)
             new_mask[flat] = res.keep
-        return uv_t, uv_s, new_mask.reshape(mask.shape), src
+        return uv_t, uv_s, new_mask.reshape(mask.shape), src, tgt
 
     def losses(self, ctx: TTAContext, batch: Batch, out: VFMOutput) -> LossTerms:
         lc = self.config.losses
@@ -363,24 +365,27 @@ class SelfGeometry:
         values: dict[str, torch.Tensor] = {}
         logs: dict[str, float] = {c: nan for c in self.history_columns()}
         cam, K, depth = out.cam_from_world, out.K, out.depth
-        uv_t, uv_s, mask, src = self._select(batch, out)
+        uv_t, uv_s, mask, src, tgt = self._select(batch, out)
         n_matches = int(mask.sum())
         skip = None
         if (lc.use_mvc or lc.use_ec) and n_matches < lc.min_matches:
             skip = f"too few matches ({n_matches} < {lc.min_matches}) in views {list(batch.views)}"
         if n_matches > 0 and (lc.use_mvc or lc.use_ec):
-            S = src.shape[0]
-            K_t, T_t = K[0].expand(S, 3, 3), cam[0].expand(S, 4, 4)
+            K_t, T_t = K[tgt], cam[tgt]
             if lc.use_mvc:
                 r, v = mvc_residuals_px(uv_t, uv_s, depth[src], K[src], cam[src], K_t, T_t)
                 v = v & mask
-                values["mvc"] = robust_mean(r, v, self.delta_mvc if lc.huber else None)
+                delta = self._delta(self.delta_mvc, r, v)
+                values["mvc"] = robust_mean(r, v, delta)
                 logs["raw_mvc_px"] = _masked_mean(r, v)
+                logs["delta_mvc"] = float("nan") if delta is None else float(delta)
             if lc.use_ec:
                 r, v = ec_residuals_px(uv_t, uv_s, K_t, T_t, K[src], cam[src])
                 v = v & mask
-                values["ec"] = robust_mean(r, v, self.delta_ec if lc.huber else None)
+                delta = self._delta(self.delta_ec, r, v)
+                values["ec"] = robust_mean(r, v, delta)
                 logs["raw_ec_px"] = _masked_mean(r, v)
+                logs["delta_ec"] = float("nan") if delta is None else float(delta)
         n_src = out.n_views - 1
         if lc.use_pc and n_src > 0:
             s = torch.arange(1, out.n_views, device=depth.device)
@@ -411,13 +416,24 @@ class SelfGeometry:
             logs["delta_bdc"] = nan if delta is None else float(delta)
         for k, val in values.items():
             logs[f"loss_{k}"] = float(val.detach())
-        if lc.huber:
-            logs["delta_mvc"] = nan if self.delta_mvc is None else float(self.delta_mvc)
-            logs["delta_ec"] = nan if self.delta_ec is None else float(self.delta_ec)
         return LossTerms(values=values, logs=logs, n_matches=n_matches, skip=skip)
+
+    def _delta(self, fixed: torch.Tensor | None, r: torch.Tensor, valid: torch.Tensor) -> torch.Tensor | None:
+        """The MVC/EC Huber delta: None without Huber, else the fixed one or (``reestimate``) one
+        from the current residuals (``huber_drop_top`` of the largest dropped, as for the fixed one)."""
+        lc = self.config.losses
+        if not lc.huber:
+            return None
+        if lc.delta_mode == "reestimate":
+            return huber_delta(r, valid=valid, drop_top=lc.huber_drop_top, floor=1e-6)
+        return fixed
 
     def _lambda(self, name: str) -> float:
         return float(getattr(self.config.losses, f"lambda_{name}"))
+
+    def weight_of(self, name: str) -> float:
+        """The static weight ``lambda`` of term ``name``."""
+        return self._lambda(name)
 
     def gradient_losses(self, terms: LossTerms, weights: Mapping[str, float]) -> dict[str, torch.Tensor]:
         v = terms.values

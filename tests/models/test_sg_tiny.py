@@ -480,3 +480,74 @@ def test_resume_is_bit_identical(tmp_path: Path, pool_dir: Path) -> None:
     assert hist_a["history"] == hist_b["history"] and hist_a["val"] == hist_b["val"]
     with pytest.raises(ArtifactError, match="another training config"):
         train_tiny(_smoke(tmp_path / "b", pool_dir, stop_at_step=7, lr=1e-3))
+
+
+# ------------------------------------------------------------------------------------ camera head
+
+
+def test_a_fresh_camera_head_keeps_the_solved_cameras() -> None:
+    torch.manual_seed(0)
+    plain = SGTiny(MICRO).eval()
+    headed = SGTiny(dataclasses.replace(MICRO, camera_head_depth=1)).eval()
+    missing = headed.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("camera_head.") for k in missing)
+    images = torch.rand(1, 3, 3, 96, 128, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a, b = plain(images), headed(images)
+    for f in dataclasses.fields(a):
+        assert torch.equal(getattr(a, f.name), getattr(b, f.name)), f.name
+
+
+def test_camera_correction_moves_every_view_but_the_reference() -> None:
+    from selfgeom.geometry.so3 import axis_angle_to_rotmat
+    from selfgeom.models.sg_tiny.model import apply_camera_correction
+
+    gen = torch.Generator().manual_seed(2)
+    cam = torch.eye(4, dtype=torch.float64).repeat(2, 3, 1, 1)
+    cam[:, 1:, :3, 3] = torch.randn(2, 2, 3, generator=gen, dtype=torch.float64)
+    corr = torch.randn(2, 3, 7, generator=gen, dtype=torch.float64) * 0.2
+    out = apply_camera_correction(cam, corr)
+    assert torch.equal(out[:, 0], cam[:, 0])
+    R = axis_angle_to_rotmat(corr[:, 1:, :3])
+    assert torch.allclose(out[:, 1:, :3, :3], R @ cam[:, 1:, :3, :3])
+    assert torch.allclose(out[:, 1:, :3, 3], (R @ cam[:, 1:, :3, 3, None])[..., 0] + corr[:, 1:, 3:6])
+
+
+def test_camera_head_attention_is_a_lora_target_that_reaches_the_poses() -> None:
+    adapter = SGTinyAdapter(dataclasses.replace(MICRO, camera_head_depth=1), random_init=True, seed=0)
+    names = resolve_target_modules(adapter.module, adapter.qkv_target_regex)
+    assert "camera_head.blocks.0.attn.qkv" in names and len(names) == 3
+    with torch.no_grad():  # a trained head: its last layer is no longer zero
+        adapter.model.camera_head.out[-1].weight.normal_(std=0.05)
+    from selfgeom.models.lora import LoRAConfig, inject_lora
+
+    inject_lora(adapter.module, adapter.qkv_target_regex, LoRAConfig(r=2, alpha=2.0, dropout=0.0))
+    inputs = adapter.preprocess(_images(3, 96, 128))
+    out = adapter(inputs)
+    out.cam_from_world[1:, :3, 3].sum().backward()
+    grads = {n: p.grad for n, p in adapter.module.named_parameters() if "camera_head" in n and "lora_B" in n}
+    assert grads and all(g is not None and float(g.abs().sum()) > 0 for g in grads.values())
+
+
+def test_camera_head_trains_alone_on_cached_features(tmp_path: Path, pool_dir: Path) -> None:
+    base_cfg = TrainTinyConfig.preset("smoke").model
+    init = tmp_path / "init.safetensors"
+    torch.manual_seed(0)
+    save_weights(SGTiny(base_cfg), init)
+    cfg = _smoke(
+        tmp_path, pool_dir, init_from=str(init), model={**base_cfg.to_dict(), "camera_head_depth": 1},
+        head_feature_clips=6, steps=6, val_every=3, checkpoint_every=3,
+    )  # fmt: skip
+    weights = train_tiny(cfg)
+    trained = load_file(str(weights))
+    start = load_file(str(init))
+    assert all(torch.equal(trained[k], v) for k, v in start.items())  # the network stays frozen
+    assert any(k.startswith("camera_head.") for k in trained)
+    assert (tmp_path / "run" / "head_features.safetensors").is_file()
+    card = json.loads((tmp_path / "out" / "model_card.json").read_text(encoding="utf-8"))
+    assert card["training"]["steps_done"] == 6 and "--head-feature-clips 6" in card["training"]["command"]
+    # the last checkpoint moved the head's output layer off zero
+    ckpt = load_file(str(tmp_path / "run" / CHECKPOINT_FILE))
+    assert float(ckpt["model.camera_head.out.2.weight"].abs().sum()) > 0
+    with pytest.raises(ConfigError, match="head_feature_clips"):
+        _smoke(tmp_path / "x", pool_dir, head_feature_clips=4)

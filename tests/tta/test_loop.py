@@ -31,12 +31,6 @@ from tests.tta.crash import CheckpointCrash, crashing_checkpoint
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(scope="module")
-def synth():
-    cfg = SyntheticSceneConfig(trajectory="orbit", n_views=4, width=128, height=96, seed=200010, n_objects=6)
-    return generate_scene(cfg)
-
-
 def _scene(synth, pairs=None) -> tuple[TTAScene, list]:
     images = [v.rgb.numpy() for v in synth.views]
     if pairs is None:

@@ -55,6 +55,7 @@ from torch import nn
 
 from selfgeom.errors import ConfigError, ShapeError
 from selfgeom.geometry.camera import intrinsics_from_params, unproject_pixels
+from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.sg_tiny.solver import (
     chain_poses,
     refine_pair_reprojection,
@@ -67,17 +68,21 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "QKV_TARGET_REGEX",
+    "CameraHead",
+    "CameraHeadInputs",
     "SGTiny",
     "SGTinyConfig",
     "SGTinyPrediction",
+    "apply_camera_correction",
     "cell_grid",
     "intrinsics_from_focal",
     "refine_matches",
     "soft_correspondences",
 ]
 
-QKV_TARGET_REGEX = r"^(frame_blocks|global_blocks)\.\d+\.attn\.qkv$"
-"""Anchored regex of the fused attention QKV linears over ``SGTiny.named_modules()``."""
+QKV_TARGET_REGEX = r"^(frame_blocks|global_blocks|camera_head\.blocks)\.\d+\.attn\.qkv$"
+"""Anchored regex of the fused attention QKV linears over ``SGTiny.named_modules()`` (the
+backbone's and, where the architecture has one, the camera head's)."""
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -125,6 +130,10 @@ class SGTinyConfig(StageConfig):
     """Width of the stride ``patch_size / 4`` descriptors of the local match refinement (0: no refinement)."""
     fine_sigma_cells: float = 0.5
     """Width (standard deviation, in ``patch_size / 2`` cells) of the refinement's prior around each coarse match."""
+    camera_head_depth: int = 0
+    """Attention blocks of the camera head (:class:`CameraHead`), which regresses a per-view SE(3)
+    and log-focal correction of the solved cameras from the camera tokens (0: no head; cameras as
+    solved, the focal from ``focal_head`` alone)."""
 
     def validate(self) -> None:
         p = self.patch_size
@@ -148,6 +157,8 @@ class SGTinyConfig(StageConfig):
             )
         if self.fine_dim < 0 or self.fine_sigma_cells <= 0:
             raise ConfigError("SGTinyConfig: fine_dim >= 0 (0 disables the refinement) and fine_sigma_cells > 0")
+        if self.camera_head_depth < 0:
+            raise ConfigError(f"SGTinyConfig.camera_head_depth must be >= 0, got {self.camera_head_depth}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,6 +180,16 @@ class SGTinyPrediction:
     """``(B, N, N, P, 2)`` sub-cell matched pixel of each cell of view ``i`` in view ``j``."""
     match_weight: torch.Tensor
     """``(B, N, N, P)`` weight of each match in the camera solver (0 on the diagonal ``i = j``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraHeadInputs:
+    """What :class:`CameraHead` reads: ``camera_tokens (B, N, D)`` (the final, normalised camera
+    tokens), ``cam_from_world (B, N, 4, 4)`` float64 as solved, ``log_focal (B, N)`` of the focal head."""
+
+    camera_tokens: torch.Tensor
+    cam_from_world: torch.Tensor
+    log_focal: torch.Tensor
 
 
 def intrinsics_from_focal(
@@ -213,6 +234,54 @@ class Block(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x))
         return x + self.mlp(self.norm2(x))
+
+
+class CameraHead(nn.Module):
+    """Per-view camera corrections regressed from the camera tokens, as VGGT regresses cameras.
+
+    Each view's final camera token plus an embedding of its solved pose relative to view 0
+    (rotation in the 6D form, translation; detached) pass ``depth`` pre-norm attention blocks
+    across the views (fused ``qkv``: LoRA targets), then an MLP gives ``(omega, tau, dlogf)``:
+    an axis-angle rotation and a translation applied in the camera frame, ``cam_from_world <-
+    [exp(omega) | tau] @ cam_from_world``, and a log-focal offset. The last layer starts at zero,
+    so a new head leaves the model's cameras as solved.
+    """
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, depth: int) -> None:
+        super().__init__()
+        self.pose_embed = nn.Linear(9, dim)
+        self.blocks = nn.ModuleList([Block(dim, heads, mlp_ratio) for _ in range(depth)])
+        self.norm = nn.LayerNorm(dim)
+        self.out = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 7))
+        last = self.out[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+
+    def forward(self, camera_tokens: torch.Tensor, cam_from_world: torch.Tensor) -> torch.Tensor:
+        """``(B, N, D)`` tokens and ``(B, N, 4, 4)`` solved poses (view 0 the identity) -> ``(B, N, 7)``."""
+        pose = cam_from_world.detach().to(camera_tokens.dtype)
+        code = torch.cat([pose[..., :3, 0], pose[..., :3, 1], pose[..., :3, 3]], dim=-1)
+        x = camera_tokens + self.pose_embed(code)
+        for block in self.blocks:
+            x = block(x)
+        return self.out(self.norm(x))
+
+
+def apply_camera_correction(cam_from_world: torch.Tensor, correction: torch.Tensor) -> torch.Tensor:
+    """``[exp(omega) | tau] @ cam_from_world`` for views ``1..N-1`` (view 0 stays the world frame).
+
+    Args:
+        cam_from_world: ``(B, N, 4, 4)``; correction: ``(B, N, >= 6)`` with ``omega, tau`` first.
+    """
+    b, n = cam_from_world.shape[:2]
+    corr = correction[..., :6].to(cam_from_world.dtype)
+    delta = torch.eye(4, dtype=cam_from_world.dtype, device=cam_from_world.device).repeat(b, n, 1, 1)
+    moved = torch.cat([axis_angle_to_rotmat(corr[..., :3]), corr[..., 3:6, None]], dim=-1)
+    keep = torch.zeros(n, dtype=torch.bool, device=cam_from_world.device)
+    keep[0] = True
+    delta = torch.cat([torch.where(keep[None, :, None, None], delta[..., :3, :], moved), delta[..., 3:, :]], dim=-2)
+    return delta @ cam_from_world
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -367,6 +436,8 @@ class SGTiny(nn.Module):
             )
             self.fine_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
         self.focal_head = nn.Sequential(nn.Linear(c.dim, c.dim), nn.GELU(), nn.Linear(c.dim, 1))
+        if c.camera_head_depth:
+            self.camera_head = CameraHead(c.dim, c.heads, c.mlp_ratio, c.camera_head_depth)
         # depth decoder: from the token grid up through the stem levels down to 1/4 resolution,
         # then a learned 4x4 sub-pixel layer (pixel shuffle) to full resolution
         skips = tuple(reversed(c.stem_channels[1:]))
@@ -410,6 +481,23 @@ class SGTiny(nn.Module):
         Args:
             images: ``(B, N, 3, H, W)`` RGB in [0, 1], ``N >= 1``, ``H, W`` divisible by the patch size.
         """
+        pred, head_inputs = self.forward_solved(images)
+        return self.apply_camera_head(pred, head_inputs)
+
+    def apply_camera_head(self, pred: SGTinyPrediction, inputs: CameraHeadInputs) -> SGTinyPrediction:
+        """``pred`` with the camera head's corrections (unchanged without a head)."""
+        if not self.config.camera_head_depth:
+            return pred
+        correction = self.camera_head(inputs.camera_tokens, inputs.cam_from_world)
+        cam_from_world = apply_camera_correction(inputs.cam_from_world, correction)
+        return dataclasses.replace(
+            pred,
+            cam_from_world=cam_from_world.to(pred.depth.dtype),
+            focal_over_width=(inputs.log_focal + correction[..., 6]).exp(),
+        )
+
+    def forward_solved(self, images: torch.Tensor) -> tuple[SGTinyPrediction, CameraHeadInputs]:
+        """The prediction with the cameras as solved (no camera head) and the camera head's inputs."""
         c = self.config
         if images.ndim != 5 or images.shape[2] != 3:
             raise ShapeError(f"images must be (B, N, 3, H, W), got {tuple(images.shape)}")
@@ -442,7 +530,7 @@ class SGTiny(nn.Module):
         for up, fuse, skip in zip(self.decoder_up, self.decoder_fuse, reversed(skips[1:]), strict=True):
             y = fuse(torch.cat([up(y), skip], dim=1))
         raw = self.depth_out(y).reshape(b, n, 2, h, w)
-        focal_over_width = torch.exp(self.focal_head(tokens[:, 0]).reshape(b, n))
+        log_focal = self.focal_head(tokens[:, 0]).reshape(b, n)
 
         fine = skips[-1]  # (B*N, C, 2 gh, 2 gw): stride p / 2
         fused = torch.cat(
@@ -471,16 +559,19 @@ class SGTiny(nn.Module):
         match_weight = match_weight.masked_fill(eye_n[None, :, :, None], 0.0)
 
         cam_from_world, view_scale = self._solve_cameras(
-            raw[:, :, 0], focal_over_width, cell_uv, match_uv, match_weight
+            raw[:, :, 0], log_focal.exp(), cell_uv, match_uv, match_weight
         )
-        return SGTinyPrediction(
+        pred = SGTinyPrediction(
             cam_from_world=cam_from_world.to(raw.dtype),
-            focal_over_width=focal_over_width,
+            focal_over_width=log_focal.exp(),
             depth=torch.exp(raw[:, :, 0]) / view_scale.to(raw.dtype)[..., None, None],
             depth_conf=1.0 + torch.exp(raw[:, :, 1]),
             match_logits=match_logits,
             match_uv=match_uv,
             match_weight=match_weight,
+        )
+        return pred, CameraHeadInputs(
+            camera_tokens=tokens[:, 0].reshape(b, n, c.dim), cam_from_world=cam_from_world, log_focal=log_focal
         )
 
     def _solve_cameras(

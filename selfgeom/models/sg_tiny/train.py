@@ -41,6 +41,7 @@ import logging
 import math
 import multiprocessing
 import os
+import re
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -74,7 +75,13 @@ from selfgeom.models.sg_tiny.data import (
     make_clip,
     scene_config,
 )
-from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig, SGTinyPrediction, intrinsics_from_focal
+from selfgeom.models.sg_tiny.model import (
+    SGTiny,
+    SGTinyConfig,
+    SGTinyPrediction,
+    apply_camera_correction,
+    intrinsics_from_focal,
+)
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
@@ -151,6 +158,14 @@ class TrainTinyConfig(StageConfig):
     fresh_lr_scale: float = 1.0
     """In a warm start, the parameters not loaded from ``init_from`` (new modules) train at
     ``lr * fresh_lr_scale``, so they catch up with the trained ones."""
+    head_feature_clips: int = 0
+    """Train only the camera head (``model.camera_head_depth > 0``, warm start from ``init_from``)
+    on this many training clips whose frozen network outputs (camera tokens, solved cameras, focal
+    logits) are computed once and cached in ``run_dir``; ``steps`` are then steps over batches of
+    the cached clips (0: the full forward every step)."""
+    train_only: str = ""
+    """Anchored regex over parameter names (e.g. ``^camera_head\\.``): only the matching parameters
+    train, the rest stay frozen (empty: every parameter trains)."""
     threads: int = 1
     device: str = "cpu"
     """Where the network trains (``cuda`` on a GPU machine; batches are drawn on the CPU). Results
@@ -227,6 +242,10 @@ class TrainTinyConfig(StageConfig):
         need(self.lr > 0 and 0 < self.min_lr_ratio <= 1 and self.grad_clip > 0, "lr, min_lr_ratio, grad_clip")
         need(self.fresh_lr_scale > 0, "fresh_lr_scale must be > 0")
         need(self.val_every >= 1 and self.checkpoint_every >= 1, "val_every and checkpoint_every >= 1")
+        need(
+            self.head_feature_clips == 0 or (self.model.camera_head_depth > 0 and bool(self.init_from)),
+            "head_feature_clips needs model.camera_head_depth > 0 and init_from (the frozen network)",
+        )
 
     def trajectory_key(self) -> str:
         """Canonical JSON of the fields that determine the trained weights."""
@@ -258,6 +277,24 @@ def _relative(T: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor
     return T[:, j] @ invert_pose(T[:, i])
 
 
+def camera_losses(
+    cam_from_world: torch.Tensor, focal_over_width: torch.Tensor, gt_cam_from_world: torch.Tensor, gt_focal: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(rot, trans, dir, fov)`` over all pairs ``i < j`` of ``(B, N)`` cameras (module docstring)."""
+    n = gt_cam_from_world.shape[1]
+    i, j = _pair_indices(n, gt_cam_from_world.device)
+    rel_p = _relative(cam_from_world, i, j)
+    rel_g = _relative(gt_cam_from_world.to(cam_from_world.dtype), i, j)
+    chord = torch.sqrt(((rel_p[..., :3, :3] - rel_g[..., :3, :3]) ** 2).sum(dim=(-1, -2)) + 1e-8)
+    rot = (2 * torch.asin((chord / (2 * math.sqrt(2))).clamp(max=1 - 1e-6))).mean()
+    t_p, t_g = rel_p[..., :3, 3], rel_g[..., :3, 3]
+    trans = (t_p - t_g).abs().sum(-1).mean()
+    cos = (t_p * t_g).sum(-1) / (t_p.norm(dim=-1) * t_g.norm(dim=-1) + 1e-6)
+    direction = (1 - cos).mean()
+    fov = (torch.log(focal_over_width) - torch.log(gt_focal.to(focal_over_width.dtype))).abs().mean()
+    return rot, trans, direction, fov
+
+
 def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) -> dict[str, torch.Tensor]:
     """Loss terms and their weighted ``total`` (see the module docstring)."""
     valid = batch.valid
@@ -270,17 +307,9 @@ def sg_tiny_losses(pred: SGTinyPrediction, batch: Clip, cfg: TrainTinyConfig) ->
     depth = (aleatoric.sum(dim=(1, 2, 3)) / count).mean()
     scale = shift.abs().mean()
 
-    n = batch.cam_from_world.shape[1]
-    i, j = _pair_indices(n, batch.cam_from_world.device)
-    rel_p = _relative(pred.cam_from_world, i, j)
-    rel_g = _relative(batch.cam_from_world, i, j)
-    chord = torch.sqrt(((rel_p[..., :3, :3] - rel_g[..., :3, :3]) ** 2).sum(dim=(-1, -2)) + 1e-8)
-    rot = (2 * torch.asin((chord / (2 * math.sqrt(2))).clamp(max=1 - 1e-6))).mean()
-    t_p, t_g = rel_p[..., :3, 3], rel_g[..., :3, 3]
-    trans = (t_p - t_g).abs().sum(-1).mean()
-    cos = (t_p * t_g).sum(-1) / (t_p.norm(dim=-1) * t_g.norm(dim=-1) + 1e-6)
-    direction = (1 - cos).mean()
-    fov = (torch.log(pred.focal_over_width) - torch.log(batch.focal_over_width)).abs().mean()
+    rot, trans, direction, fov = camera_losses(
+        pred.cam_from_world, pred.focal_over_width, batch.cam_from_world, batch.focal_over_width
+    )
     labels = batch.match_cell
     logits = pred.match_logits
     has = labels >= 0
@@ -487,13 +516,28 @@ def param_groups(model: SGTiny, loaded: set[str] | None, fresh_lr_scale: float) 
     """Optimizer groups with an ``lr_scale``: one group, or after a warm start that left some
     parameters fresh (``loaded``: the names it loaded), the loaded ones at 1 and the fresh ones at
     ``fresh_lr_scale``."""
-    named = list(model.named_parameters())
+    named = [(k, p) for k, p in model.named_parameters() if p.requires_grad]
     if loaded is None or all(k in loaded for k, _ in named):
         return [{"params": [p for _, p in named], "lr_scale": 1.0}]
     return [
         {"params": [p for k, p in named if k in loaded], "lr_scale": 1.0},
         {"params": [p for k, p in named if k not in loaded], "lr_scale": fresh_lr_scale},
     ]
+
+
+def _freeze_all_but(model: SGTiny, pattern: str) -> None:
+    """Freeze every parameter whose name ``pattern`` (anchored regex) does not match.
+
+    Raises:
+        ConfigError: the pattern matches no parameter.
+    """
+    regex = re.compile(pattern)
+    trained = [k for k, _ in model.named_parameters() if regex.match(k)]
+    if not trained:
+        raise ConfigError(f"TrainTinyConfig.train_only {pattern!r} matches no parameter of sg-tiny")
+    for k, p in model.named_parameters():
+        p.requires_grad_(k in trained)
+    logger.info("sg-tiny: training %d of %d parameter tensors (%s)", len(trained), len(list(model.parameters())), pattern)
 
 
 def _param_count(model: torch.nn.Module) -> int:
@@ -529,6 +573,8 @@ def train_tiny(config: TrainTinyConfig) -> Path:
         )
         warmer.start()
     try:
+        if cfg.head_feature_clips:
+            return _train_head(cfg, run_dir, shape, train_seeds, t_start)
         return _train(cfg, run_dir, shape, train_seeds, t_start)
     finally:
         torch.set_num_threads(threads_before)
@@ -548,6 +594,8 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
     loaded = _warm_start(model, Path(cfg.init_from)) if cfg.init_from else None
     model = model.to(torch.device(cfg.device))
     model.train()
+    if cfg.train_only:
+        _freeze_all_but(model, cfg.train_only)
     opt = torch.optim.AdamW(
         param_groups(model, loaded, cfg.fresh_lr_scale), lr=cfg.lr, weight_decay=cfg.weight_decay
     )
@@ -586,6 +634,8 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
             meta["done"] = True
 
     step = int(meta["step"])
+    if step == 0 and cfg.init_from and not meta["val"]:
+        validate(0)  # the warm start itself competes for the best checkpoint
     stopped = False
     while step < cfg.steps and not meta["done"]:
         while len(pool) < cfg.pool_size(step):
@@ -651,6 +701,134 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
     )
 
 
+FEATURES_FILE = "head_features.safetensors"
+
+
+def _head_features(
+    cfg: TrainTinyConfig, model: SGTiny, pool: list[PoolScene], gen: torch.Generator
+) -> list[dict[str, torch.Tensor]]:
+    """Batches of clips with the frozen network's camera-head inputs and their GT cameras."""
+    batches: list[dict[str, torch.Tensor]] = []
+    n_clips = 0
+    model.eval()
+    with torch.no_grad():
+        while n_clips < cfg.head_feature_clips:
+            n_views = cfg.n_views_choices[int(torch.randint(len(cfg.n_views_choices), (1,), generator=gen))]
+            clip = make_batch(
+                pool, gen, batch_size=max(1, cfg.batch_views // n_views), n_views=n_views,
+                max_stride=cfg.max_stride, photometric=cfg.photometric, patch_size=cfg.model.patch_size,
+            )  # fmt: skip
+            _, inputs = model.forward_solved(clip.images.to(cfg.device))
+            batches.append(
+                {
+                    "camera_tokens": inputs.camera_tokens.cpu(),
+                    "cam_from_world": inputs.cam_from_world.cpu(),
+                    "log_focal": inputs.log_focal.cpu(),
+                    "gt_cam_from_world": clip.cam_from_world,
+                    "gt_focal": clip.focal_over_width,
+                }
+            )
+            n_clips += clip.images.shape[0]
+            if len(batches) % 50 == 0:
+                logger.info("camera head features: %d / %d clips", n_clips, cfg.head_feature_clips)
+    return batches
+
+
+def _train_head(
+    cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_seeds: list[int], t_start: float
+) -> Path:
+    """The camera head alone on cached frozen features (``head_feature_clips``): deterministic,
+    resumable like :func:`_train` (the feature cache is kept in ``run_dir``)."""
+    val_clips = heldout_clips(
+        load_pool(list(VAL_SEEDS[: cfg.n_val_scenes]), cfg.pool_dir, **shape), cfg.eval_views, cfg.model.patch_size
+    )
+    torch.manual_seed(cfg.seed)
+    model = SGTiny(cfg.model)
+    _warm_start(model, Path(cfg.init_from))
+    model = model.to(torch.device(cfg.device))
+    _freeze_all_but(model, r"^camera_head\.")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    features_path = run_dir / FEATURES_FILE
+    if features_path.is_file():
+        flat = load_file(str(features_path))
+        batches = [
+            {k.split(".", 1)[1]: v for k, v in flat.items() if k.startswith(f"{b}.")}
+            for b in sorted({int(k.split(".", 1)[0]) for k in flat})
+        ]
+    else:
+        pool = load_pool(train_seeds, cfg.pool_dir, **shape)
+        batches = _head_features(cfg, model, pool, gen)
+        tmp = features_path.with_name(f".tmp-{uuid.uuid4().hex}-{features_path.name}")
+        save_file({f"{b}.{k}": v.contiguous() for b, batch in enumerate(batches) for k, v in batch.items()}, str(tmp))
+        os.replace(tmp, features_path)
+    head = model.camera_head
+    opt = torch.optim.AdamW(
+        [{"params": list(head.parameters()), "lr_scale": 1.0}], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
+    draw = torch.Generator().manual_seed(cfg.seed + 1)
+    ckpt = run_dir / CHECKPOINT_FILE
+    meta: dict[str, Any] = {
+        "trajectory_key": cfg.trajectory_key(), "step": 0, "wall_s": 0.0, "history": [], "val": [], "best": None,
+        "done": False,
+    }  # fmt: skip
+    if ckpt.is_file():
+        old = _load_checkpoint(ckpt, model, opt, draw)
+        if old.get("trajectory_key") != cfg.trajectory_key():
+            raise ArtifactError(f"{ckpt} was written by another training config; use another run_dir or delete it")
+        meta = old
+    t_invocation = time.monotonic()
+    wall0 = float(meta["wall_s"])
+
+    def validate(step: int) -> None:
+        mean, _ = evaluate_heldout(model, val_clips)
+        entry = {"step": step, **{k: mean[k] for k in ("auc03", "auc30", "abs_rel", "focal_rel_err") if k in mean}}
+        meta["val"].append(entry)
+        logger.info("camera head step %d validation %s", step, entry)
+        if meta["best"] is None or entry["auc30"] > meta["best"]["auc30"]:
+            meta["best"] = entry
+            save_weights(model, run_dir / BEST_FILE, extra_metadata={"step": str(step)})
+
+    step = int(meta["step"])
+    if step == 0 and not meta["val"]:
+        validate(0)
+    head.train()
+    while step < cfg.steps:
+        batch = batches[int(torch.randint(len(batches), (1,), generator=draw))]
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr_at(step)
+        correction = head(batch["camera_tokens"].to(cfg.device), batch["cam_from_world"].to(cfg.device))
+        cam = apply_camera_correction(batch["cam_from_world"].to(cfg.device), correction)
+        focal = (batch["log_focal"].to(cfg.device) + correction[..., 6]).exp()
+        rot, trans, direction, fov = camera_losses(
+            cam, focal, batch["gt_cam_from_world"].to(cfg.device), batch["gt_focal"].to(cfg.device)
+        )
+        total = cfg.w_rot * rot + cfg.w_trans * trans + cfg.w_dir * direction + cfg.w_fov * fov
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(list(head.parameters()), cfg.grad_clip)
+        if torch.isfinite(grad_norm):
+            opt.step()
+        step += 1
+        terms = {"total": total, "rot": rot, "trans": trans, "dir": direction, "fov": fov}
+        meta["history"].append(
+            {"step": step, **{k: float(v.detach()) for k, v in terms.items()}, "grad_norm": float(grad_norm)}
+        )
+        if step % 50 == 0:
+            logger.info("camera head step %d/%d %s", step, cfg.steps, " ".join(
+                f"{k}={float(v.detach()):.4f}" for k, v in terms.items()))  # fmt: skip
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            validate(step)
+            head.train()
+        meta["step"] = step
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            meta["wall_s"] = wall0 + time.monotonic() - t_invocation
+            _save_checkpoint(ckpt, model, opt, draw, meta)
+    return write_model_card(
+        cfg, meta, run_dir / BEST_FILE, n_params=_param_count(model), train_seeds=train_seeds,
+        elapsed_s=time.monotonic() - t_start,
+    )  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------- model card
 
 _CARD_METRICS = ("auc03", "auc30", "abs_rel", "abs_rel_median_scaled", "delta_1_25", "focal_rel_err")
@@ -675,6 +853,8 @@ def _plot_curves(meta: dict[str, Any], path: Path) -> None:
     steps = np.array([h["step"] for h in hist])
     window = max(1, min(25, len(hist) // 10))
     for key in ("total", "depth", "rot", "trans", "dir", "fov", "match"):
+        if not hist or key not in hist[0]:  # the camera head's training has pose and focal terms only
+            continue
         values = _smooth(np.array([h[key] for h in hist]), window)
         ax_loss.plot(steps[len(steps) - len(values) :], values, label=key)
     ax_loss.set_yscale("log")
