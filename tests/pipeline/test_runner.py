@@ -71,9 +71,9 @@ def test_plan_orders_and_closes_over_upstreams() -> None:
 def test_narrow_config_drops_unavailable_sources() -> None:
     spec = get_spec("evaluate")
     cfg = RunConfig().evaluate
-    assert set(cfg.sources) == {"baseline", "predict", "colmap_reference"}
+    assert set(cfg.sources) == {"baseline", "predict", "export", "colmap_reference"}
     assert narrow_config(spec, cfg, {"baseline", "predict"}).sources == ("baseline", "predict")
-    assert narrow_config(spec, cfg, {"baseline", "predict", "colmap_reference"}) is cfg
+    assert narrow_config(spec, cfg, {"baseline", "predict", "export", "colmap_reference"}) is cfg
     matcher = RunConfig().matcher
     assert narrow_config(get_spec("match"), matcher, set()) is matcher
 
@@ -118,6 +118,8 @@ def test_runs_then_caches_then_recomputes_only_what_is_missing(full_run, tmp_pat
     assert {k: v["state"] for k, v in record["stages"].items()} == {s: "done" for s in NO_TTA_PLAN}
     for stage in NO_TTA_PLAN:
         assert record["stages"][stage]["key"] == json.loads(layout.marker(scene, stage).read_text())["key"]
+        memory = record["stages"][stage]["memory"]  # each stage's own peak RSS (sampled)
+        assert memory["rss_scope"] == "stage" and 10 < memory["peak_rss_mb"] < 100_000, (stage, memory)
     rows, _ = read_scene_metrics(layout, scene)
     assert {r["method"] for r in rows} == {"baseline", "colmap"}  # predict was not run: its source is dropped
 
