@@ -7,12 +7,13 @@ alternating, 12 views at 256x192, 100,000 GT surface samples), cached under ``.c
 Protocol: the pipeline (:func:`selfgeom.pipeline.scene.run_scene`) with RunConfig preset ``demo``
 per variant, in one work dir per scene (a variant recomputes only the stages its keys change).
 The TTA base is preset ``sg-tiny`` (see its documented deviations from ``paper``) with
-``--iterations`` (default 10, the preset has 50: stated in the output) and the guard's hold-out
+``--iterations`` (default 10, the preset has 100: stated in the output) and the guard's hold-out
 *off* (every usable pair trains, as the paper); ``predict.guard`` off (the guard would mask a
 variant's effect). Each variant applies the overrides of the matching :class:`TTAConfig` ablation
 preset on top (``no-mvc``, ``no-ec``, ``gd-none``, ``gd-mvc-preserving``, ``gd-bidirectional``,
 ``bin30``, ``bin45``, ``fixed-target``, ``dynamic-target``, ``order-asc``, ``order-desc``); the
-FAN variants ``bin30``/``bin45``/``fixed-target`` also set the select_views stage's
+FAN blocks sample one source view per SO(3) bin per iteration (:data:`FAN_VARIANTS`; the preset
+shows every view every iteration, where bins and orders do not matter); ``bin30``/``bin45``/``fixed-target`` also set the select_views stage's
 preset of that name (the target is chosen with the same bins / rule); the filtering variants set both the filter stage (``FilterStageConfig`` presets ``raw``/``ec``/``mvc``)
 and the per-iteration re-filter (``FilterConfig`` presets of the same name). The baseline is
 evaluated once per scene; variants evaluate only their adapted predictions.
@@ -83,13 +84,13 @@ VARIANTS: tuple[tuple[str, str, str, str | None, str | None, tuple[float, ...] |
     ("filtering", "filter-ec", "B: EC filter", None, "ec", (0.03, 0.14, 0.54, 0.31, 0.32)),
     ("filtering", "filter-mvc", "C: MVC filter", None, "mvc", (0.06, 0.24, 0.79, 0.46, 0.54)),
     ("filtering", "ours", "D: EC + MVC (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
-    ("fan-bins", "ours", "A: 15 deg (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("fan-bins", "fan-ours", "A: 15 deg (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-bins", "bin30", "B: 30 deg", "bin30", None, (0.04, 0.24, 0.83, 0.48, 0.62)),
     ("fan-bins", "bin45", "C: 45 deg", "bin45", None, (0.06, 0.24, 0.81, 0.46, 0.62)),
     ("fan-target", "fixed-target", "A: fixed t = 0", "fixed-target", None, (0.04, 0.22, 0.76, 0.41, 0.54)),
-    ("fan-target", "ours", "B: GRV (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("fan-target", "fan-ours", "B: GRV (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-target", "dynamic-target", "C: dynamic GRV", "dynamic-target", None, (0.07, 0.26, 0.83, 0.46, 0.58)),
-    ("fan-order", "ours", "A: sequential (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("fan-order", "fan-ours", "A: sequential (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-order", "order-asc", "B: asc. match count", "order-asc", None, (0.06, 0.26, 0.82, 0.47, 0.59)),
     ("fan-order", "order-desc", "C: desc. match count", "order-desc", None, (0.07, 0.26, 0.82, 0.45, 0.61)),
 )
@@ -100,9 +101,12 @@ PAPER_FILTER_QUALITY = {
     "ours": (0.63, 0.88, 0.75),
 }
 """Paper's filtering table, Precision / Recall / F1 (its Raw F1 0.73 is as printed)."""
+FAN_VARIANTS = frozenset({"fan-ours", "bin30", "bin45", "fixed-target", "dynamic-target", "order-asc", "order-desc"})
+"""Variants of the FAN blocks: they sample one source view per SO(3) bin per iteration (the paper's
+ANS), where the sg-tiny preset shows every view every iteration and bins and orders would not matter."""
 TIE_TOL = 0.005
 """Score spread within a block below which its variants count as not distinguishable."""
-SMALL_VARIANTS = ("ours", "no-ec", "gd-none", "filter-raw", "bin30", "fixed-target", "order-asc")
+SMALL_VARIANTS = ("ours", "no-ec", "gd-none", "filter-raw", "fan-ours", "bin30", "fixed-target", "order-asc")
 
 
 def variant_specs(names: Sequence[str] | None = None) -> dict[str, tuple[str | None, str | None]]:
@@ -114,14 +118,19 @@ def variant_specs(names: Sequence[str] | None = None) -> dict[str, tuple[str | N
     return out
 
 
-def variant_config(base: Any, tta_preset: str | None, filter_preset: str | None, iterations: int) -> Any:
-    """``base`` RunConfig with the sg-tiny TTA at ``iterations``, no hold-out, plus the variant's overrides."""
+def variant_config(
+    base: Any, tta_preset: str | None, filter_preset: str | None, iterations: int, *, fan: bool = False
+) -> Any:
+    """``base`` RunConfig with the sg-tiny TTA at ``iterations``, no hold-out, plus the variant's
+    overrides (``fan``: one source view per bin per iteration, :data:`FAN_VARIANTS`)."""
     from selfgeom.matching.filtering import FilterConfig
     from selfgeom.stages.filter import FilterStageConfig
     from selfgeom.stages.select_views import SelectViewsConfig
     from selfgeom.tta.config import TTAConfig
 
     tta = TTAConfig.preset("sg-tiny", optim={"iterations": iterations}, guard={"enabled": False})
+    if fan:
+        tta = tta.replace(fan={"views_per_bin": 1})
     if tta_preset is not None:
         tta = tta.replace(**TTAConfig.PRESETS[tta_preset])
     changes: dict[str, Any] = {"predict": {"guard": False}}
@@ -216,7 +225,7 @@ def run_scene_variants(
     out: dict[str, Any] = {"scene": manifest.scene_id, "variants": {}}
     first = True
     for name, (tta_preset, filter_preset) in variants.items():
-        cfg = variant_config(base, tta_preset, filter_preset, iterations)
+        cfg = variant_config(base, tta_preset, filter_preset, iterations, fan=name in FAN_VARIANTS)
         sources = ["baseline", "predict"] if first else ["predict"]
         cfg = cfg.replace(evaluate={"sources": sources})
         run = C.run_pipeline(cfg, manifest, stages)

@@ -13,8 +13,8 @@ enter any stage key: changing them never recomputes anything.
 
 Presets:
 
-- ``demo``: CPU, sg-tiny, SIFT, the sg-tiny TTA preset with 25 iterations instead of 50 (adapt is
-  the longest stage: 33 s of the sample scene's 71 s first run on 2 cores), COLMAP's ``small-images`` preset (global
+- ``demo``: CPU, sg-tiny, the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
+  leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
 - ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
@@ -61,7 +61,7 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 _DEMO: dict[str, Any] = {
-    "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 25})},
+    "adapt": {"tta": _tta("sg-tiny")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
 }

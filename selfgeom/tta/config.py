@@ -131,24 +131,19 @@ class GuardConfig(StageConfig):
 
 
 _SG_TINY: dict[str, Any] = {
-    # Deviations from the paper for sg-tiny: LoRA rank 16 (alpha 16) and a 60x larger learning rate.
-    # Chosen with the first sg-tiny release (4.7M parameters, scenes 200000..200002, 8 views, 50
-    # iterations, guard off), where the paper's lr 5e-5 barely moved the model (pose AUC@30 changed by
-    # <= 0.0012). Re-measured with the fourth release (bench_quality, row "+SG, paper lr 5e-5 / r 64":
-    # 10 synthetic scenes, 12 views, 50 iterations, guard off): baseline AUC@30 0.216, this preset
-    # 0.224 with AbsRel +25 %, the paper's values 0.223 with AbsRel -4 % (real scenes: 0.048, 0.023,
-    # 0.046). This preset with TTAConfig.seed 1 gives 0.196 on the same scenes, so such differences
-    # are within seed noise. At 50 iterations the deviation no longer buys pose accuracy on this
-    # model. It stays because the short runs were measured with it (the 25-iteration demo, the
-    # 10-iteration ablations, the end-to-end test's depth gain on the sample scene) and lr 5e-5 moves
-    # the model less per step; they were not re-measured with the paper's values.
+    # Deviations from the paper for sg-tiny, each measured in benchmarks/RESULTS.md ("Quality" and
+    # "What the recipe fixes" there): sg-tiny solves its cameras from the views it is given, so
+    # every iteration shows it all views (views_per_bin covers every bin member) and MVC / EC
+    # supervise every training pair among them (supervision), the kept state is the one that is
+    # most consistent on one fixed all-view batch (select), the MVC / EC Huber deltas follow the
+    # current residuals (delta_mode), and 100 iterations at lr 3e-3 with LoRA rank 16 (the paper:
+    # 50 at 5e-5, rank 64; at 50 iterations the kept state was the last one on most scenes).
     "lora": {"r": 16, "alpha": 16.0},
-    "optim": {"lr": 3e-3},
-    # Not in the preset: FANConfig.min_source_matches = 16 (sample only sources sharing matches with
-    # the target). Measured with the first release on seed 200000 (8 views of an orbit, 160x120): 29
-    # of 50 iterations drew a source without matches (skipped); with the rule none was skipped and the
-    # training metric fell 39 -> 23, but the held-out median EC rose 8.95 -> 9.91 px (the baseline's:
-    # 8.95), so the guard would have rejected it.
+    "optim": {"lr": 3e-3, "iterations": 100},
+    "fan": {"views_per_bin": 64},
+    "supervision": "all_pairs",
+    "select": "fixed_batch",
+    "losses": {"delta_mode": "reestimate"},
 }
 
 
@@ -159,7 +154,7 @@ class TTAConfig(StageConfig):
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "paper": {},
         "sg-tiny": _SG_TINY,
-        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2},
+        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2, "select_every": 2},
         "no-mvc": {"losses": {"use_mvc": False}},
         "no-ec": {"losses": {"use_ec": False}},
         "gd-none": {"gd": "none"},

@@ -15,6 +15,12 @@
   parameters *before* step ``t``, so it is attributed to them (the initial, zero LoRA included:
   if no step beats it the result is the baseline). The paper's Algorithm 1 keeps the parameters
   after the step with the metric measured before it; we keep the pair that belongs together.
+  With ``select = "fixed_batch"`` the metric is :func:`consistency_metric` of one fixed all-view
+  batch instead, measured every ``select_every`` iterations and once more after the last step
+  (then ``best_iteration`` is the number of iterations).
+- supervision: ``target`` (paper) puts MVC and EC on the target-source pairs of the sampled views;
+  ``all_pairs`` on every training pair among them, in both orientations. The guard's hold-out
+  spares the target's pairs when only those are trained.
 - skips: a non-finite model output, loss or gradient, or too few matches in the sampled views
   skip the step (the row's ``skipped`` says why; DWA and AdamW do not advance). No training pair,
   or every step skipped: ``stop_reason`` is set and the initial (zero) LoRA is the result.
@@ -98,7 +104,9 @@ class TTAResult:
     """Outcome of :func:`run_tta`. ``lora_state``: the best LoRA parameters (name -> tensor, also
     loaded into the module); ``best_iteration``: the iteration whose forward measured them (None:
     the initial LoRA); ``history``: one row per iteration; ``train_pairs`` / ``holdout_pairs``:
-    ``(i, j)`` of the guard split; timings ``init_s``, ``fan_s``, ``gdo_s``, ``total_s``."""
+    ``(i, j)`` of the guard split; timings ``init_s``, ``fan_s``, ``gdo_s``, ``total_s``.
+    With ``select = "fixed_batch"``, ``best_iteration == len(history)`` means the state after the
+    last step."""
 
     lora_state: dict[str, torch.Tensor]
     history: list[dict[str, Any]]
