@@ -50,6 +50,10 @@ class LossConfig(StageConfig):
     """Huber-robustify MVC, EC, PC and BDC (EDS is always plain)."""
     huber_drop_top: float = 0.1
     """Share of the largest baseline residuals ignored when the MVC/EC deltas are fixed."""
+    delta_mode: Literal["baseline", "reestimate"] = "baseline"
+    """MVC/EC Huber deltas: ``baseline`` (paper) fixed once from the baseline's residuals on the
+    training matches; ``reestimate`` from the current residuals of every iteration (as the PC and
+    BDC deltas), so they shrink as the predictions improve and outliers stay in the linear part."""
     bdc_q: float = 0.5
     """BDC uses the top-``q`` share of the baseline's confidence."""
     pc_alpha: float = 0.85
@@ -127,24 +131,19 @@ class GuardConfig(StageConfig):
 
 
 _SG_TINY: dict[str, Any] = {
-    # Deviations from the paper for sg-tiny: LoRA rank 16 (alpha 16) and a 60x larger learning rate.
-    # Chosen with the first sg-tiny release (4.7M parameters, scenes 200000..200002, 8 views, 50
-    # iterations, guard off), where the paper's lr 5e-5 barely moved the model (pose AUC@30 changed by
-    # <= 0.0012). Re-measured with the fourth release (bench_quality, row "+SG, paper lr 5e-5 / r 64":
-    # 10 synthetic scenes, 12 views, 50 iterations, guard off): baseline AUC@30 0.216, this preset
-    # 0.224 with AbsRel +25 %, the paper's values 0.223 with AbsRel -4 % (real scenes: 0.048, 0.023,
-    # 0.046). This preset with TTAConfig.seed 1 gives 0.196 on the same scenes, so such differences
-    # are within seed noise. At 50 iterations the deviation no longer buys pose accuracy on this
-    # model. It stays because the short runs were measured with it (the 25-iteration demo, the
-    # 10-iteration ablations, the end-to-end test's depth gain on the sample scene) and lr 5e-5 moves
-    # the model less per step; they were not re-measured with the paper's values.
+    # Deviations from the paper for sg-tiny, each measured in benchmarks/RESULTS.md ("Quality" and
+    # "What the recipe fixes" there): sg-tiny solves its cameras from the views it is given, so
+    # every iteration shows it all views (views_per_bin covers every bin member) and MVC / EC
+    # supervise every training pair among them (supervision), the kept state is the one that is
+    # most consistent on one fixed all-view batch (select), the MVC / EC Huber deltas follow the
+    # current residuals (delta_mode), and 100 iterations at lr 3e-3 with LoRA rank 16 (the paper:
+    # 50 at 5e-5, rank 64; at 50 iterations the kept state was the last one on most scenes).
     "lora": {"r": 16, "alpha": 16.0},
-    "optim": {"lr": 3e-3},
-    # Not in the preset: FANConfig.min_source_matches = 16 (sample only sources sharing matches with
-    # the target). Measured with the first release on seed 200000 (8 views of an orbit, 160x120): 29
-    # of 50 iterations drew a source without matches (skipped); with the rule none was skipped and the
-    # training metric fell 39 -> 23, but the held-out median EC rose 8.95 -> 9.91 px (the baseline's:
-    # 8.95), so the guard would have rejected it.
+    "optim": {"lr": 3e-3, "iterations": 100},
+    "fan": {"views_per_bin": 64},
+    "supervision": "all_pairs",
+    "select": "fixed_batch",
+    "losses": {"delta_mode": "reestimate"},
 }
 
 
@@ -155,7 +154,7 @@ class TTAConfig(StageConfig):
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "paper": {},
         "sg-tiny": _SG_TINY,
-        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2},
+        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2, "select_every": 2},
         "no-mvc": {"losses": {"use_mvc": False}},
         "no-ec": {"losses": {"use_ec": False}},
         "gd-none": {"gd": "none"},
@@ -180,8 +179,20 @@ class TTAConfig(StageConfig):
     gd_scope: Literal["mvc", "mvc_aux"] = "mvc"
     """``mvc`` (paper): only the MVC gradient is disentangled, the auxiliary terms' gradient is added
     after; ``mvc_aux``: the auxiliary terms are summed with MVC before GD (one backward pass fewer)."""
+    supervision: Literal["target", "all_pairs"] = "target"
+    """Which matched pairs of an iteration's views MVC and EC supervise: ``target`` (paper) the
+    target-source pairs; ``all_pairs`` every training pair among the sampled views (both
+    orientations), so no sampled view is placed only through the model's own cross-view links."""
     fan: FANConfig = dataclasses.field(default_factory=FANConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    select: Literal["train_batch", "fixed_batch"] = "train_batch"
+    """How the kept (best) LoRA state is chosen: ``train_batch`` (paper) the lowest checkpoint
+    metric of the training forwards, each on the iteration's own views; ``fixed_batch`` the lowest
+    consistency of one fixed batch (all views, every training pair's filter-kept matches,
+    ``sqrt(median EC * median MVC)``), measured without gradient every ``select_every``
+    iterations and after the last, so every candidate is scored on the same views and matches."""
+    select_every: int = 5
+    """Iterations between ``fixed_batch`` evaluations."""
     refilter: bool = True
     """Re-filter the sampled target-source matches (EC then MVC) with the current predictions
     before every iteration (paper); off: use the filter stage's decision throughout."""
@@ -202,3 +213,5 @@ class TTAConfig(StageConfig):
             raise ConfigError(f"TTAConfig.checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.seed < 0:
             raise ConfigError(f"TTAConfig.seed must be >= 0, got {self.seed}")
+        if self.select_every < 1:
+            raise ConfigError(f"TTAConfig.select_every must be >= 1, got {self.select_every}")
