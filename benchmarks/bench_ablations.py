@@ -291,6 +291,8 @@ def summarise(scenes: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> d
     blocks: dict[str, Any] = {}
     for block in dict.fromkeys(v[0] for v in VARIANTS):
         rows = [v for v in VARIANTS if v[0] == block and v[1] in variants]
+        if not rows:  # none of this block's variants was run (e.g. --small)
+            continue
         ours_rank = sorted(rows, key=lambda v: -_score(means.get(v[1])))
         paper_rank = sorted(rows, key=lambda v: -C.mean(v[5]))
         ours_order = [v[1] for v in ours_rank]
