@@ -107,9 +107,17 @@ def _reference(adapter: Any, inputs: Any, params: list[Any]) -> dict[str, float]
 
 
 def measure_case(
-    work: Path, scene: str, model: str, *, reps: int, max_views: int, long_side: int | None = None
+    work: Path,
+    scene: str,
+    model: str,
+    *,
+    reps: int,
+    max_views: int,
+    long_side: int | None = None,
+    gd_scope: str = "mvc",
 ) -> dict[str, Any]:
-    """TTA iteration times and the same-view references for one model (in this process)."""
+    """TTA iteration times and the same-view references for one model (in this process);
+    ``gd_scope = "mvc_aux"`` folds the auxiliary terms into the MVC backward (two passes)."""
     import torch
 
     from selfgeom.models.lora import lora_parameters
@@ -147,6 +155,7 @@ def measure_case(
         refilter=sg,
         fan={"max_views": max_views},
         losses={"use_pc": sg},
+        gd_scope=gd_scope,
     )
     tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images, target=target)
     result = run_tta(adapter, inputs, tta_scene, cfg, baseline=baseline)
@@ -162,8 +171,10 @@ def measure_case(
         refs.append(ref)
     ratio2 = [it["time_s"] / r["fwd2_s"] for it, r in zip(iters, refs, strict=True)]
     return {
-        "model": model if sg else f"{model} (random weights)",
+        "model": (model if sg else f"{model} (random weights)") + (", GD scope mvc_aux" if gd_scope != "mvc" else ""),
         "tta_preset": preset,
+        "gd_scope": gd_scope,
+        "backward_passes": 2 if gd_scope == "mvc_aux" else 3,
         "lora_r": cfg.lora.r,
         "lora_params": sum(p.numel() for p in params),
         "model_params": sum(p.numel() for p in adapter.module.parameters()) - sum(p.numel() for p in params),
@@ -188,18 +199,27 @@ def measure_case(
     }
 
 
-def _child(args: tuple[str, str, str, int, int, int | None]) -> dict[str, Any]:
-    work, scene, model, reps, max_views, long_side = args
-    return measure_case(Path(work), scene, model, reps=reps, max_views=max_views, long_side=long_side)
+def _child(args: tuple[str, str, str, int, int, int | None, str]) -> dict[str, Any]:
+    work, scene, model, reps, max_views, long_side, gd_scope = args
+    return measure_case(
+        Path(work), scene, model, reps=reps, max_views=max_views, long_side=long_side, gd_scope=gd_scope
+    )
 
 
 def measure_isolated(
-    work: Path, scene: str, model: str, *, reps: int, max_views: int, long_side: int | None = None
+    work: Path,
+    scene: str,
+    model: str,
+    *,
+    reps: int,
+    max_views: int,
+    long_side: int | None = None,
+    gd_scope: str = "mvc",
 ) -> dict[str, Any]:
     """:func:`measure_case` in a fresh spawned process (its own peak RSS)."""
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(1) as pool:
-        return pool.map(_child, [(str(work), scene, model, reps, max_views, long_side)])[0]
+        return pool.map(_child, [(str(work), scene, model, reps, max_views, long_side, gd_scope)])[0]
 
 
 def table(cases: list[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
@@ -254,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     scene, work = prepare_scene(args.work)
     cases = [measure_isolated(work, scene, "sg-tiny", reps=reps, max_views=args.views)]
     if not args.small:
+        cases.append(measure_isolated(work, scene, "sg-tiny", reps=reps, max_views=args.views, gd_scope="mvc_aux"))
         cases.append(
             measure_isolated(work, scene, "da3-small", reps=reps, max_views=args.views, long_side=args.da3_long_side)
         )

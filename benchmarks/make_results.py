@@ -538,10 +538,15 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
         for case in c["cases"]:
             r = case["ratio_vs_fwd2"]
             verdict = "meets" if r <= c["config"]["target_ratio"] else "misses"
+            passes = case.get("backward_passes", 3)
+            how = (
+                "the loop runs 3 backward passes: MVC, EC, auxiliary sum"
+                if passes == 3
+                else "2 backward passes: EC, and MVC with the auxiliary sum (GD scope mvc_aux)"
+            )
             out.append(
                 f"- TTA iteration cost, {case['model']}: {r:.2f}x of forward + 2 backward ({verdict} the "
-                f"{c['config']['target_ratio']}x target; the loop runs 3 backward passes: MVC, EC, auxiliary "
-                f"sum; {case['ratio_vs_fwd3']:.2f}x of forward + 3 backward)."
+                f"{c['config']['target_ratio']}x target; {how}; {case['ratio_vs_fwd3']:.2f}x of forward + 3 backward)."
             )
     p = data.get("bench_pipeline")
     if p:

@@ -10,6 +10,7 @@ import errno
 import hashlib
 import io
 import json
+import logging
 import os
 import shutil
 from collections.abc import Iterator
@@ -292,6 +293,9 @@ def test_prefect_start_up_timeout_ends_in_a_typed_error(tmp_path, tiny_scene_dir
 
     calls = _patch_server(monkeypatch, fail_times=99)
     monkeypatch.setattr(flows, "STARTUP_TIMEOUTS_S", (1, 2, 3))
+    # Prefect's own log handlers may still hold a stream an earlier test captured and pytest closed;
+    # their "--- Logging error ---" reports would land on this test's stderr
+    monkeypatch.setattr(logging, "raiseExceptions", False)
     with (
         pytest.raises(PrefectStartupError, match="did not start in 2 tries"),
         flows.prefect_api(RunLayout(tmp_path), timeouts_s=(1, 2)),

@@ -123,11 +123,12 @@ def history_table(target: int, n: int = 12) -> pa.Table:
     cols["grad_cos"] = pa.array(grad_cos, pa.float64())
     cols["grad_norm"] = pa.array(np.full(n, 3.0), pa.float64())
     cols["metric"] = pa.array(np.sqrt(cols["loss_ec"].to_numpy() * cols["loss_mvc"].to_numpy()), pa.float64())
+    cols["select_metric"] = pa.array(np.full(n, np.nan), pa.float64())
     cols["is_best"] = pa.array(it == 9, pa.bool_())
     cols["skipped"] = pa.array(skipped, pa.string())
     cols["time_s"] = pa.array(np.full(n, 0.5), pa.float64())
     cols["terms"] = pa.array([None] * n, pa.string())
-    meta = {"kind": "adapt_history", "schema_version": "1", "stage_key": "fake", "config": "{}"}
+    meta = {"kind": "adapt_history", "schema_version": "2", "stage_key": "fake", "config": "{}"}
     return pa.table(cols, schema=HISTORY_SCHEMA).replace_schema_metadata(meta)
 
 

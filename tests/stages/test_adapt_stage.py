@@ -65,8 +65,12 @@ def test_adapt_writes_lora_history_result_and_skips_when_current(prepared, tmp_p
     assert record.target == json.loads(rows[0]["views"])[0]
     assert set(map(tuple, record.holdout_pairs)).isdisjoint(map(tuple, record.train_pairs))
     best = [r for r in rows if r["is_best"]]
-    if record.best_iteration is not None:
+    if record.best_iteration is not None and record.best_iteration < record.iterations:
         assert best and best[-1]["iteration"] == record.best_iteration
+    elif record.best_iteration == record.iterations:  # fixed-batch selection kept the state after the last step
+        assert record.best_metric is not None and record.best_metric <= min(
+            r["select_metric"] for r in rows if r["select_metric"] is not None and not math.isnan(r["select_metric"])
+        )
     assert not any(p.name.startswith("checkpoint") for p in layout.stage_dir(scene, "adapt").iterdir())
     again = run_adapt(_config(), layout, scene)
     assert again.skipped and again.key == res.key

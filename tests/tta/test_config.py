@@ -69,7 +69,11 @@ def test_ablation_presets_change_only_their_field(name: str, changed: dict) -> N
 def test_smoke_and_sg_tiny_presets_build_and_adapt_config_mirrors_them() -> None:
     presets = TTAConfig.presets()
     assert presets["smoke"].optim.iterations <= 5
-    assert presets["sg-tiny"].optim.iterations == 50
+    sg = presets["sg-tiny"]
+    assert sg.optim.iterations == 100 and sg.supervision == "all_pairs" and sg.select == "fixed_batch"
+    assert sg.losses.delta_mode == "reestimate" and sg.fan.views_per_bin >= 12  # every view, every iteration
+    paper = presets["paper"]  # the paper's choices
+    assert (paper.supervision, paper.select, paper.losses.delta_mode) == ("target", "train_batch", "baseline")
     for name, cfg in presets.items():
         assert AdaptConfig.preset(name).tta == cfg
     assert TTAConfig.from_json(presets["sg-tiny"].to_json()) == presets["sg-tiny"]
