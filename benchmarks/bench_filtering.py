@@ -6,7 +6,7 @@ Scenes: six synthetic scenes (4 indoor, 2 outdoor; walk and orbit; 12 views at 3
 aspect that sg-tiny sees as 128x96) with generator seeds 200000.. , disjoint from sg-tiny's
 training (0..9999) and held-out (100000..109999) seeds; cached under ``.cache/bench_filtering``.
 
-Matches: :class:`~selfgeom.matching.sift.SiftMatcher` (default :class:`MatcherConfig`) on every
+Matches: :class:`~selfgeom.matching.sift.SiftMatcher` (SIFT backend, 4096 keypoints) on every
 pair, filtered as one scene-wide list (one threshold per filter and scene, the module's recommended
 use). Two match sets: ``all`` (every pair with a match, the paper's all-pairs input; it decides
 ``k``) and ``usable`` (only pairs with >= ``min_matches`` matches, ``SceneMatches.usable_pairs``).
@@ -85,7 +85,10 @@ NOISE = {"gt-noise-low": (0.5, 0.01, 0.02), "gt-noise-high": (1.0, 0.03, 0.05)}
 SOURCES = ("sg-tiny", "gt-noise-low", "gt-noise-high", "gt")
 ROWS = ("raw", "ec", "mvc", "paper")
 ROW_NAMES = {"raw": "raw", "ec": "EC", "mvc": "MVC", "paper": "EC+MVC"}
-MATCHER = "SiftMatcher(MatcherConfig(device='cpu')): RootSIFT, mutual NN + ratio 0.8, 4096 keypoints"
+MATCHER = (
+    "SiftMatcher(MatcherConfig(backend='sift', max_keypoints=4096, device='cpu')): RootSIFT, mutual NN + ratio 0.8, "
+    "4096 keypoints"
+)
 
 
 @dataclasses.dataclass
@@ -133,7 +136,7 @@ def _load_scene(preset: str, trajectory: str, seed: int, views: int, hw: tuple[i
     D = torch.where(D > 0, D, torch.full_like(D, float("nan")))
     images = [load_image_rgb(manifest.resolve(v.image_path)) for v in manifest.views]
     t = time.perf_counter()
-    sm = create_matcher(MatcherConfig(device="cpu")).match_manifest(manifest)
+    sm = create_matcher(MatcherConfig(backend="sift", max_keypoints=4096, device="cpu")).match_manifest(manifest)
     match_s = time.perf_counter() - t
     labels = label_scene_matches(
         sm, K, T, D, hw, threshold_px=THRESHOLD_PX, occlusion_rel_tol=OCCLUSION_REL_TOL

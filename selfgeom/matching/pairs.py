@@ -1,4 +1,13 @@
-"""Pair selection: every pair (the paper's default) or covisibility pruning from (predicted) cameras.
+"""Pair selection: every pair (the paper's default), sequential and retrieval pairs for long captures,
+or covisibility pruning from (predicted) cameras.
+
+Long captures (:class:`PairSelectionConfig`, what the match stage uses): all ``N (N - 1) / 2``
+pairs grow quadratically, so above ``all_pairs_max_views`` views the ``auto`` mode matches each
+view with the next ``window`` views in capture order (the manifest's order) and with its
+``retrieval_k`` most similar views by a global image descriptor (:func:`vlad_descriptors`, built
+from the views' own local descriptors), which brings back loop closures and revisits that the
+window misses. Selection needs no cameras: the match stage runs before anything is adapted,
+and pairs chosen from the baseline's cameras would follow the baseline's pose errors.
 
 Pixel convention: centre-origin pixels (the centre of the top-left pixel is ``(0, 0)``); a pixel
 ``(u, v)`` is inside a ``H x W`` image when ``-0.5 <= u <= W - 0.5`` and ``-0.5 <= v <= H - 0.5``.
@@ -19,12 +28,12 @@ import dataclasses
 import logging
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 
-from selfgeom.errors import BadInputError, ShapeError
+from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import (
     invert_pose,
     project_points,
@@ -33,16 +42,185 @@ from selfgeom.geometry.camera import (
     unproject_pixels,
 )
 from selfgeom.geometry.checks import check_pose, check_same_dtype, check_tensor
+from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "CovisiblePairs",
+    "PairSelection",
+    "PairSelectionConfig",
     "all_pairs",
     "covisible_pairs",
     "frustum_overlap",
     "pair_selection_recall",
+    "retrieval_pairs",
+    "select_pairs",
+    "sequential_pairs",
+    "vlad_descriptors",
 ]
+
+PairMode = Literal["auto", "all", "sequential", "retrieval", "sequential+retrieval"]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PairSelectionConfig(StageConfig):
+    """Which view pairs are matched (see the module docstring)."""
+
+    mode: PairMode = "auto"
+    """``all``: every pair (the paper). ``sequential``: each view with the next ``window`` views.
+    ``retrieval``: each view with its ``retrieval_k`` most similar views. ``sequential+retrieval``:
+    the union. ``auto``: ``all`` up to ``all_pairs_max_views`` views, ``sequential+retrieval`` above."""
+    all_pairs_max_views: int = 30
+    """``auto`` matches every pair of a scene with at most this many views (435 pairs at 30)."""
+    window: int = 5
+    """Sequential neighbours of each view, in capture order."""
+    retrieval_k: int = 5
+    """Most similar views per view by the global descriptor."""
+    retrieval_clusters: int = 32
+    """Visual words of the per-scene VLAD vocabulary."""
+
+    def validate(self) -> None:
+        if self.all_pairs_max_views < 2:
+            raise ConfigError(f"PairSelectionConfig.all_pairs_max_views must be >= 2, got {self.all_pairs_max_views}")
+        if self.window < 0 or self.retrieval_k < 0 or self.retrieval_clusters < 1:
+            raise ConfigError("PairSelectionConfig: window and retrieval_k must be >= 0, retrieval_clusters >= 1")
+        if self.mode == "sequential" and self.window < 1:
+            raise ConfigError("PairSelectionConfig: mode 'sequential' needs window >= 1")
+        if self.mode == "retrieval" and self.retrieval_k < 1:
+            raise ConfigError("PairSelectionConfig: mode 'retrieval' needs retrieval_k >= 1")
+        if self.mode in ("auto", "sequential+retrieval") and self.window + self.retrieval_k < 1:
+            raise ConfigError(f"PairSelectionConfig: mode {self.mode!r} needs window + retrieval_k >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class PairSelection:
+    """The pairs ``(i, j)``, ``i < j``, lexicographic; the mode that chose them and why."""
+
+    pairs: list[tuple[int, int]]
+    mode: str
+    reason: str
+
+    def record(self, n_views: int) -> dict[str, Any]:
+        """JSON-ready summary for the stage output and run record."""
+        total = n_views * (n_views - 1) // 2
+        return {
+            "mode": self.mode,
+            "reason": self.reason,
+            "n_views": n_views,
+            "n_pairs": len(self.pairs),
+            "n_pairs_all": total,
+        }
+
+
+def sequential_pairs(n_views: int, window: int) -> list[tuple[int, int]]:
+    """Each view ``i`` with views ``i + 1 .. i + window``, lexicographic."""
+    return [(i, j) for i in range(n_views) for j in range(i + 1, min(n_views, i + window + 1))]
+
+
+def _kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> torch.Tensor:
+    """Lloyd's k-means on unit rows ``x`` ``(S, D)``: centres ``(k, D)``, seeded by ``generator``."""
+    centres = x[torch.randperm(x.shape[0], generator=generator, device="cpu")[:k].to(x.device)].clone()
+    for _ in range(iters):
+        assign = (x @ centres.T).argmax(dim=1)
+        sums = torch.zeros_like(centres).index_add_(0, assign, x)
+        counts = torch.bincount(assign, minlength=k).to(x.dtype)
+        empty = counts == 0
+        centres = torch.where(empty[:, None], centres, sums / counts.clamp_min(1)[:, None])
+    return centres
+
+
+def vlad_descriptors(
+    descriptors: Sequence[torch.Tensor],
+    *,
+    n_clusters: int = 32,
+    iters: int = 10,
+    max_samples: int = 50_000,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Global descriptor of each view from its local descriptors (VLAD, Jegou et al. 2010).
+
+    A vocabulary of ``n_clusters`` words is learnt by k-means on at most ``max_samples`` of the
+    scene's own descriptors (a seeded subsample); a view's descriptor sums the residuals of its
+    local descriptors to their nearest word, L2-normalised per word (intra-normalisation), then
+    signed square root and global L2 normalisation.
+
+    Args:
+        descriptors: per view ``(K_v, D)`` (any ``K_v >= 0``), one dtype and device.
+
+    Returns:
+        ``(N, n_clusters * D)``, unit rows (zero for a view without descriptors).
+    """
+    if not descriptors:
+        raise BadInputError("vlad_descriptors needs at least one view")
+    dim = descriptors[0].shape[-1]
+    ref = descriptors[0]
+    rows = [F.normalize(d.reshape(-1, dim).to(torch.float32), dim=1) for d in descriptors]
+    pool = torch.cat(rows) if rows else ref.new_zeros(0, dim)
+    n = len(rows)
+    if pool.shape[0] == 0:
+        return pool.new_zeros(n, n_clusters * dim)
+    gen = torch.Generator().manual_seed(seed)
+    if pool.shape[0] > max_samples:
+        pool = pool[torch.randperm(pool.shape[0], generator=gen)[:max_samples].to(pool.device)]
+    k = min(n_clusters, pool.shape[0])
+    centres = _kmeans(pool, k, iters, gen)
+    out = pool.new_zeros(n, n_clusters, dim)
+    for v, d in enumerate(rows):
+        if d.shape[0] == 0:
+            continue
+        assign = (d @ centres.T).argmax(dim=1)
+        out[v, :k].index_add_(0, assign, d - centres[assign])
+    out = F.normalize(out, dim=2)
+    out = torch.sign(out) * out.abs().sqrt()
+    return F.normalize(out.reshape(n, -1), dim=1)
+
+
+def retrieval_pairs(global_descriptors: torch.Tensor, k: int) -> list[tuple[int, int]]:
+    """Each view with its ``k`` most similar other views (cosine of ``(N, G)`` descriptors), as pairs
+    ``i < j``, lexicographic; ties go to the lower index."""
+    n = global_descriptors.shape[0]
+    k = min(k, n - 1)
+    if k <= 0:
+        return []
+    sim = global_descriptors @ global_descriptors.T
+    sim.fill_diagonal_(-math.inf)
+    top = torch.topk(sim.double() - 1e-12 * torch.arange(n, dtype=torch.float64, device=sim.device), k, dim=1).indices
+    out = {(min(i, int(j)), max(i, int(j))) for i in range(n) for j in top[i].tolist()}
+    return sorted(out)
+
+
+def select_pairs(
+    config: PairSelectionConfig, n_views: int, descriptors: Sequence[torch.Tensor] | None = None
+) -> PairSelection:
+    """The pairs ``config`` selects for ``n_views`` views; retrieval reads each view's local
+    ``descriptors`` ``(K_v, D)``.
+
+    Raises:
+        BadInputError: a retrieval mode without descriptors.
+    """
+    mode = config.mode
+    if mode == "auto":
+        if n_views <= config.all_pairs_max_views:
+            mode, reason = "all", f"{n_views} views <= all_pairs_max_views={config.all_pairs_max_views}"
+        else:
+            mode = "sequential+retrieval"
+            reason = f"{n_views} views > all_pairs_max_views={config.all_pairs_max_views}"
+    else:
+        reason = "configured"
+    pairs: set[tuple[int, int]] = set()
+    if mode == "all":
+        pairs.update(all_pairs(n_views))
+    if mode in ("sequential", "sequential+retrieval"):
+        pairs.update(sequential_pairs(n_views, config.window))
+    if mode in ("retrieval", "sequential+retrieval") and config.retrieval_k > 0:
+        if descriptors is None:
+            raise BadInputError(f"pair selection {mode!r} needs the views' descriptors")
+        glob = vlad_descriptors(descriptors, n_clusters=config.retrieval_clusters)
+        pairs.update(retrieval_pairs(glob, config.retrieval_k))
+    out = PairSelection(pairs=sorted(pairs), mode=mode, reason=reason)
+    logger.info("pair selection %s (%s): %d of %d pairs", mode, reason, len(out.pairs), n_views * (n_views - 1) // 2)
+    return out
 
 
 def all_pairs(n_views: int) -> list[tuple[int, int]]:

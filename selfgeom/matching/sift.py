@@ -132,16 +132,27 @@ class SiftMatcher(Matcher):
     """The ``sift`` backend (CPU): OpenCV SIFT + RootSIFT, ratio test and mutual check."""
 
     def __init__(self, config: MatcherConfig) -> None:
+        if config.backend == "auto":
+            config = config.concrete("sift")
         if config.backend != "sift":
             raise ConfigError(f"SiftMatcher needs backend='sift', got {config.backend!r}")
-        super().__init__(config)
+        super().__init__(config.concrete())
+
+    def extractor_identity(self) -> dict[str, object]:
+        cfg = self.config
+        return {
+            "extractor": "opencv-sift-rootsift",
+            "opencv": cv2.__version__,
+            **{k: getattr(cfg, k) for k in ("max_keypoints", "image_scale", "max_image_side_px", "contrast_threshold")},
+        }
 
     def _extract(self, images: Sequence[np.ndarray]) -> list[ViewFeatures]:
         cfg = self.config
         out = []
         for image in images:
             gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-            xy, resp, desc, sigma, ori = detect_sift(gray, cfg.max_keypoints, cfg.image_scale, cfg.contrast_threshold)
+            scale = cfg.extraction_scale(gray.shape[:2])
+            xy, resp, desc, sigma, ori = detect_sift(gray, cfg.max_keypoints, scale, cfg.contrast_threshold)
             out.append(
                 ViewFeatures(
                     keypoints_px=xy,

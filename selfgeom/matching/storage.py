@@ -6,8 +6,9 @@ Layout of a scene directory:
   ``image0 < image1`` (:func:`~selfgeom.schemas.artifacts.pair_key`), so a pair ``(i, j)`` whose
   names sort the other way is stored swapped; ``idx*`` index ``keypoints.parquet``;
 - ``keypoints.parquet`` (``keypoints`` table): every keypoint of every view;
-- ``match_status.json``: view order, image sizes and status of every view, and the status,
-  reason and match count of every matched pair (pairs without matches have no rows above).
+- ``match_status.json``: view order, image sizes and status of every view, the status, reason
+  and match count of every matched pair (pairs without matches have no rows above), and how the
+  pairs and the backend were chosen (``selection``).
 
 Pixel convention: centre-origin pixels of the original image (pixel (0, 0) is the centre of the
 top-left pixel), as the tables' ``pixel_convention`` metadata says.
@@ -156,6 +157,7 @@ def write_scene_matches(
             for p in matches.pairs
         ],
         "summary": matches.summary(),
+        "selection": matches.selection,
     }
     write_table(out / KEYPOINTS_FILE, kp_table, kind="keypoints", stage_key=stage_key, config_json=config_json)
     write_table(out / MATCHES_FILE, m_table, kind="matches", stage_key=stage_key, config_json=config_json)
@@ -237,6 +239,7 @@ def read_scene_matches(scene_dir: str | Path) -> SceneMatches:
         view_status=tuple(v["status"] for v in status["views"]),
         pairs=tuple(pairs),
         config=MatcherConfig.from_dict(status["config"]),
+        selection=dict(status.get("selection", {})),
     )
 
 

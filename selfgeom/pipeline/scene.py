@@ -100,6 +100,7 @@ class StageRecord:
     fix: str | None = None
     blocked_by: tuple[str, ...] = ()
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
     pid: int = dataclasses.field(default_factory=os.getpid)
     host: str = dataclasses.field(default_factory=socket.gethostname)
 
@@ -262,6 +263,7 @@ class SceneRun:
             key=result.key,
             attempts=attempts,
             timings={k: float(v) for k, v in result.timings.items()},
+            details=dict(result.details),
         )
         logger.info("scene=%s stage=%s state=%s seconds=%.2f", self.scene, spec.name, state, seconds)
         self._emit(spec, rec)

@@ -387,6 +387,9 @@ class StageResult:
     path: Path
     skipped: bool
     timings: dict[str, float]
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """What a stage reports about its output for the run record (JSON values; the match stage: how its
+    pairs and backend were chosen)."""
 
 
 def _prepare(

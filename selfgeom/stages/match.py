@@ -1,45 +1,90 @@
-"""Match stage: keypoints and matches of every selected view pair, stored as Parquet.
+"""Match stage: keypoints and matches of the selected view pairs, stored as Parquet.
 
 Output: ``<scene>/match/{keypoints,matches}.parquet`` and ``match_status.json`` (per-view and
-per-pair status with reasons: a pair without matches is recorded, not raised). Pairs: all pairs,
-as the paper does. The key covers the matcher config and, for LightGlue, its weight files.
+per-pair status with reasons: a pair without matches is recorded, not raised; and ``selection``:
+the pair-selection mode with its reason and counts, and the backend that ran with the reason, e.g.
+the SIFT fallback when no LightGlue weights are found). The same ``selection`` goes into the run
+record (``StageResult.details``).
+
+Backend: ``MatcherConfig.backend="auto"`` (the default) runs ALIKED + LightGlue when the weights
+are found offline, else SIFT (:func:`selfgeom.matching.resolve_matcher`). Pairs: every pair up to
+``MatcherConfig.pairs.all_pairs_max_views`` views (the paper), sequential + retrieval pairs above
+(:mod:`selfgeom.matching.pairs`).
+
+The key covers the resolved matcher config (backend and features as they run) and the sha256 of
+every weight file. Features come from the run's feature cache (``_cache/features``) when
+``cache_features`` is on.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 from pathlib import Path
+from typing import Any
 
-from selfgeom.matching import create_matcher
+from selfgeom.matching import create_matcher, resolve_matcher
 from selfgeom.matching.base import MatcherConfig, SceneMatches
-from selfgeom.matching.storage import read_scene_matches, write_scene_matches
+from selfgeom.matching.cache import FeatureCache
+from selfgeom.matching.storage import STATUS_FILE, read_scene_matches, write_scene_matches
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "match", "read_matches"]
+__all__ = ["CODE_VERSION", "FEATURE_CACHE_DIR", "match", "read_matches"]
 
-CODE_VERSION = "match-1"
+CODE_VERSION = "match-2"
+FEATURE_CACHE_DIR = "features"
+"""Folder of the feature cache under ``RunLayout.cache_dir``."""
+
+
+def _stored_selection(out: Path) -> dict[str, Any]:
+    path = out / STATUS_FILE
+    if not path.is_file():
+        return {}
+    return dict(json.loads(path.read_text(encoding="utf-8")).get("selection", {}))
 
 
 def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
-    """Match all view pairs of the ingested ``scene``."""
+    """Match the selected view pairs of the ingested ``scene``."""
     manifest = read_manifest(layout, scene)
-    matcher = create_matcher(config)
+    concrete, backend_reason = resolve_matcher(config)
+    matcher = create_matcher(concrete)
     weight_ids = getattr(matcher, "weight_ids", None)
+    keyed = {k: v for k, v in concrete.to_dict().items() if k != "cache_features"}
     key = make_stage_key(
-        "match", CODE_VERSION, {"matcher": config.to_dict(), "weights": weight_ids},
+        "match",
+        CODE_VERSION,
+        {"matcher": keyed, "weights": weight_ids},
         upstream_keys=[upstream_key(layout, scene, "ingest")],
     )
 
+    cache_use: dict[str, int] = {}
+
     def write(out: Path) -> dict[str, float]:
-        scene_matches = matcher.match_manifest(manifest)
+        cache = (
+            FeatureCache(layout.cache_dir() / FEATURE_CACHE_DIR, matcher.extractor_identity())
+            if config.cache_features
+            else None
+        )
+        scene_matches = matcher.match_manifest(manifest, cache=cache)
+        selection = {
+            "pairs": scene_matches.selection,
+            "backend": concrete.backend,
+            "features": concrete.features,
+            "backend_reason": backend_reason,
+        }
+        scene_matches = dataclasses.replace(scene_matches, selection=selection)
         write_scene_matches(out, scene_matches, stage_key=key.digest)
+        if cache is not None:
+            cache_use.update(feature_cache_hits=cache.hits, feature_cache_misses=cache.misses)
         return {}
 
-    return run_stage(layout, scene, "match", key, write)
+    result = run_stage(layout, scene, "match", key, write)
+    return dataclasses.replace(result, details={"selection": _stored_selection(result.path), **cache_use})
 
 
 def read_matches(layout: RunLayout, scene: str) -> SceneMatches:

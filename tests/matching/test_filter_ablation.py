@@ -47,7 +47,7 @@ def matches() -> Matches:
     cfg = SyntheticSceneConfig.preset("demo", n_views=6, width=160, height=120, trajectory="walk", seed=3, gt_points=0)
     scene = generate_scene(cfg)
     hw = (cfg.height, cfg.width)
-    sm = create_matcher(MatcherConfig(device="cpu")).match_images(
+    sm = create_matcher(MatcherConfig(backend="sift", device="cpu")).match_images(
         [v.rgb.numpy() for v in scene.views], [f"view_{k}" for k in range(cfg.n_views)]
     )
     K, T = scene.K, scene.cam_from_world

@@ -1,4 +1,5 @@
-"""Pair selection: all pairs, frustum-overlap covisibility pruning, recall measurement."""
+"""Pair selection: all pairs, sequential and retrieval pairs for long captures (and the ``auto`` rule),
+frustum-overlap covisibility pruning, recall measurement."""
 
 from __future__ import annotations
 
@@ -8,8 +9,20 @@ import numpy as np
 import pytest
 import torch
 
-from selfgeom.errors import BadInputError, ShapeError
-from selfgeom.matching.pairs import all_pairs, covisible_pairs, frustum_overlap, pair_selection_recall
+from selfgeom.errors import BadInputError, ConfigError, ShapeError
+from selfgeom.matching.base import MatcherConfig
+from selfgeom.matching.pairs import (
+    PairSelectionConfig,
+    all_pairs,
+    covisible_pairs,
+    frustum_overlap,
+    pair_selection_recall,
+    retrieval_pairs,
+    select_pairs,
+    sequential_pairs,
+    vlad_descriptors,
+)
+from selfgeom.matching.sift import SiftMatcher
 
 from .scenes import BoxRoom, intrinsics, look_at, orbit_cameras, perturb_cameras, t64
 
@@ -124,3 +137,67 @@ def test_pair_selection_recall_arithmetic():
     r = pair_selection_recall([(0, 1), (2, 1)], torch.tensor([[0, 1], [1, 2], [0, 3]]), 4)
     assert r["recall"] == pytest.approx(2 / 3) and r["precision"] == 1.0 and r["fraction"] == pytest.approx(2 / 6)
     assert pair_selection_recall([], [], 3)["recall"] == 1.0
+
+
+def test_sequential_pairs():
+    assert sequential_pairs(5, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4)]
+    assert sequential_pairs(3, 10) == all_pairs(3) and sequential_pairs(4, 0) == []
+
+
+def test_auto_mode_matches_all_pairs_up_to_the_view_count_and_selects_above(trajectory):
+    cfg = PairSelectionConfig(all_pairs_max_views=24, window=2, retrieval_k=0)
+    small = select_pairs(cfg, 24)
+    assert small.mode == "all" and small.pairs == all_pairs(24) and "24 views <= all_pairs_max_views=24" in small.reason
+    large = select_pairs(cfg.replace(all_pairs_max_views=23), 24)
+    assert large.mode == "sequential+retrieval" and large.pairs == sequential_pairs(24, 2)
+    assert large.record(24) == {
+        "mode": "sequential+retrieval",
+        "reason": "24 views > all_pairs_max_views=23",
+        "n_views": 24,
+        "n_pairs": 45,
+        "n_pairs_all": 276,
+    }
+    assert select_pairs(cfg.replace(mode="all"), 40).pairs == all_pairs(40)
+    with pytest.raises(BadInputError, match="descriptors"):
+        select_pairs(PairSelectionConfig(mode="retrieval"), 24)
+
+
+def test_pair_selection_config_rules():
+    with pytest.raises(ConfigError):
+        PairSelectionConfig(mode="sequential", window=0)
+    with pytest.raises(ConfigError):
+        PairSelectionConfig(mode="retrieval", retrieval_k=0)
+    with pytest.raises(ConfigError):
+        PairSelectionConfig(window=0, retrieval_k=0)
+    with pytest.raises(ConfigError):
+        PairSelectionConfig(all_pairs_max_views=1)
+    assert MatcherConfig.from_dict({"pairs": {"mode": "sequential"}}).pairs.mode == "sequential"
+
+
+def test_retrieval_finds_overlapping_views_and_closes_the_loop(trajectory):
+    """SIFT descriptors of 24 rendered orbit views (96x128): with 2 neighbours per view, retrieval
+    kept 28 pairs, all of them truly overlapping (recall 0.58 of the 48), including the loop closures
+    (0, 22) and (0, 23) that a sequential window misses; picking 28 pairs at random has precision 0.17."""
+    T, Ks, _D, truth = trajectory
+    room = BoxRoom(seed=2)
+    images = [room.render(Ks[0].numpy(), T[k], HW) for k in range(N)]
+    feats = SiftMatcher(MatcherConfig(backend="sift")).extract(images)
+    glob = vlad_descriptors([f.descriptors for f in feats])
+    assert glob.shape == (N, 32 * 128)
+    torch.testing.assert_close(glob.norm(dim=1), torch.ones(N))
+    assert torch.equal(glob, vlad_descriptors([f.descriptors for f in feats]))  # seeded vocabulary
+    sel = retrieval_pairs(glob, 2)
+    r = pair_selection_recall(sel, truth.pairs, N)
+    assert r["precision"] >= 0.8 and r["recall"] >= 0.4
+    assert {(0, 22), (0, 23), (1, 23)} & set(sel)
+    cfg = PairSelectionConfig(mode="sequential+retrieval", window=2, retrieval_k=2)
+    both = select_pairs(cfg, N, [f.descriptors for f in feats])
+    assert set(sequential_pairs(N, 2)) | set(sel) == set(both.pairs)
+
+
+def test_retrieval_edge_cases():
+    g = torch.eye(3)
+    assert retrieval_pairs(g, 5) == [(0, 1), (0, 2), (1, 2)]  # k is capped at N - 1
+    assert retrieval_pairs(g[:1], 3) == []
+    out = vlad_descriptors([torch.zeros(0, 8), torch.randn(5, 8)], n_clusters=4)
+    assert out.shape == (2, 32) and torch.all(out[0] == 0)

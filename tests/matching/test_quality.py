@@ -124,7 +124,7 @@ def test_real_temple_epipolar_error_under_gt_cameras():
         pytest.skip("../shared/data/real/templeSparseRing is not present")
     (na, Ka, Ta), (nb, Kb, Tb) = _temple(0), _temple(1)
     images = [load_image_rgb(SHARED / "templeSparseRing" / n) for n in (na, nb)]
-    sm = create_matcher(MatcherConfig(max_keypoints=2000)).match_images(images, [na, nb])
+    sm = create_matcher(MatcherConfig(backend="sift", max_keypoints=2000)).match_images(images, [na, nb])
     uv_a, uv_b = (torch.from_numpy(x).double() for x in sm.uv(sm.pairs[0]))
     s = error_summary(epipolar_errors(uv_a, uv_b, Ka, Ta, Kb, Tb))
     assert s["n"] > 100 and s["median"] < 0.5 and s["below_2px"] > 0.85
@@ -134,7 +134,8 @@ def test_real_fountain_epipolar_error_at_quarter_scale():
     if not (SHARED / "fountain-P11").is_dir():
         pytest.skip("../shared/data/real/fountain-P11 is not present")
     images = [load_image_rgb(SHARED / "fountain-P11" / "images" / f"{k:04d}.jpg") for k in (4, 5)]
-    sm = create_matcher(MatcherConfig(max_keypoints=3000, image_scale=0.25)).match_images(images, ["4", "5"])
+    cfg = MatcherConfig(backend="sift", max_keypoints=3000, image_scale=0.25)
+    sm = create_matcher(cfg).match_images(images, ["4", "5"])
     assert sm.image_hw == ((2048, 3072), (2048, 3072))
     uv_a, uv_b = (torch.from_numpy(x).double() for x in sm.uv(sm.pairs[0]))
     (Ka, Ta), (Kb, Tb) = _fountain(4), _fountain(5)

@@ -34,7 +34,7 @@ def hpair():
 
 def test_sift_precision_on_textured_homography_pair(hpair):
     a, b, H = hpair
-    sm = create_matcher(MatcherConfig(max_keypoints=800)).match_images([a, b], ["a", "b"])
+    sm = create_matcher(MatcherConfig(backend="sift", max_keypoints=800)).match_images([a, b], ["a", "b"])
     q = _homography_quality(sm, H, 2.0)
     assert q.n_matches > 200
     assert q.precision > 0.9
@@ -43,8 +43,9 @@ def test_sift_precision_on_textured_homography_pair(hpair):
 
 def test_image_scale_keeps_original_pixel_coordinates(hpair):
     a, b, H = hpair
-    full = create_matcher(MatcherConfig(max_keypoints=800)).match_images([a, b], ["a", "b"])
-    half = create_matcher(MatcherConfig(max_keypoints=800, image_scale=0.5)).match_images([a, b], ["a", "b"])
+    full = create_matcher(MatcherConfig(backend="sift", max_keypoints=800)).match_images([a, b], ["a", "b"])
+    half_cfg = MatcherConfig(backend="sift", max_keypoints=800, image_scale=0.5)
+    half = create_matcher(half_cfg).match_images([a, b], ["a", "b"])
     # same frame: half-resolution matches obey the same homography in original pixels
     assert _homography_quality(half, H, 3.0).precision > 0.9
     kp_full, kp_half = full.keypoints_px[0], half.keypoints_px[0]
@@ -121,7 +122,7 @@ def test_keypoint_budget_keeps_strongest_and_is_deterministic():
 
 def test_match_images_is_deterministic(hpair):
     a, b, _ = hpair
-    m = create_matcher(MatcherConfig(max_keypoints=300))
+    m = create_matcher(MatcherConfig(backend="sift", max_keypoints=300))
     r1, r2 = m.match_images([a, b], ["a", "b"]), m.match_images([a, b], ["a", "b"])
     np.testing.assert_array_equal(r1.pairs[0].idx_i, r2.pairs[0].idx_i)
     np.testing.assert_array_equal(r1.pairs[0].scores, r2.pairs[0].scores)
@@ -134,7 +135,7 @@ def test_sift_on_rendered_room_against_depth_gt():
     T = orbit_cameras(16, seed=1)
     views = [0, 1]
     images = [room.render(K, T[k], hw) for k in views]
-    sm = create_matcher(MatcherConfig(max_keypoints=1000)).match_images(images, ["v0", "v1"])
+    sm = create_matcher(MatcherConfig(backend="sift", max_keypoints=1000)).match_images(images, ["v0", "v1"])
     p = sm.pairs[0]
     kp_i, kp_j = (torch.from_numpy(sm.keypoints_px[k]).double() for k in (0, 1))
     depth = [t64(room.depth(K, T[k], hw)) for k in views]
@@ -150,7 +151,7 @@ def test_bad_input_is_recorded_not_raised(hpair):
     a, b, _ = hpair
     blank = np.full_like(a, 128)
     other = noise_texture(240, 320, seed=99)
-    m = create_matcher(MatcherConfig(max_keypoints=500, min_matches=15))
+    m = create_matcher(MatcherConfig(backend="sift", max_keypoints=500, min_matches=15))
     sm = m.match_images([a, blank, b, other], ["a", "blank", "b", "other"])
     assert sm.view_status == ("ok", "no_keypoints", "ok", "ok")
     st = {(p.i, p.j): p.status for p in sm.pairs}
@@ -165,7 +166,7 @@ def test_bad_input_is_recorded_not_raised(hpair):
 
 def test_scene_without_usable_pairs_raises_typed_error():
     blank = np.full((120, 160, 3), 90, np.uint8)
-    m = create_matcher(MatcherConfig())
+    m = create_matcher(MatcherConfig(backend="sift"))
     with pytest.raises(TooFewMatchesError) as exc:
         m.match_images([blank, blank.copy(), blank.copy()], ["x", "y", "z"], scene="flat")
     assert exc.value.scene == "flat"
@@ -176,7 +177,7 @@ def test_scene_without_usable_pairs_raises_typed_error():
 
 def test_pairs_subset_and_validation(hpair):
     a, b, _ = hpair
-    m = SiftMatcher(MatcherConfig(max_keypoints=200, min_pairs=0))
+    m = SiftMatcher(MatcherConfig(backend="sift", max_keypoints=200, min_pairs=0))
     sm = m.match_images([a, b, a], ["a", "b", "c"], pairs=[(0, 2)])
     assert [(p.i, p.j) for p in sm.pairs] == [(0, 2)]
     assert sm.pair(2, 0).num_matches == 200  # identical images: every keypoint matches itself
@@ -192,13 +193,13 @@ def test_pairs_subset_and_validation(hpair):
 
 def test_config_validation():
     with pytest.raises(ConfigError):
-        MatcherConfig(features="disk")
+        MatcherConfig(backend="sift", features="disk")
     with pytest.raises(ConfigError):
-        MatcherConfig(ratio=1.5)
+        MatcherConfig(backend="sift", ratio=1.5)
     with pytest.raises(ConfigError):
         MatcherConfig.from_dict({"backend": "sift", "typo": 1})
     assert MatcherConfig.preset("lightglue_disk").features == "disk"
-    assert MatcherConfig().key() != MatcherConfig(max_keypoints=100).key()
+    assert MatcherConfig(backend="sift").key() != MatcherConfig(backend="sift", max_keypoints=100).key()
 
 
 def test_match_manifest_reads_images(tmp_path, hpair):
@@ -209,7 +210,7 @@ def test_match_manifest_reads_images(tmp_path, hpair):
         cv2.imwrite(str(tmp_path / name), img)
     views = tuple(ViewRecord(name=n, image_path=n, width=320, height=240) for n in ("a.png", "b.png"))
     man = SceneManifest(scene_id="hp", root=str(tmp_path), views=views)
-    sm = create_matcher(MatcherConfig(max_keypoints=300)).match_manifest(man)
+    sm = create_matcher(MatcherConfig(backend="sift", max_keypoints=300)).match_manifest(man)
     assert sm.scene == "hp" and sm.view_names == ("a.png", "b.png") and sm.pairs[0].status == "ok"
     bad = SceneManifest(
         scene_id="hp",
@@ -217,4 +218,4 @@ def test_match_manifest_reads_images(tmp_path, hpair):
         views=(views[0], ViewRecord(name="b", image_path="b.png", width=10, height=10)),
     )
     with pytest.raises(BadInputError, match="manifest says"):
-        create_matcher(MatcherConfig()).match_manifest(bad)
+        create_matcher(MatcherConfig(backend="sift")).match_manifest(bad)

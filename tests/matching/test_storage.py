@@ -28,7 +28,7 @@ def scene():
     a, b, _ = homography_pair(120, 160, seed=8)
     blank = np.full_like(a, 60)
     # names deliberately out of sorted order: "zeta" < "alpha" is false, so pair (0, 1) is stored swapped
-    return create_matcher(MatcherConfig(max_keypoints=300)).match_images(
+    return create_matcher(MatcherConfig(backend="sift", max_keypoints=300)).match_images(
         [a, b, blank, a], ["zeta", "alpha", "blank", "mid"], scene="st"
     )
 

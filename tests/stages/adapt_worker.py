@@ -43,7 +43,7 @@ def prepare_run(root: Path, cache: Path, *, seed: int = 200020, n_views: int = 5
     scene = manifest.scene_id
     ingest(IngestConfig(), layout, manifest)
     run_baseline(BaselineConfig(), layout, scene)
-    match(MatcherConfig(max_keypoints=1024), layout, scene)
+    match(MatcherConfig(backend="sift", max_keypoints=1024), layout, scene)
     run_filter(FilterStageConfig(), layout, scene)
     run_select_views(SelectViewsConfig(), layout, scene)
     return layout, scene

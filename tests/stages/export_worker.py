@@ -44,7 +44,7 @@ def prepare_run(root: Path, scene_dir: Path | None = None) -> tuple[RunLayout, s
     ingest(IngestConfig(), layout, manifest)
     scene = manifest.scene_id
     run_baseline(BaselineConfig(), layout, scene)
-    match(MatcherConfig(max_keypoints=1024), layout, scene)
+    match(MatcherConfig(backend="sift", max_keypoints=1024), layout, scene)
     run_filter(FilterStageConfig(), layout, scene)
     return layout, scene
 

@@ -32,7 +32,7 @@ from selfgeom.stages.filter import (
 from selfgeom.stages.ingest import IngestConfig, ingest, read_manifest
 from selfgeom.stages.match import match, read_matches
 
-MATCHER = MatcherConfig(max_keypoints=512, device="cpu")
+MATCHER = MatcherConfig(backend="sift", max_keypoints=512, device="cpu")
 
 
 @pytest.fixture(scope="module")

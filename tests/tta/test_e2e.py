@@ -61,7 +61,7 @@ def _prepare(root: Path) -> tuple[RunLayout, str]:
     layout, scene = RunLayout(root), manifest.scene_id
     ingest(IngestConfig(), layout, manifest)
     run_baseline(BaselineConfig(), layout, scene)
-    match(MatcherConfig(), layout, scene)
+    match(MatcherConfig(backend="sift"), layout, scene)
     run_filter(FilterStageConfig(), layout, scene)
     run_select_views(SelectViewsConfig(), layout, scene)
     return layout, scene
