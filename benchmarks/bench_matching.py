@@ -1,6 +1,23 @@
-"""Matching benchmark: selfgeom's SIFT matcher against pycolmap's SIFT extraction + exhaustive matching.
+"""Matching benchmark: selfgeom's matchers against pycolmap's SIFT extraction + exhaustive matching.
 
-Scenes: synthetic indoor scenes from :mod:`selfgeom.datasets.synthetic` (preset ``eval-indoor`` at
+Two suites (``--suite``), each written to its own JSON:
+
+``real`` (``benchmarks/results/bench_matching_real.json``): the scenes of ``../shared/data/real``
+(fountain-P11, 11 views 3072x2048; templeSparseRing, 16 views 640x480, a ring) with GT cameras
+only, all pairs, every matcher in one run on one torch thread (pycolmap on one thread too): SIFT
+(selfgeom), ALIKED + LightGlue (the default), ALIKED + LightGlue with the ``fast`` preset, DISK +
+LightGlue, and pycolmap's SIFT (``match_exhaustive`` without geometric verification). Budget
+``--real-keypoints`` (2048) per view, the long side shrunk to ``--real-max-side`` (1024) px (templeSparseRing
+stays 640 px). Per matcher and scene: extraction time per image, matching time per pair, wall time
+per pair (extraction amortised over the pairs), matches per pair, correct matches per pair (GT
+Sampson error below ``--real-threshold`` (2) px *at the extraction resolution*, i.e. 6 px of
+fountain's full-resolution images), precision (correct / matches), recall (correct / keypoints of
+the view with fewer; the GT has no depth, so the matchable keypoints are unknown and this is the
+matching score), pairs with >= 100 correct, and the same for the wide pairs (view gap >= 4, on
+templeSparseRing's ring counted both ways).
+
+``synthetic`` (``benchmarks/results/bench_matching.json``): the SIFT matcher against pycolmap on
+synthetic indoor scenes from :mod:`selfgeom.datasets.synthetic` (preset ``eval-indoor`` at
 640x480, 20 and 40 views, an ``orbit`` (most pairs overlap) and a ``walk`` trajectory, cached under
 ``.cache/bench_matching``), with exact GT cameras and depth.
 
@@ -21,8 +38,8 @@ Both extractors keep at most ``--max-keypoints`` features. Ratios are ``colmap t
 with occlusion test; a match to a point the other view cannot see counts as wrong), pooled over
 pairs; pair-selection recall of the truly overlapping pairs (GT depth, occlusion test, overlap >= 0.1).
 
-Usage: ``python benchmarks/bench_matching.py [--views 20 40] [--max-keypoints 4096]``. Prints a
-table and writes ``benchmarks/results/bench_matching.json``.
+Usage: ``python benchmarks/bench_matching.py [--suite real synthetic] [--views 20 40] [--max-keypoints 4096]``.
+Prints the tables and writes the JSON files.
 """
 
 from __future__ import annotations
@@ -79,11 +96,16 @@ def _precision(keypoints, pairs, K, T, D, hw, thr=2.0):
     }
 
 
-def _colmap_extract(db: Path, image_dir: Path, names: list[str], budget: int) -> float:
+def _colmap_extract(
+    db: Path, image_dir: Path, names: list[str], budget: int, max_image_size: int | None = None, threads: int = -1
+) -> float:
     import pycolmap
 
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.max_num_features = budget
+    opts.num_threads = threads
+    if max_image_size is not None:
+        opts.max_image_size = max_image_size
     t = time.perf_counter()
     pycolmap.extract_features(
         db,
@@ -97,11 +119,12 @@ def _colmap_extract(db: Path, image_dir: Path, names: list[str], budget: int) ->
     return time.perf_counter() - t
 
 
-def _colmap_match(db: Path, *, verify: bool, pairs_txt: Path | None = None) -> float:
+def _colmap_match(db: Path, *, verify: bool, pairs_txt: Path | None = None, threads: int = -1) -> float:
     import pycolmap
 
     mopts = pycolmap.FeatureMatchingOptions()
     mopts.skip_geometric_verification = not verify
+    mopts.num_threads = threads
     t = time.perf_counter()
     if pairs_txt is None:
         pycolmap.match_exhaustive(db, matching_options=mopts, device=pycolmap.Device.cpu)
@@ -150,7 +173,7 @@ def run(n_views: int, trajectory: str, budget: int, cache: Path) -> dict:
     image_dir = manifest.resolve(manifest.views[0].image_path).parent
     hw = (manifest.views[0].height, manifest.views[0].width)
     K, T, D = _gt(manifest)
-    matcher = SiftMatcher(MatcherConfig(max_keypoints=budget, device="cpu"))
+    matcher = SiftMatcher(MatcherConfig(backend="sift", max_keypoints=budget, device="cpu"))
     n_all = n_views * (n_views - 1) // 2
     out: dict = {
         "n_views": n_views,
@@ -212,6 +235,163 @@ def run(n_views: int, trajectory: str, budget: int, cache: Path) -> dict:
     out["speedup_pruning_ours"] = out["ours_all_s"] / out["ours_pruned_s"]
     return out
 
+# ---------------------------------------------------------------------------------------- real suite
+REAL_SCENES = ("fountain-P11", "templeSparseRing")
+WIDE_GAP = 4
+
+
+def _real_manifest(root: Path):
+    from selfgeom.datasets.middlebury import load_middlebury
+    from selfgeom.datasets.strecha import load_strecha
+
+    if (root / "gt_dense_cameras").is_dir():
+        return load_strecha(root, max_frames=None), False
+    return load_middlebury(root, max_frames=None), True
+
+
+def _gap(i: int, j: int, n: int, ring: bool) -> int:
+    d = abs(i - j)
+    return min(d, n - d) if ring else d
+
+
+def _pair_rows(keypoints, pairs, K, T, thr_px: list[float], ring: bool) -> list[dict]:
+    """Per pair: matches, correct (GT Sampson error <= the pair's threshold), keypoints, view gap."""
+    from selfgeom.matching.quality import epipolar_errors
+
+    n = len(keypoints)
+    rows = []
+    for i, j, a, b in pairs:
+        uv_i = torch.from_numpy(keypoints[i][a]).double()
+        uv_j = torch.from_numpy(keypoints[j][b]).double()
+        err = epipolar_errors(uv_i, uv_j, K[i], T[i], K[j], T[j]) if len(a) else torch.zeros(0)
+        rows.append(
+            {
+                "i": i,
+                "j": j,
+                "gap": _gap(i, j, n, ring),
+                "matches": int(len(a)),
+                "correct": int((err <= thr_px[i]).sum()),
+                "min_keypoints": int(min(keypoints[i].shape[0], keypoints[j].shape[0])),
+            }
+        )
+    return rows
+
+
+def _summary(rows: list[dict]) -> dict:
+    m = sum(r["matches"] for r in rows)
+    c = sum(r["correct"] for r in rows)
+    k = sum(r["min_keypoints"] for r in rows)
+    n = max(len(rows), 1)
+    return {
+        "pairs": len(rows),
+        "matches_per_pair": m / n,
+        "correct_per_pair": c / n,
+        "precision": c / m if m else float("nan"),
+        "recall": c / k if k else float("nan"),
+        "pairs_100_correct": sum(r["correct"] >= 100 for r in rows),
+    }
+
+
+def _real_matchers(budget: int, max_side: int) -> dict:
+    from selfgeom.matching import MatcherConfig
+
+    base = {"max_keypoints": budget, "max_image_side_px": max_side, "device": "cpu", "min_pairs": 0}
+    return {
+        "sift": MatcherConfig(backend="sift", **base),
+        "aliked_lightglue": MatcherConfig(backend="lightglue", features="aliked", **base),
+        "aliked_lightglue_fast": MatcherConfig.preset(
+            "fast", backend="lightglue", features="aliked", device="cpu", min_pairs=0
+        ),
+        "disk_lightglue": MatcherConfig(backend="lightglue", features="disk", **base),
+    }
+
+
+def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
+    """Every matcher of the real suite on the scene at ``root`` (see the module docstring)."""
+    from selfgeom.matching import create_matcher
+    from selfgeom.matching.base import load_image_rgb
+    from selfgeom.matching.pairs import all_pairs
+
+    manifest, ring = _real_manifest(root)
+    n = len(manifest.views)
+    K = torch.tensor([v.gt.K for v in manifest.views], dtype=torch.float64)
+    T = torch.tensor([v.gt.cam_from_world for v in manifest.views], dtype=torch.float64)
+    paths = [manifest.resolve(v.image_path) for v in manifest.views]
+    hw = [(v.height, v.width) for v in manifest.views]
+    pairs = all_pairs(n)
+    out: dict = {"scene": root.name, "n_views": n, "image_hw": list(hw[0]), "n_pairs": len(pairs), "ring": ring}
+    matchers: dict = {}
+    for name, cfg in _real_matchers(budget, max_side).items():
+        matcher = create_matcher(cfg)
+        images = [load_image_rgb(p) for p in paths]
+        scale = [cfg.extraction_scale(h) for h in hw]
+        t = time.perf_counter()
+        feats = matcher.extract(images)
+        t_ext = time.perf_counter() - t
+        t = time.perf_counter()
+        res = matcher.match_features(feats, pairs)
+        t_match = time.perf_counter() - t
+        kps = [f.keypoints_px for f in feats]
+        raw = [(i, j, a.astype(np.int64), b.astype(np.int64)) for (i, j), (a, b, _s) in zip(pairs, res, strict=True)]
+        rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
+        matchers[name] = {
+            "config": {k: v for k, v in cfg.to_dict().items() if k not in ("pairs",)},
+            "extraction_long_side_px": round(max(hw[0]) * scale[0]),
+            "keypoints_mean": float(np.mean([k.shape[0] for k in kps])),
+            "extract_s_per_image": t_ext / n,
+            "match_s_per_pair": t_match / len(pairs),
+            "s_per_pair": (t_ext + t_match) / len(pairs),
+            "total_s": t_ext + t_match,
+            "all": _summary(rows),
+            "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
+            "pairs_detail": rows,
+        }
+        del matcher, feats
+    # pycolmap SIFT: extraction at the same long side and budget, exhaustive matching, no verification
+    with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
+        db = Path(tmp) / "db.db"
+        names = [p.name for p in paths]
+        t_ext = _colmap_extract(db, paths[0].parent, names, budget, max_image_size=max_side, threads=1)
+        t_match = _colmap_match(db, verify=False, threads=1)
+        kps, col_pairs = _colmap_matches(db, names)
+    by_pair = {(i, j): (a, b) for i, j, a, b in col_pairs}
+    empty = np.zeros(0, np.int64)
+    raw = [(i, j, *by_pair.get((i, j), (empty, empty))) for i, j in pairs]
+    scale = [min(1.0, max_side / max(h)) for h in hw]
+    rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
+    matchers["pycolmap_sift"] = {
+        "config": {"max_num_features": budget, "max_image_size": max_side, "num_threads": 1, "verification": False},
+        "extraction_long_side_px": round(max(hw[0]) * scale[0]),
+        "keypoints_mean": float(np.mean([k.shape[0] for k in kps])),
+        "extract_s_per_image": t_ext / n,
+        "match_s_per_pair": t_match / len(pairs),
+        "s_per_pair": (t_ext + t_match) / len(pairs),
+        "total_s": t_ext + t_match,
+        "all": _summary(rows),
+        "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
+        "pairs_detail": rows,
+    }
+    out["matchers"] = matchers
+    return out
+
+
+def _real_table(rows: list[dict]) -> str:
+    head = (
+        f"{'scene':>16} {'matcher':>22} {'kp':>5} {'ext s/im':>8} {'match s/pr':>10} {'s/pair':>7} | "
+        f"{'m/pair':>6} {'ok/pair':>7} {'prec':>5} {'recall':>6} {'>=100':>7} | {'wide ok':>7} {'prec':>5}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        for name, m in r["matchers"].items():
+            a, w = m["all"], m["wide"]
+            lines.append(
+                f"{r['scene']:>16} {name:>22} {m['keypoints_mean']:>5.0f} {m['extract_s_per_image']:>8.2f} "
+                f"{m['match_s_per_pair']:>10.2f} {m['s_per_pair']:>7.2f} | {a['matches_per_pair']:>6.0f} "
+                f"{a['correct_per_pair']:>7.0f} {a['precision']:>5.2f} {a['recall']:>6.2f} "
+                f"{a['pairs_100_correct']:>3}/{a['pairs']:<3} | {w['correct_per_pair']:>7.0f} {w['precision']:>5.2f}"
+            )
+    return "\n".join(lines)
+
 
 def _table(rows: list[dict]) -> str:
     head = (
@@ -232,6 +412,7 @@ def _table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", nargs="+", default=["real", "synthetic"], choices=["real", "synthetic"])
     parser.add_argument("--views", type=int, nargs="+", default=[20, 40])
     parser.add_argument(
         "--trajectories", nargs="+", default=["orbit", "walk"], choices=["orbit", "walk", "look_around"]
@@ -239,25 +420,69 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-keypoints", type=int, default=4096)
     parser.add_argument("--cache", type=Path, default=REPO / ".cache" / "bench_matching")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "bench_matching.json")
+    parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "data" / "real")
+    parser.add_argument("--real-scenes", nargs="+", default=list(REAL_SCENES))
+    parser.add_argument("--real-keypoints", type=int, default=2048)
+    parser.add_argument("--real-max-side", type=int, default=1024)
+    parser.add_argument("--real-threshold", type=float, default=2.0)
+    parser.add_argument(
+        "--real-out", type=Path, default=REPO / "benchmarks" / "results" / "bench_matching_real.json"
+    )
     args = parser.parse_args(argv)
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
-    rows = [run(n, traj, args.max_keypoints, args.cache) for traj in args.trajectories for n in args.views]
-    env = {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "pycolmap": pycolmap.__version__,
-        "cpu_count": os.cpu_count(),
-        "load_average_1m_at_end": os.getloadavg()[0],
-        "machine": platform.machine(),
-        "note": "GT cameras and 1/4-resolution GT depth stand in for predicted cameras/depth in the pruning",
-    }
-    result = {"benchmark": "bench_matching", "max_keypoints": args.max_keypoints, "env": env, "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1, sort_keys=True))
-    sys.stdout.write(_table(rows) + f"\n\nwritten {args.out}\n")
+    if "real" in args.suite:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import _common as C
+
+        C.pin_threads(1)
+        scenes = [args.real / s for s in args.real_scenes if (args.real / s).is_dir()]
+        if not scenes:
+            sys.stdout.write(f"real suite skipped: none of {args.real_scenes} under {args.real}\n")
+        else:
+            machine_start = C.machine_record()
+            rows = [run_real(p, args.real_keypoints, args.real_max_side, args.real_threshold) for p in scenes]
+            result = {
+                "benchmark": "bench_matching_real",
+                "config": {
+                    "keypoints": args.real_keypoints,
+                    "max_side_px": args.real_max_side,
+                    "threshold_px_at_extraction_resolution": args.real_threshold,
+                    "wide_gap": WIDE_GAP,
+                    "torch_threads": 1,
+                    "scenes": [C.record_path(p) for p in scenes],
+                    "goal_s_per_pair": 1.0,
+                },
+                "definitions": {
+                    "correct": "GT Sampson error <= threshold px at the extraction resolution",
+                    "precision": "correct / matches",
+                    "recall": "correct / keypoints of the pair's view with fewer (matching score; no GT depth)",
+                    "s_per_pair": "(extraction of every view + matching of every pair) / pairs, all pairs",
+                    "match_s_per_pair": "matching only (LightGlue or nearest neighbours), per pair",
+                },
+                "machine_start": machine_start,
+                "machine_end": C.machine_record(),
+                "rows": rows,
+            }
+            C.write_json("bench_matching_real", result, args.real_out)
+            sys.stdout.write(_real_table(rows) + f"\n\nwritten {args.real_out}\n")
+    if "synthetic" in args.suite:
+        rows = [run(n, traj, args.max_keypoints, args.cache) for traj in args.trajectories for n in args.views]
+        env = {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "pycolmap": pycolmap.__version__,
+            "cpu_count": os.cpu_count(),
+            "load_average_1m_at_end": os.getloadavg()[0],
+            "machine": platform.machine(),
+            "note": "GT cameras and 1/4-resolution GT depth stand in for predicted cameras/depth in the pruning",
+        }
+        result = {"benchmark": "bench_matching", "max_keypoints": args.max_keypoints, "env": env, "rows": rows}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1, sort_keys=True))
+        sys.stdout.write(_table(rows) + f"\n\nwritten {args.out}\n")
     return 0
 
 

@@ -66,8 +66,9 @@ _FAST: dict[str, Any] = {
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 20_000},
 }
+# smoke: seconds per stage, so SIFT (ALIKED + LightGlue, the default, takes several seconds per small scene on a CPU)
 _SMOKE: dict[str, Any] = {
-    "matcher": {"max_keypoints": 512},
+    "matcher": {"backend": "sift", "max_keypoints": 512},
     "adapt": {"tta": _tta("smoke")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 5_000, "modes": ["pose", "sim3", "depth"]},
