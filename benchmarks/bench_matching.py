@@ -462,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
                     "match_s_per_pair": "matching only (LightGlue or nearest neighbours), per pair",
                 },
                 "machine_start": machine_start,
-                "machine_end": C.machine_record(),
+                "machine": C.machine_record(),
                 "rows": rows,
             }
             C.write_json("bench_matching_real", result, args.real_out)

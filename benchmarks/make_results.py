@@ -1,7 +1,8 @@
 """Write ``benchmarks/RESULTS.md`` (generated, dated) from the JSON files in ``benchmarks/results/``.
 
 Every table of bench_quality, bench_ablations, bench_tta_cost, bench_pipeline and bench_gpu_adapt
-(a missing file is listed as not run), short summaries of the older benchmarks (bench_synthetic,
+(a missing file is listed as not run), the real-scene matching table (bench_matching's real suite)
+and the long-capture run (bench_pairs) when their files exist, short summaries of the older benchmarks (bench_synthetic,
 bench_matching, bench_filtering), the machine and versions of each file, and a "where we differ
 from the paper" section computed from the numbers.
 
@@ -403,6 +404,112 @@ def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
     ]
 
 
+MATCHER_LABELS = {
+    "sift": "SIFT (selfgeom)",
+    "aliked_lightglue": "ALIKED + LightGlue (default)",
+    "aliked_lightglue_fast": "ALIKED + LightGlue, fast preset",
+    "disk_lightglue": "DISK + LightGlue",
+    "pycolmap_sift": "pycolmap SIFT",
+}
+
+
+def matching_real_section(d: Mapping[str, Any]) -> list[str]:
+    """bench_matching's real suite: every matcher on fountain-P11 and templeSparseRing, all pairs."""
+    cfg = d["config"]
+    goal = cfg.get("goal_s_per_pair", 1.0)
+    out = [
+        "## Matching on real scenes (bench_matching, real suite)",
+        "",
+        f"{_machine_line(d)}. All pairs, {cfg['keypoints']} keypoints per view (fast preset: 1024), long side at "
+        f"most {cfg['max_side_px']} px (fast: 640), one torch / COLMAP thread. Correct: GT Sampson error <= "
+        f"{cfg['threshold_px_at_extraction_resolution']:g} px at the extraction resolution; recall: correct / "
+        "keypoints of the view with fewer (no GT depth); wide: view gap >= "
+        f"{cfg['wide_gap']}. s/pair: extraction of every view plus matching of every pair, per pair.",
+        "",
+    ]
+    headers = [
+        "scene",
+        "matcher",
+        "kp",
+        "extract s/img",
+        "match s/pair",
+        "s/pair",
+        "matches/pair",
+        "correct/pair",
+        "precision",
+        "recall",
+        ">= 100 correct",
+        "wide correct/pair",
+        "wide precision",
+    ]
+    rows = []
+    for r in d["rows"]:
+        for name, m in r["matchers"].items():
+            a, w = m["all"], m["wide"]
+            rows.append(
+                [
+                    r["scene"],
+                    MATCHER_LABELS.get(name, name),
+                    f"{m['keypoints_mean']:.0f}",
+                    C.fmt(m["extract_s_per_image"], 2),
+                    C.fmt(m["match_s_per_pair"], 2),
+                    C.fmt(m["s_per_pair"], 2),
+                    f"{a['matches_per_pair']:.0f}",
+                    f"{a['correct_per_pair']:.0f}",
+                    C.fmt(a["precision"], 2),
+                    C.fmt(a["recall"], 2),
+                    f"{a['pairs_100_correct']}/{a['pairs']}",
+                    f"{w['correct_per_pair']:.0f}",
+                    C.fmt(w["precision"], 2),
+                ]
+            )
+    out += [C.markdown_table(headers, rows), ""]
+    for r in d["rows"]:
+        m = r["matchers"].get("aliked_lightglue")
+        if m:
+            verdict = "met" if m["s_per_pair"] <= goal else "not met"
+            out.append(
+                f"- {r['scene']}: ALIKED + LightGlue at {cfg['keypoints']} keypoints, {m['s_per_pair']:.2f} s per pair "
+                f"({m['match_s_per_pair']:.2f} s matching, {m['extract_s_per_image']:.2f} s extraction per image): "
+                f"the {goal:g} s goal is {verdict}."
+            )
+    return out + [""]
+
+
+def pairs_section(d: Mapping[str, Any]) -> list[str]:
+    """bench_pairs: a long synthetic capture through the match stage, poses on a subset."""
+    r = d["row"]
+    sel, allp = r["selected"], r["all_pairs"]
+    p = r["selection"]["pairs"]
+    preset = r.get("preset") or "default"
+    rows = [
+        [
+            f"selected pairs of all {r['n_views']} views",
+            p["n_pairs"],
+            sel["registered"],
+            *(C.fmt(sel[k]) for k in ("auc05", "auc15", "auc30")),
+        ],
+        [
+            f"all pairs of the {len(r['subset'])}-view subset",
+            allp["n_pairs"],
+            allp["registered"],
+            *(C.fmt(allp[k]) for k in ("auc05", "auc15", "auc30")),
+        ],
+    ]
+    return [
+        "## Long captures (bench_pairs)",
+        "",
+        f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk), "
+        f"matcher config: {preset}. Pair selection {p['mode']} ({p['reason']}): {p['n_pairs']} of "
+        f"{p['n_pairs_all']} pairs, recall {C.fmt(r['selection_recall']['recall'])} of the {r['pairs_true']} "
+        f"overlapping pairs; the match stage took {r['match_stage_s']:.0f} s (goal {r['goal_s']:.0f} s). Poses on "
+        "the subset (every n-th view) from pycolmap SfM with the GT intrinsics, DA3 pose AUC:",
+        "",
+        C.markdown_table(["matches", "pairs", "registered", "AUC@5", "AUC@15", "AUC@30"], rows),
+        "",
+    ]
+
+
 def others_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
     out = ["## Other benchmarks (summaries; full tables in their JSON)", ""]
     d = data.get("bench_synthetic")
@@ -586,6 +693,9 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
     lines += gpu_section(data.get("bench_gpu_adapt"))
+    for name, fn in (("bench_matching_real", matching_real_section), ("bench_pairs", pairs_section)):
+        if name in data:
+            lines += fn(data[name])
     lines += others_section(data)
     known = {
         "bench_quality",
@@ -596,6 +706,8 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_gpu_adapt",
         "bench_synthetic",
         "bench_matching",
+        "bench_matching_real",
+        "bench_pairs",
         "bench_filtering",
     }
     rest = sorted(set(data) - known)

@@ -1,11 +1,11 @@
 """The main command: environment report, geometry self-check, then the whole pipeline on the embedded scene.
 
-The demo runs every stage on the shipped synthetic scene (exact GT) with sg-tiny and SIFT on the
-CPU: ingest → baseline → match → filter → select_views → adapt (Self-Geometry TTA) → predict
-(with the no-regression guard) → export (COLMAP + PLY) → colmap_reference (SIFT SfM) → evaluate
-(baseline, adapted and COLMAP against GT), then writes the HTML report and prints the paper-style
-table. A second run finds every stage's key unchanged and skips it. This module is the CLI-facing
-layer and prints with ``rich``.
+The demo runs every stage on the shipped synthetic scene (exact GT) with sg-tiny and ALIKED +
+LightGlue (SIFT without their weights) on the CPU: ingest → baseline → match → filter →
+select_views → adapt (Self-Geometry TTA) → predict (with the no-regression guard) → export
+(COLMAP + PLY) → colmap_reference (SIFT SfM) → evaluate (baseline, adapted and COLMAP against
+GT), then writes the HTML report and prints the paper-style table. A second run finds every
+stage's key unchanged and skips it. This module is the CLI-facing layer and prints with ``rich``.
 """
 
 from __future__ import annotations
