@@ -7,14 +7,16 @@ Two suites (``--suite``), each written to its own JSON:
 only, all pairs, every matcher in one run on one torch thread (pycolmap on one thread too): SIFT
 (selfgeom), ALIKED + LightGlue (the default), ALIKED + LightGlue with the ``fast`` preset, DISK +
 LightGlue, and pycolmap's SIFT (``match_exhaustive`` without geometric verification). Budget
-``--real-keypoints`` (2048) per view, the long side shrunk to ``--real-max-side`` (1024) px (templeSparseRing
-stays 640 px). Per matcher and scene: extraction time per image, matching time per pair, wall time
-per pair (extraction amortised over the pairs), matches per pair, correct matches per pair (GT
-Sampson error below ``--real-threshold`` (2) px *at the extraction resolution*, i.e. 6 px of
-fountain's full-resolution images), precision (correct / matches), recall (correct / keypoints of
-the view with fewer; the GT has no depth, so the matchable keypoints are unknown and this is the
-matching score), pairs with >= 100 correct, and the same for the wide pairs (view gap >= 4, on
-templeSparseRing's ring counted both ways).
+``--real-keypoints`` (2048) per view, the long side shrunk to ``--real-max-side`` (1024) px
+(templeSparseRing stays 640 px). Per matcher and scene: extraction time per image, matching time
+per pair, time per pair (extraction amortised over the pairs), each in wall-clock and in CPU
+seconds of the process (on one thread the time a free core takes; the wall clock also counts the
+machine's other users); matches per pair; correct matches per pair (GT Sampson error below
+``--real-threshold`` (2) px *at the extraction resolution*, i.e. 6 px of fountain's full-resolution
+images); precision (correct / matches); recall (correct / keypoints of the view with fewer: the GT
+has no depth, so the matchable keypoints are unknown and this is the matching score); pairs with
+>= 100 correct; and the same for the wide pairs (view gap >= 4, on templeSparseRing's ring counted
+both ways).
 
 ``synthetic`` (``benchmarks/results/bench_matching.json``): the SIFT matcher against pycolmap on
 synthetic indoor scenes from :mod:`selfgeom.datasets.synthetic` (preset ``eval-indoor`` at
@@ -292,6 +294,16 @@ def _summary(rows: list[dict]) -> dict:
     }
 
 
+def _cpu(c_ext: float, c_match: float, n_views: int, n_pairs: int) -> dict:
+    """The same per-image / per-pair figures in CPU seconds of this process (one thread: the time one
+    free core would take; the wall clock also counts the other users of a shared machine)."""
+    return {
+        "extract_s_per_image": c_ext / n_views,
+        "match_s_per_pair": c_match / n_pairs,
+        "s_per_pair": (c_ext + c_match) / n_pairs,
+    }
+
+
 def _real_matchers(budget: int, max_side: int) -> dict:
     from selfgeom.matching import MatcherConfig
 
@@ -325,12 +337,12 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
         matcher = create_matcher(cfg)
         images = [load_image_rgb(p) for p in paths]
         scale = [cfg.extraction_scale(h) for h in hw]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         feats = matcher.extract(images)
-        t_ext = time.perf_counter() - t
-        t = time.perf_counter()
+        t_ext, c_ext = time.perf_counter() - t, time.process_time() - c
+        t, c = time.perf_counter(), time.process_time()
         res = matcher.match_features(feats, pairs)
-        t_match = time.perf_counter() - t
+        t_match, c_match = time.perf_counter() - t, time.process_time() - c
         kps = [f.keypoints_px for f in feats]
         raw = [(i, j, a.astype(np.int64), b.astype(np.int64)) for (i, j), (a, b, _s) in zip(pairs, res, strict=True)]
         rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
@@ -342,6 +354,7 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
             "match_s_per_pair": t_match / len(pairs),
             "s_per_pair": (t_ext + t_match) / len(pairs),
             "total_s": t_ext + t_match,
+            "cpu": _cpu(c_ext, c_match, n, len(pairs)),
             "all": _summary(rows),
             "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
             "pairs_detail": rows,
@@ -351,8 +364,12 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
         db = Path(tmp) / "db.db"
         names = [p.name for p in paths]
+        c = time.process_time()
         t_ext = _colmap_extract(db, paths[0].parent, names, budget, max_image_size=max_side, threads=1)
+        c_ext = time.process_time() - c
+        c = time.process_time()
         t_match = _colmap_match(db, verify=False, threads=1)
+        c_match = time.process_time() - c
         kps, col_pairs = _colmap_matches(db, names)
     by_pair = {(i, j): (a, b) for i, j, a, b in col_pairs}
     empty = np.zeros(0, np.int64)
@@ -367,6 +384,7 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
         "match_s_per_pair": t_match / len(pairs),
         "s_per_pair": (t_ext + t_match) / len(pairs),
         "total_s": t_ext + t_match,
+        "cpu": _cpu(c_ext, c_match, n, len(pairs)),
         "all": _summary(rows),
         "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
         "pairs_detail": rows,
@@ -377,7 +395,7 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
 
 def _real_table(rows: list[dict]) -> str:
     head = (
-        f"{'scene':>16} {'matcher':>22} {'kp':>5} {'ext s/im':>8} {'match s/pr':>10} {'s/pair':>7} | "
+        f"{'scene':>16} {'matcher':>22} {'kp':>5} {'ext s/im':>8} {'match s/pr':>10} {'s/pair':>7} {'cpu s/pr':>8} | "
         f"{'m/pair':>6} {'ok/pair':>7} {'prec':>5} {'recall':>6} {'>=100':>7} | {'wide ok':>7} {'prec':>5}"
     )
     lines = [head, "-" * len(head)]
@@ -386,7 +404,8 @@ def _real_table(rows: list[dict]) -> str:
             a, w = m["all"], m["wide"]
             lines.append(
                 f"{r['scene']:>16} {name:>22} {m['keypoints_mean']:>5.0f} {m['extract_s_per_image']:>8.2f} "
-                f"{m['match_s_per_pair']:>10.2f} {m['s_per_pair']:>7.2f} | {a['matches_per_pair']:>6.0f} "
+                f"{m['match_s_per_pair']:>10.2f} {m['s_per_pair']:>7.2f} {m['cpu']['s_per_pair']:>8.2f} | "
+                f"{a['matches_per_pair']:>6.0f} "
                 f"{a['correct_per_pair']:>7.0f} {a['precision']:>5.2f} {a['recall']:>6.2f} "
                 f"{a['pairs_100_correct']:>3}/{a['pairs']:<3} | {w['correct_per_pair']:>7.0f} {w['precision']:>5.2f}"
             )
@@ -460,6 +479,7 @@ def main(argv: list[str] | None = None) -> int:
                     "recall": "correct / keypoints of the pair's view with fewer (matching score; no GT depth)",
                     "s_per_pair": "(extraction of every view + matching of every pair) / pairs, all pairs",
                     "match_s_per_pair": "matching only (LightGlue or nearest neighbours), per pair",
+                    "cpu": "the same figures in CPU seconds of the process (one thread)",
                 },
                 "machine_start": machine_start,
                 "machine": C.machine_record(),

@@ -7,8 +7,8 @@ Scene: :mod:`selfgeom.datasets.synthetic`, preset ``eval-indoor`` with a ``walk`
 
 1. The match stage with the default matcher config (``--preset`` picks a ``MatcherConfig`` preset
    instead) on all views: the ``auto`` pair selection takes sequential + retrieval pairs above
-   ``all_pairs_max_views`` views. Timed as a whole (wall clock; the feature cache starts empty);
-   goal 5 min. The selected pairs' recall of the truly overlapping ones (GT depth, occlusion test,
+   ``all_pairs_max_views`` views. Timed as a whole (wall clock and CPU seconds of the process, on
+   one thread the time a free core takes; the feature cache starts empty); goal 5 min. The selected pairs' recall of the truly overlapping ones (GT depth, occlusion test,
    overlap >= 0.1) is reported with their count.
 2. The subset: every ``views / 20``-th view. (a) ``selected``: SfM (pycolmap incremental mapping,
    GT intrinsics kept fixed, geometric verification of the matches) of the whole capture from the
@@ -137,9 +137,10 @@ def run(n_views: int, width: int, height: int, preset: str | None) -> dict[str, 
         tmp_path = Path(tmp)
         layout = RunLayout(tmp_path / "run")
         ingest(IngestConfig(), layout, manifest)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         result = match(cfg, layout, manifest.scene_id)
         out["match_stage_s"] = time.perf_counter() - t
+        out["match_stage_cpu_s"] = time.process_time() - c
         out["goal_s"] = 300.0
         sm = read_matches(layout, manifest.scene_id)
         out["selection"] = result.details["selection"]
@@ -164,9 +165,10 @@ def run(n_views: int, width: int, height: int, preset: str | None) -> dict[str, 
         sub_cfg = cfg.replace(pairs={"mode": "all"})
         matcher = create_matcher(sub_cfg)
         images = [load_image_rgb(image_dir / names[k]) for k in subset]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         sub = matcher.match_images(images, [names[k] for k in subset], scene="subset")
         out["all_pairs_match_s"] = time.perf_counter() - t
+        out["all_pairs_match_cpu_s"] = time.process_time() - c
         raw = [(p.i, p.j, p.idx_i.astype(np.int64), p.idx_j.astype(np.int64)) for p in sub.pairs]
         (tmp_path / "all").mkdir()
         t = time.perf_counter()
@@ -206,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.write(
         f"{row['n_views']} views: {row['selection']['pairs']['mode']} {row['selection']['pairs']['n_pairs']} pairs "
         f"(recall {row['selection_recall']['recall']:.3f} of {row['pairs_true']} overlapping), "
-        f"match stage {row['match_stage_s']:.0f} s (goal {row['goal_s']:.0f} s)\n"
+        f"match stage {row['match_stage_s']:.0f} s wall, {row['match_stage_cpu_s']:.0f} s CPU "
+        f"(goal {row['goal_s']:.0f} s)\n"
         f"subset of {len(row['subset'])}: selected AUC@5/15/30 "
         f"{sel['auc05']:.3f}/{sel['auc15']:.3f}/{sel['auc30']:.3f} "
         f"({sel['registered']} registered) vs all pairs {a['auc05']:.3f}/{a['auc15']:.3f}/{a['auc30']:.3f} "

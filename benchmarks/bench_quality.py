@@ -9,8 +9,9 @@ Suites:
   under ``.cache/benchmarks/scenes``. Exact GT poses, depth and geometry: every metric.
 - ``real``: the scenes of ``../shared/data/real`` (beside the checkout) (fountain-P11, Strecha, 11 views 3072x2048;
   templeSparseRing, Middlebury, 16 views 640x480) through the existing loaders. GT poses only
-  (no GT depth or geometry there): pose metrics only. SIFT runs at ``--real-image-scale`` of the
-  image size (fountain's 3072 px would take minutes per pair on this box); COLMAP uses its own
+  (no GT depth or geometry there): pose metrics only. The default matcher (ALIKED + LightGlue)
+  shrinks the long side to 1024 px itself; ``--real-image-scale`` scales the images further (the
+  SIFT-era default was 0.25: fountain's 3072 px took minutes per pair); COLMAP uses its own
   defaults (preset ``colmap``: incremental mapping, 1600 px) with 4096 instead of 8192 features
   per image (exhaustive matching of 8192 took minutes per scene here).
 - ``--dataset DIR``: any dataset directory :func:`selfgeom.pipeline.config.dataset_from_path`
@@ -414,7 +415,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--views", type=int, default=12)
     parser.add_argument("--iterations", type=int, default=None, help="TTA iterations (default: the preset's 50)")
     parser.add_argument("--real", type=Path, default=C.REAL_ROOT, help="directory of real scenes (skipped if absent)")
-    parser.add_argument("--real-image-scale", type=float, default=0.25, help="SIFT image scale on real scenes")
+    parser.add_argument(
+        "--real-image-scale", type=float, default=1.0, help="matcher image scale on real scenes (1024 px limit after)"
+    )
     parser.add_argument("--dataset", type=Path, action="append", default=[], help="extra dataset directory")
     parser.add_argument("--dataset-kind", default=None, help="loader kind of --dataset (default: detected)")
     parser.add_argument("--no-da3", action="store_true", help="skip the DA3-small timing row")
