@@ -104,6 +104,7 @@ def base_config(
     recon: bool = False,
 ) -> Any:
     """The ``demo`` RunConfig with the benchmark's changes (evaluation modes; pose only on real scenes)."""
+    from selfgeom.matching.base import MatcherConfig
     from selfgeom.pipeline.config import RunConfig
     from selfgeom.stages.colmap_reference import ColmapReferenceConfig
     from selfgeom.tta.config import TTAConfig
@@ -121,7 +122,13 @@ def base_config(
     )
     changes["adapt"] = {"tta": tta.to_dict()}
     if real:
-        changes["matcher"] = {"image_scale": image_scale}
+        # photographs: the matcher's own defaults, not the demo preset's settings for small synthetic renders
+        default = MatcherConfig()
+        changes["matcher"] = {
+            "image_scale": image_scale,
+            "min_image_side_px": default.min_image_side_px,
+            "filter_threshold": default.filter_threshold,
+        }
         changes["colmap_reference"] = ColmapReferenceConfig.preset("colmap", max_num_features=4096).to_dict()
     return RunConfig.preset("demo").replace(**changes)
 

@@ -56,7 +56,10 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
+# demo: small synthetic renders (the sample scene is 192x144) are enlarged to 512 px for ALIKED, and LightGlue
+# keeps matches above 0.3 (its 0.1 default, made for photographs, passes many wrong matches on these renders)
 _DEMO: dict[str, Any] = {
+    "matcher": {"min_image_side_px": 512, "filter_threshold": 0.3},
     "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 25})},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
