@@ -7,9 +7,10 @@ Scene: :mod:`selfgeom.datasets.synthetic`, preset ``eval-indoor`` with a ``walk`
 
 1. The match stage with the default matcher config (``--preset`` picks a ``MatcherConfig`` preset
    instead) on all views: the ``auto`` pair selection takes sequential + retrieval pairs above
-   ``all_pairs_max_views`` views. Timed as a whole (wall clock and CPU seconds of the process, on
-   one thread the time a free core takes; the feature cache starts empty); goal 5 min. The selected pairs' recall of the truly overlapping ones (GT depth, occlusion test,
-   overlap >= 0.1) is reported with their count.
+   ``all_pairs_max_views`` views (``--window`` / ``--retrieval-k`` change that selection). Timed as
+   a whole (wall clock and CPU seconds of the process, on one thread the time a free core takes;
+   the feature cache starts empty); goal 5 min. The selected pairs' recall of the truly
+   overlapping ones (GT depth, occlusion test, overlap >= 0.1) is reported with their count.
 2. The subset: every ``views / 20``-th view. (a) ``selected``: SfM (pycolmap incremental mapping,
    GT intrinsics kept fixed, geometric verification of the matches) of the whole capture from the
    stage's matches; (b) ``all_pairs``: the same matcher on every pair of the subset alone, then
@@ -118,7 +119,9 @@ def _subset_auc(poses: dict[str, np.ndarray], names: list[str], T_gt: torch.Tens
     return out
 
 
-def run(n_views: int, width: int, height: int, preset: str | None) -> dict[str, Any]:
+def run(
+    n_views: int, width: int, height: int, preset: str | None, pairs: dict[str, Any] | None = None
+) -> dict[str, Any]:
     from selfgeom.matching import MatcherConfig, create_matcher
     from selfgeom.matching.base import load_image_rgb
     from selfgeom.matching.pairs import covisible_pairs, pair_selection_recall
@@ -132,7 +135,15 @@ def run(n_views: int, width: int, height: int, preset: str | None) -> dict[str, 
     names = [Path(v.image_path).name for v in manifest.views]
     image_dir = manifest.resolve(manifest.views[0].image_path).parent
     cfg = MatcherConfig() if preset is None else MatcherConfig.preset(preset)
-    out: dict[str, Any] = {"scene": manifest.scene_id, "n_views": n_views, "image_hw": list(hw), "preset": preset}
+    if pairs:
+        cfg = cfg.replace(pairs=pairs)
+    out: dict[str, Any] = {
+        "scene": manifest.scene_id,
+        "n_views": n_views,
+        "image_hw": list(hw),
+        "preset": preset,
+        "pairs_config": cfg.pairs.to_dict(),
+    }
     with tempfile.TemporaryDirectory(prefix="bench_pairs_") as tmp:
         tmp_path = Path(tmp)
         layout = RunLayout(tmp_path / "run")
@@ -187,14 +198,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--preset", default=None, help="a MatcherConfig preset (default: the default config)")
+    parser.add_argument("--window", type=int, default=None, help="PairSelectionConfig.window (default: its default)")
+    parser.add_argument("--retrieval-k", type=int, default=None, help="PairSelectionConfig.retrieval_k")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
+    pairs = {k: v for k, v in (("window", args.window), ("retrieval_k", args.retrieval_k)) if v is not None}
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     C.pin_threads(1)
     machine_start = C.machine_record()
-    row = run(args.views, args.width, args.height, args.preset)
+    row = run(args.views, args.width, args.height, args.preset, pairs)
     payload = {
         "benchmark": "bench_pairs",
         "seed": SEED,

@@ -4,10 +4,11 @@ or covisibility pruning from (predicted) cameras.
 Long captures (:class:`PairSelectionConfig`, what the match stage uses): all ``N (N - 1) / 2``
 pairs grow quadratically, so above ``all_pairs_max_views`` views the ``auto`` mode matches each
 view with the next ``window`` views in capture order (the manifest's order) and with its
-``retrieval_k`` most similar views by a global image descriptor (:func:`vlad_descriptors`, built
-from the views' own local descriptors), which brings back loop closures and revisits that the
-window misses. Selection needs no cameras: the match stage runs before anything is adapted,
-and pairs chosen from the baseline's cameras would follow the baseline's pose errors.
+``retrieval_k`` most similar views outside that window by a global image descriptor
+(:func:`vlad_descriptors`, built from the views' own local descriptors): revisits and loop
+closures that the window misses, and longer baselines that keep a long chain from drifting.
+Selection needs no cameras: the match stage runs before anything is adapted, and pairs chosen
+from the baseline's cameras would follow the baseline's pose errors.
 
 Pixel convention: centre-origin pixels (the centre of the top-left pixel is ``(0, 0)``); a pixel
 ``(u, v)`` is inside a ``H x W`` image when ``-0.5 <= u <= W - 0.5`` and ``-0.5 <= v <= H - 0.5``.
@@ -70,13 +71,14 @@ class PairSelectionConfig(StageConfig):
     mode: PairMode = "auto"
     """``all``: every pair (the paper). ``sequential``: each view with the next ``window`` views.
     ``retrieval``: each view with its ``retrieval_k`` most similar views. ``sequential+retrieval``:
-    the union. ``auto``: ``all`` up to ``all_pairs_max_views`` views, ``sequential+retrieval`` above."""
+    the window, plus each view's ``retrieval_k`` most similar views outside it (revisits, loop
+    closures). ``auto``: ``all`` up to ``all_pairs_max_views`` views, ``sequential+retrieval`` above."""
     all_pairs_max_views: int = 30
     """``auto`` matches every pair of a scene with at most this many views (435 pairs at 30)."""
     window: int = 5
     """Sequential neighbours of each view, in capture order."""
     retrieval_k: int = 5
-    """Most similar views per view by the global descriptor."""
+    """Most similar views per view by the global descriptor (outside the window with ``sequential+retrieval``)."""
     retrieval_clusters: int = 32
     """Visual words of the per-scene VLAD vocabulary."""
 
@@ -176,17 +178,23 @@ def vlad_descriptors(
     return F.normalize(out.reshape(n, -1), dim=1)
 
 
-def retrieval_pairs(global_descriptors: torch.Tensor, k: int) -> list[tuple[int, int]]:
-    """Each view with its ``k`` most similar other views (cosine of ``(N, G)`` descriptors), as pairs
-    ``i < j``, lexicographic; ties go to the lower index."""
+def retrieval_pairs(global_descriptors: torch.Tensor, k: int, min_gap: int = 1) -> list[tuple[int, int]]:
+    """Each view with its ``k`` most similar views at least ``min_gap`` apart in capture order (cosine
+    of ``(N, G)`` descriptors), as pairs ``i < j``, lexicographic; ties go to the lower index."""
     n = global_descriptors.shape[0]
-    k = min(k, n - 1)
-    if k <= 0:
+    if k <= 0 or n < 2:
         return []
-    sim = global_descriptors @ global_descriptors.T
-    sim.fill_diagonal_(-math.inf)
-    top = torch.topk(sim.double() - 1e-12 * torch.arange(n, dtype=torch.float64, device=sim.device), k, dim=1).indices
-    out = {(min(i, int(j)), max(i, int(j))) for i in range(n) for j in top[i].tolist()}
+    sim = (global_descriptors @ global_descriptors.T).double()
+    idx = torch.arange(n, device=sim.device)
+    allowed = (idx[:, None] - idx[None, :]).abs() >= max(1, min_gap)
+    sim = torch.where(allowed, sim - 1e-12 * idx[None, :].double(), torch.full_like(sim, -math.inf))
+    vals, top = torch.topk(sim, min(k, n - 1), dim=1)
+    out = {
+        (min(i, int(j)), max(i, int(j)))
+        for i in range(n)
+        for j, v in zip(top[i].tolist(), vals[i].tolist(), strict=True)
+        if v > -math.inf
+    }
     return sorted(out)
 
 
@@ -217,7 +225,8 @@ def select_pairs(
         if descriptors is None:
             raise BadInputError(f"pair selection {mode!r} needs the views' descriptors")
         glob = vlad_descriptors(descriptors, n_clusters=config.retrieval_clusters)
-        pairs.update(retrieval_pairs(glob, config.retrieval_k))
+        min_gap = config.window + 1 if mode == "sequential+retrieval" else 1
+        pairs.update(retrieval_pairs(glob, config.retrieval_k, min_gap=min_gap))
     out = PairSelection(pairs=sorted(pairs), mode=mode, reason=reason)
     logger.info("pair selection %s (%s): %d of %d pairs", mode, reason, len(out.pairs), n_views * (n_views - 1) // 2)
     return out

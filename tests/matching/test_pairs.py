@@ -192,12 +192,14 @@ def test_retrieval_finds_overlapping_views_and_closes_the_loop(trajectory):
     assert {(0, 22), (0, 23), (1, 23)} & set(sel)
     cfg = PairSelectionConfig(mode="sequential+retrieval", window=2, retrieval_k=2)
     both = select_pairs(cfg, N, [f.descriptors for f in feats])
-    assert set(sequential_pairs(N, 2)) | set(sel) == set(both.pairs)
+    far = retrieval_pairs(glob, 2, min_gap=3)  # retrieval beside the window ranks only the views outside it
+    assert far and all(j - i >= 3 for i, j in far) and set(sequential_pairs(N, 2)) | set(far) == set(both.pairs)
 
 
 def test_retrieval_edge_cases():
     g = torch.eye(3)
     assert retrieval_pairs(g, 5) == [(0, 1), (0, 2), (1, 2)]  # k is capped at N - 1
     assert retrieval_pairs(g[:1], 3) == []
+    assert retrieval_pairs(g, 5, min_gap=2) == [(0, 2)] and retrieval_pairs(g, 1, min_gap=3) == []
     out = vlad_descriptors([torch.zeros(0, 8), torch.randn(5, 8)], n_clusters=4)
     assert out.shape == (2, 32) and torch.all(out[0] == 0)

@@ -114,9 +114,9 @@ def test_sift_fallback_is_recorded_in_the_stage_output_and_the_run_record(tmp_pa
 
 def test_long_capture_selection_above_the_view_count(tmp_path, scene_dir) -> None:
     layout, scene = _ingested(tmp_path, scene_dir)
-    pairs = PairSelectionConfig(all_pairs_max_views=3, window=1, retrieval_k=1)
+    pairs = PairSelectionConfig(all_pairs_max_views=3, window=1, retrieval_k=0)
     match(MatcherConfig(backend="sift", pairs=pairs, **SMALL), layout, scene)
     sel = _selection(layout, scene)["pairs"]
     assert sel["mode"] == "sequential+retrieval" and "4 views > all_pairs_max_views=3" in sel["reason"]
     stored = [(p.i, p.j) for p in read_matches(layout, scene).pairs]
-    assert {(0, 1), (1, 2), (2, 3)} <= set(stored) and len(stored) == sel["n_pairs"] < 6
+    assert stored == [(0, 1), (1, 2), (2, 3)] and sel["n_pairs"] == 3 and sel["n_pairs_all"] == 6
