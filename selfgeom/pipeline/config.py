@@ -60,7 +60,10 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
+# demo: small synthetic renders (the sample scene is 192x144) are enlarged to 512 px for ALIKED, and LightGlue
+# keeps matches above 0.3 (its 0.1 default, made for photographs, passes many wrong matches on these renders)
 _DEMO: dict[str, Any] = {
+    "matcher": {"min_image_side_px": 512, "filter_threshold": 0.3},
     "adapt": {"tta": _tta("sg-tiny")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
@@ -70,8 +73,9 @@ _FAST: dict[str, Any] = {
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 20_000},
 }
+# smoke: seconds per stage, so SIFT (ALIKED + LightGlue, the default, takes several seconds per small scene on a CPU)
 _SMOKE: dict[str, Any] = {
-    "matcher": {"max_keypoints": 512},
+    "matcher": {"backend": "sift", "max_keypoints": 512},
     "adapt": {"tta": _tta("smoke")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 5_000, "modes": ["pose", "sim3", "depth"]},

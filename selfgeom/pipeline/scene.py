@@ -112,6 +112,7 @@ class StageRecord:
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     memory: dict[str, float | str] = dataclasses.field(default_factory=dict)
     """Peak RSS (and CUDA allocation) of the stage call (:func:`selfgeom.pipeline.memory.peak_memory`)."""
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
     pid: int = dataclasses.field(default_factory=os.getpid)
     host: str = dataclasses.field(default_factory=socket.gethostname)
 
@@ -276,6 +277,7 @@ class SceneRun:
             attempts=attempts,
             timings={k: float(v) for k, v in result.timings.items()},
             memory=dict(result.memory),
+            details=dict(result.details),
         )
         logger.info(
             "scene=%s stage=%s state=%s seconds=%.2f peak_rss_mb=%s", self.scene, spec.name, state, seconds,

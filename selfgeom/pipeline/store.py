@@ -410,6 +410,9 @@ class StageResult:
     timings: dict[str, float]
     memory: dict[str, float | str] = dataclasses.field(default_factory=dict)
     """Peak memory of the call that returned it (:func:`selfgeom.pipeline.memory.peak_memory`)."""
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """What a stage reports about its output for the run record (JSON values; the match stage: how its
+    pairs and backend were chosen)."""
 
 
 def _prepare(
