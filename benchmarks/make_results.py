@@ -471,14 +471,19 @@ def matching_real_section(d: Mapping[str, Any]) -> list[str]:
         m = r["matchers"].get("aliked_lightglue")
         if m:
             cpu = m.get("cpu") or {}
-            best = min(m["s_per_pair"], cpu.get("s_per_pair", math.inf))
-            verdict = "met" if best <= goal else "not met"
-            cpu_text = f", {cpu['s_per_pair']:.2f} s of CPU" if cpu else ""
+            per_pair = cpu.get("s_per_pair", m["s_per_pair"])
+            verdict = "met" if per_pair <= goal else "not met"
+            source = "of CPU" if cpu else "wall clock"
             out.append(
-                f"- {r['scene']}: ALIKED + LightGlue at {cfg['keypoints']} keypoints, {m['s_per_pair']:.2f} s per pair "
-                f"wall clock{cpu_text} ({m['match_s_per_pair']:.2f} s matching, {m['extract_s_per_image']:.2f} s "
-                f"extraction per image): the {goal:g} s goal is {verdict}."
+                f"- {r['scene']}: ALIKED + LightGlue ({m['keypoints_mean']:.0f} keypoints per view, budget "
+                f"{cfg['keypoints']}): {per_pair:.2f} s {source} per pair (LightGlue "
+                f"{cpu.get('match_s_per_pair', m['match_s_per_pair']):.2f} s per pair, extraction "
+                f"{cpu.get('extract_s_per_image', m['extract_s_per_image']):.2f} s per image), {m['s_per_pair']:.2f} s "
+                f"wall clock: the {goal:g} s goal is {verdict}."
             )
+    start = (d.get("machine_start") or {}).get("load_average_1_5_15")
+    if start:
+        out.append(f"- Load average at the start: {', '.join(f'{x:.1f}' for x in start)} (2 cores).")
     return out + [""]
 
 
@@ -503,10 +508,10 @@ def pairs_section(d: Mapping[str, Any]) -> list[str]:
         ],
     ]
     return [
-        "## Long captures (bench_pairs)",
+        f"## Long captures (bench_pairs, matcher config: {preset})",
         "",
-        f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk), "
-        f"matcher config: {preset}. Pair selection {p['mode']} ({p['reason']}): {p['n_pairs']} of "
+        f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk). "
+        f"Pair selection {p['mode']} ({p['reason']}): {p['n_pairs']} of "
         f"{p['n_pairs_all']} pairs, recall {C.fmt(r['selection_recall']['recall'])} of the {r['pairs_true']} "
         f"overlapping pairs; the match stage took {r['match_stage_s']:.0f} s wall clock, "
         f"{r.get('match_stage_cpu_s', float('nan')):.0f} s of CPU (goal {r['goal_s']:.0f} s). Poses on "
@@ -700,9 +705,10 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
     lines += gpu_section(data.get("bench_gpu_adapt"))
-    for name, fn in (("bench_matching_real", matching_real_section), ("bench_pairs", pairs_section)):
-        if name in data:
-            lines += fn(data[name])
+    if "bench_matching_real" in data:
+        lines += matching_real_section(data["bench_matching_real"])
+    for name in sorted(n for n in data if n == "bench_pairs" or n.startswith("bench_pairs_")):
+        lines += pairs_section(data[name])
     lines += others_section(data)
     known = {
         "bench_quality",
@@ -717,7 +723,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_pairs",
         "bench_filtering",
     }
-    rest = sorted(set(data) - known)
+    rest = sorted(n for n in set(data) - known if not n.startswith("bench_pairs_"))
     if rest:
         lines += ["Not rendered here (see the JSON): " + ", ".join(f"`benchmarks/results/{n}.json`" for n in rest), ""]
     return "\n".join(lines).rstrip() + "\n"

@@ -61,6 +61,7 @@ def _matcher_entry(s_per_pair: float) -> dict:
         "extract_s_per_image": 1.5,
         "match_s_per_pair": s_per_pair - 1.0,
         "s_per_pair": s_per_pair,
+        "cpu": {"extract_s_per_image": 1.0, "match_s_per_pair": 1.1, "s_per_pair": 1.2},
         "all": summary,
         "wide": summary,
     }
@@ -81,7 +82,7 @@ def test_results_sections_render():
     }
     text = "\n".join(make_results.matching_real_section(real))
     assert "## Matching on real scenes" in text and "ALIKED + LightGlue (default)" in text
-    assert "2.50 s per pair" in text and "goal is not met" in text
+    assert "1.20 s of CPU per pair (LightGlue 1.10 s per pair" in text and "goal is not met" in text
     sel = {"auc05": 0.9, "auc15": 0.95, "auc30": 0.97, "registered": 20}
     pairs = {
         "machine": machine,
@@ -107,4 +108,4 @@ def test_results_sections_render():
         },
     }
     text = "\n".join(make_results.pairs_section(pairs))
-    assert "## Long captures (bench_pairs)" in text and "700 of 4950 pairs" in text and "280 s" in text
+    assert "## Long captures (bench_pairs, matcher config: default)" in text and "700 of 4950 pairs" in text and "280 s" in text
