@@ -82,7 +82,7 @@ def test_random_init_end_to_end_shapes(feat, images):
 
 
 def test_sift_features_carry_scale_and_orientation(images):
-    m = LightGlueMatcher(_cfg("sift", image_scale=2.0), random_init=True)
+    m = LightGlueMatcher(_cfg("sift", image_scale=2.0, min_image_side_px=None), random_init=True)
     f = m.extract(images[:1])[0]
     assert set(f.net) == {"keypoints", "image_size", "scales", "oris"}
     assert torch.equal(f.net["image_size"], torch.tensor([168.0, 120.0]))
@@ -93,12 +93,20 @@ def test_sift_features_carry_scale_and_orientation(images):
 
 
 def test_image_scale_keypoints_in_original_pixels(images):
-    m = LightGlueMatcher(_cfg("disk", image_scale=0.5), random_init=True)
+    m = LightGlueMatcher(_cfg("disk", image_scale=0.5, min_image_side_px=None), random_init=True)
     f = m.extract(images[:1])[0]
     # DISK detects on integer pixels of the 30 x 42 image: x' = k maps to 2k + 0.5
     frac = np.modf(f.keypoints_px - 0.5)[0]
     np.testing.assert_allclose(frac, 0.0, atol=1e-5)
     assert f.net["image_size"].tolist() == [42.0, 30.0]
+
+
+def test_small_images_enlarged_to_min_side_keypoints_in_original_pixels(images):
+    m = LightGlueMatcher(_cfg("sift", min_image_side_px=168), random_init=True)
+    f = m.extract(images[:1])[0]
+    # the 84 px long side is enlarged 2x; keypoints come back in the 84 x 60 original frame
+    assert torch.equal(f.net["image_size"], torch.tensor([168.0, 120.0]))
+    np.testing.assert_allclose((f.net["keypoints"].numpy() + 0.5) / 2.0 - 0.5, f.keypoints_px, atol=1e-4)
 
 
 def test_batching_does_not_change_results(images):
