@@ -81,6 +81,8 @@ class ThresholdRule(StageConfig):
     """Robust residual threshold in pixels (rules in the module docstring)."""
 
     rule: Literal["mad", "fixed_px", "percentile"] = "mad"
+    """``mad``: median + ``k`` MAD scales; ``fixed_px``: a constant; ``percentile``: that share of the residuals (the
+    adaptive rules clamped to ``[min_px, max_px]``)."""
     k: float = 4.0
     """``mad``: multiple of the MAD scale above the median."""
     percentile: float = 90.0

@@ -37,15 +37,26 @@ class LossConfig(StageConfig):
     """Which Self-Geometry losses are on, their static weights ``lambda_k`` and robustification."""
 
     use_mvc: bool = True
+    """Multi-view consistency: reprojection of the filtered matches through depth and poses (paper Eq. mvc)."""
     use_ec: bool = True
+    """Epipolar consistency: Sampson distance of the filtered matches under the predicted poses and intrinsics."""
     use_pc: bool = True
+    """Photometric consistency: Monodepth2 SSIM + L1 error of each source image warped into the target view."""
     use_eds: bool = True
+    """Edge-aware depth smoothness."""
     use_bdc: bool = True
+    """Baseline depth consistency: the adapted depth stays near the frozen model's on its confident pixels
+    (scale-aligned)."""
     lambda_mvc: float = 1.0
+    """Static weight of MVC (multiplies the DWA weight)."""
     lambda_ec: float = 1.0
+    """Static weight of EC."""
     lambda_pc: float = 1.0
+    """Static weight of the photometric term."""
     lambda_eds: float = 1.0
+    """Static weight of the smoothness term."""
     lambda_bdc: float = 1.0
+    """Static weight of the baseline-depth term."""
     huber: bool = True
     """Huber-robustify MVC, EC, PC and BDC (EDS is always plain)."""
     huber_drop_top: float = 0.1
@@ -82,8 +93,11 @@ class DWAConfig(StageConfig):
     """Dynamic Weight Averaging (paper Eq. dwa)."""
 
     enabled: bool = True
+    """Off: every loss weight is 1 (times its ``lambda``)."""
     temperature: float = 1.0
+    """Softmax temperature ``T`` over the losses' descent ratios."""
     ratio_clamp: tuple[float, float] = (0.5, 2.0)
+    """Bounds ``(lo, hi)`` of each loss's ratio of its last two values before the softmax."""
 
     def validate(self) -> None:
         lo, hi = self.ratio_clamp
@@ -96,11 +110,15 @@ class OptimConfig(StageConfig):
     """AdamW with a linear warm-up then cosine decay (see :mod:`selfgeom.tta.schedule`)."""
 
     iterations: int = 50
+    """AdamW steps (paper: 50)."""
     lr: float = 5e-5
+    """Peak learning rate of the LoRA parameters (paper: 5e-5)."""
     weight_decay: float = 0.05
+    """AdamW weight decay."""
     warmup: float = 0.05
     """Share of the iterations spent in linear warm-up (rounded up to whole iterations)."""
     final_lr: float = 1e-8
+    """Learning rate at the end of the cosine decay."""
     clip: float = 5.0
     """Global L2 norm the combined gradient is clipped to (0: no clipping)."""
 
@@ -118,6 +136,8 @@ class GuardConfig(StageConfig):
     """No-regression guard (beyond the paper; :mod:`selfgeom.tta.guard`)."""
 
     enabled: bool = True
+    """Hold out pairs and keep the baseline when adaptation does not lower their residuals (off: the kept state is
+    used as is)."""
     holdout_fraction: float = 0.2
     """Share of the usable pairs held out of training (whole pairs, at least one)."""
     min_usable_pairs: int = 3
@@ -171,6 +191,7 @@ class TTAConfig(StageConfig):
     }
 
     objective: ObjectiveName = "self-geometry"
+    """``self-geometry`` (this package's method) or a peer's test-time objective (``free-geometry``, ``tco``)."""
     lora: LoRAConfig = dataclasses.field(default_factory=LoRAConfig)
     losses: LossConfig = dataclasses.field(default_factory=LossConfig)
     dwa: DWAConfig = dataclasses.field(default_factory=DWAConfig)

@@ -231,9 +231,6 @@ def _leaf_fields(cls: type[StageConfig], prefix: str = "") -> list[tuple[str, ty
 def test_help_of_every_command_parses_and_documents_its_own_fields(capsys) -> None:
     from selfgeom.cli import _commands
 
-    # Config modules owned by other parts (tta, models, matching) document some fields only through
-    # their class docstring; every field of the pipeline, stage and command configs has its own help.
-    own = ("selfgeom.cli", "selfgeom.pipeline", "selfgeom.stages", "selfgeom.demo", "selfgeom.report")
     for name, cmd in _commands().items():
         with pytest.raises(SystemExit) as exit_info:
             main([name, "--help"])
@@ -243,8 +240,7 @@ def test_help_of_every_command_parses_and_documents_its_own_fields(capsys) -> No
         for dotted, cls, f in _leaf_fields(cmd.config):
             flag = "--" + dotted.replace("_", "-")
             assert flag in text, (name, flag)
-            if cls.__module__.startswith(own):
-                assert field_help(cls, f), f"{cls.__name__}.{f.name} has no help text"
+            assert field_help(cls, f), f"{cls.__module__}.{cls.__name__}.{f.name} has no help text"
 
 
 def test_every_preset_of_every_command_round_trips_through_the_command_line() -> None:

@@ -112,16 +112,21 @@ class SGTinyConfig(StageConfig):
     image_width: int = 128
     """Training / default input width in pixels (the adapter resizes the long side to it)."""
     image_height: int = 96
+    """Training / default input height in pixels."""
     patch_size: int = 16
     """Stem stride; a power of two >= 8."""
     stem_channels: tuple[int, ...] = (32, 64, 128)
     """Channels of the stem's stride-2 convolutions before the last one (``log2(patch) - 1`` entries)."""
     dim: int = 128
+    """Token width of the transformer."""
     depth: int = 3
     """Number of (frame, global) attention block pairs."""
     heads: int = 4
+    """Attention heads per block (``dim`` must be divisible by it)."""
     mlp_ratio: float = 4.0
+    """Hidden width of each block's MLP, as a multiple of ``dim``."""
     n_registers: int = 2
+    """Register tokens per view (besides the camera token), as in VGGT."""
     decoder_out: int = 16
     """Channels of the depth head's last full-resolution layer."""
     match_dim: int = 64

@@ -152,6 +152,7 @@ class TrainTinyConfig(StageConfig):
 
     model: SGTinyConfig = dataclasses.field(default_factory=SGTinyConfig)
     seed: int = 0
+    """Seed of the initialisation, the batch draws and the photometric jitter."""
     init_from: str = ""
     """Warm start: a safetensors file of sg-tiny weights; tensors whose name and shape fit the
     current architecture are loaded, the rest stay freshly initialised (empty: from scratch)."""
@@ -167,6 +168,7 @@ class TrainTinyConfig(StageConfig):
     """Anchored regex over parameter names (e.g. ``^camera_head\\.``): only the matching parameters
     train, the rest stay frozen (empty: every parameter trains)."""
     threads: int = 1
+    """Torch CPU threads."""
     device: str = "cpu"
     """Where the network trains (``cuda`` on a GPU machine; batches are drawn on the CPU). Results
     are deterministic per device, but CPU and GPU runs differ numerically."""
@@ -181,37 +183,61 @@ class TrainTinyConfig(StageConfig):
     n_train_scenes: int = 960
     """Training scenes: generator seeds ``TRAIN_SEEDS[:n_train_scenes]``."""
     pool_initial: int = 64
+    """Training scenes in the pool at step 0."""
     pool_growth_every: int = 3
+    """One more training scene enters the pool every this many steps."""
     cache_warmer: bool = True
     """Render upcoming pool scenes in a background process (changes speed only, never results)."""
     scene_views: int = 24
+    """Views rendered per pool scene (clips are windows of them)."""
     n_val_scenes: int = 16
+    """Validation scenes (``VAL_SEEDS``) that choose the best checkpoint."""
     n_test_scenes: int = 32
+    """Test scenes (``TEST_SEEDS``) of the model card."""
     eval_views: int = 8
     """Held-out clips: the first ``eval_views`` views of each scene's trajectory, in order."""
     steps: int = 6000
+    """Optimiser steps."""
     batch_views: int = 16
     """Views per step; a step with clips of ``N`` views has ``batch_views // N`` clips."""
     n_views_choices: tuple[int, ...] = (3, 4, 6, 8)
+    """Views per training clip, drawn uniformly from these each step."""
     max_stride: int = 2
+    """Largest stride between consecutive views of a clip (wider baselines)."""
     photometric: float = 0.1
+    """Per-view gain / offset jitter of relative size this (0: off)."""
     lr: float = 1e-3
+    """Peak AdamW learning rate (linear warm-up, then cosine decay)."""
     weight_decay: float = 0.05
+    """AdamW weight decay."""
     warmup_steps: int = 50
+    """Steps of the linear learning-rate warm-up."""
     min_lr_ratio: float = 0.05
+    """Final learning rate of the cosine decay, as a share of ``lr``."""
     grad_clip: float = 1.0
+    """Gradient-norm clip."""
     w_depth: float = 1.0
+    """Weight of the scale-invariant log-depth loss with confidence (aleatoric)."""
     w_scale: float = 0.5
+    """Weight of the mean log-depth scale error."""
     w_rot: float = 1.0
+    """Weight of the relative-rotation error of the solved cameras."""
     w_trans: float = 0.5
+    """Weight of the relative-translation error of the solved cameras."""
     w_dir: float = 1.0
+    """Weight of the translation-direction error."""
     w_fov: float = 1.0
+    """Weight of the field-of-view error."""
     w_match: float = 0.5
+    """Weight of the cell-match cross-entropy against the GT correspondences."""
     w_match_px: float = 1.0
     """Sub-cell match position (smooth L1 in cells) where the soft match lands near the GT."""
     conf_alpha: float = 0.1
+    """Weight of ``-log(confidence)`` in the depth loss (keeps the confidence from collapsing)."""
     val_every: int = 250
+    """Validation every this many steps (the best validation AUC@30 is exported)."""
     checkpoint_every: int = 250
+    """Resumable checkpoint every this many steps."""
     target_val_auc30: float | None = None
     """Stop early (deterministically) once the validation AUC@30 reaches this."""
     stop_at_step: int | None = None

@@ -29,6 +29,7 @@ class FreeGeometryConfig(StageConfig):
     """Share of the sample's views hidden from the student (8 views, 0.5: the student sees the
     sample's positions 0, 2, 4, 6, as the public trainer does)."""
     huber_weight: float = 1.0
+    """Weight of the per-patch token Smooth-L1 loss."""
     huber_delta: float = 1.0
     """Smooth-L1 ``beta`` of the per-patch token loss."""
     cosine_weight: float = 2.0
@@ -72,9 +73,11 @@ class TCOConfig(StageConfig):
     ``configs/evaluation/mv_recon.yaml``): the frozen model's own predictions are the priors."""
 
     lambda_pose: float = 1.0
+    """Weight of the pose prior (the frozen model's cameras)."""
     pose_translation_weight: float = 2.0
     """Translation share of the pose prior (ETH3D script)."""
     lambda_intrinsics: float = 0.01
+    """Weight of the intrinsics prior (the frozen model's focal)."""
     lambda_depth: float = 1.0
     """Depth prior weight. Ours: the public ETH3D run leaves TCO's depth term off (GT depth is its
     only source there); here the frozen depth is the prior, weighted like the pose prior."""
