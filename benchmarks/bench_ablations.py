@@ -29,10 +29,9 @@ over scenes. "Ordering": per block, variants ranked by the mean of the five pape
 vs the paper's (VGGT on ETH3D); differences are listed, and a block whose scores all lie within
 0.005 is marked "not distinguishable".
 
-Runtime (2 shared cores): 15 variants x 4 scenes x (10 TTA iterations + predict + evaluate) took
-5 min; with ``--recon`` (F1: two TSDF fusions per variant) the first scene alone took > 6 min, so
-the recorded run has no F1; ``--small`` (2 scenes, 6 iterations, one variant per block besides
-ours) ~3 min.
+Runtime: the wall time is recorded in the JSON and RESULTS.md; ``--recon`` (F1: two TSDF fusions
+per variant) costs minutes per variant on 2 cores; ``--small`` (2 scenes, 6 iterations, one variant
+per block besides ours) is the quick check.
 
 Usage: ``python benchmarks/bench_ablations.py [--small] [--scenes 4] [--iterations 10] [--recon]``.
 Prints the tables and writes ``benchmarks/results/bench_ablations.json``.
@@ -398,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
             "run_config_preset": "demo",
             "tta_base": "sg-tiny",
             "iterations": iterations,
-            "preset_iterations": 50,
+            "preset_iterations": TTAConfig.preset("sg-tiny").optim.iterations,
             "holdout": False,
             "predict_guard": False,
             "views": args.views,

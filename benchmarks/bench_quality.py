@@ -516,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--scenes", type=int, default=10, help="synthetic scenes (indoor/outdoor alternating)")
     parser.add_argument("--views", type=int, default=12)
-    parser.add_argument("--iterations", type=int, default=None, help="TTA iterations (default: the preset's 50)")
+    parser.add_argument("--iterations", type=int, default=None, help="TTA iterations (default: the sg-tiny preset's)")
     parser.add_argument("--real", type=Path, default=C.REAL_ROOT, help="directory of real scenes (skipped if absent)")
     parser.add_argument(
         "--real-image-scale", type=float, default=1.0, help="matcher image scale on real scenes (1024 px limit after)"
