@@ -389,6 +389,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(scenes, list(variants))
     wall = time.perf_counter() - t0
     print_summary(summary, iterations, len(scenes))
+    from selfgeom.tta.config import TTAConfig
+
     result = {
         "benchmark": "bench_ablations",
         "small": args.small,
