@@ -101,13 +101,7 @@ def _cells(metrics: Mapping[str, float] | None, base: Mapping[str, float] | None
 
 
 HEADERS_Q = ["method", "scenes", *[c[0] for c in C.METRIC_COLUMNS], "time/scene s"]
-ROW_LABELS = {
-    "baseline": "sg-tiny (baseline)",
-    "self-geometry": "+Self-Geometry",
-    "self-geometry+guard": "+SG + guard",
-    "self-geometry-paper-hp": "+SG, paper lr 5e-5 / r 64",
-    "colmap": "COLMAP",
-}
+ROW_LABELS = bench_quality.ROW_LABELS
 
 
 def quality_section(d: Mapping[str, Any]) -> list[str]:
@@ -121,7 +115,9 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             f"{d['seeds']}; {cfg['views']} views "
             f"at {cfg['synthetic_hw']} (HxW), TTA preset {cfg['tta_preset']} with {cfg['iterations']} iterations, "
             f"evaluation modes {cfg.get('eval_modes')}, {cfg['num_sample_points']:,} sampled points; real scenes "
-            f"SIFT at image scale {cfg['real_image_scale']}. Change vs the baseline in parentheses."
+            f"with the default matcher at image scale {cfg['real_image_scale']}. Change vs the baseline in "
+            "parentheses; the free-parameter bound optimises the same objective over per-view pose, focal "
+            "and per-pixel depth directly (the ceiling of what TTA can reach)."
         ),
         "",
     ]
@@ -163,6 +159,16 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         )
         out.append("")
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
+        ref = bench_quality.guard_vs_gt(suite["scenes"], guard_key="guard_reference")
+        if ref["n_scenes"]:
+            out += [
+                "COLMAP-agreement signal (scored only where the reference registered "
+                f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views): "
+                + bench_quality.guard_vs_gt_line(ref).removeprefix("guard vs GT ")
+                + ".",
+                "",
+            ]
+        out += acceptance_lines(s, suite["scenes"])
         per = []
         for sc in suite["scenes"]:
             m = sc["metrics"]
@@ -201,6 +207,38 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             "",
         ]
     return out
+
+
+def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The method's targets (issue 18) against this suite: guarded AUC@30 gain, AUC@3, per-scene losses,
+    the share of the free-parameter bound's gain, the guard's right decisions."""
+    base = summary["baseline"]["metrics"]
+    guarded = summary.get("self-geometry+guard", {}).get("metrics") or {}
+    if "pose/auc30" not in base or "pose/auc30" not in guarded:
+        return []
+    b30, g30 = base["pose/auc30"], guarded["pose/auc30"]
+    losers = [
+        sc["scene"]
+        for sc in scenes
+        if (b := (sc["metrics"].get("baseline") or {}).get("pose/auc30")) is not None
+        and (g := (sc["metrics"].get("self-geometry+guard") or {}).get("pose/auc30")) is not None
+        and g < 0.9 * b
+    ]
+    rec = (summary.get("bound_recovered") or {}).get("self-geometry+guard")
+    gvg = summary.get("guard_vs_gt") or {}
+    parts = [
+        f"mean AUC@30 {C.fmt(b30)} -> {C.fmt(g30)} ({(g30 / b30 - 1) * 100:+.0f} %; target >= +40 %)" if b30 else "",
+        f"AUC@3 {C.fmt(base.get('pose/auc03'))} -> {C.fmt(guarded.get('pose/auc03'))} (target: above the baseline)",
+        f"{len(losers)} of {len(scenes)} scenes lose > 10 % of their AUC@30"
+        + (f" ({', '.join(losers)})" if losers else "")
+        + " (target: at most 1)",
+        f"share of the free-parameter bound's AUC@30 gain reached: {C.fmt(rec)} (target >= 0.5)"
+        if rec is not None
+        else "no free-parameter bound gain to compare with",
+        f"guard right on {gvg.get('right', '-')} of {gvg.get('n_scenes', '-')} "
+        f"(ties {gvg.get('ties', 0)}; target >= 8 of 10)",
+    ]
+    return ["Targets, after the guard: " + "; ".join(p for p in parts if p) + ".", ""]
 
 
 def ablation_section(d: Mapping[str, Any]) -> list[str]:
@@ -407,8 +445,19 @@ def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
         f"Device {d['device']}; {_machine_line(d)}. Paper: Tab. complexity (ETH3D mean, RTX PRO 6000).",
         "",
         C.markdown_table(
-            ["model", "precision", "input", "views", "LoRA M", "Init min", "GDO(50) min", "Total min",
-             "paper GDO min", "paper Total min", "peak GiB"],
+            [
+                "model",
+                "precision",
+                "input",
+                "views",
+                "LoRA M",
+                "Init min",
+                "GDO(50) min",
+                "Total min",
+                "paper GDO min",
+                "paper Total min",
+                "peak GiB",
+            ],
             rows,
         ),  # fmt: skip
         *([f"Skipped: {', '.join(f'{m} ({why})' for m, why in skipped.items())}.", ""] if skipped else [""]),

@@ -1,0 +1,50 @@
+"""RESULTS.md's line of the method's targets, computed from a handmade bench_quality suite."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import bench_quality  # noqa: E402
+import make_results  # noqa: E402
+
+
+def _scene(name: str, base: float, adapted: float, accepted: bool, bound: float) -> dict:
+    guarded = adapted if accepted else base
+    return {
+        "scene": name,
+        "metrics": {
+            "baseline": {"pose/auc30": base, "pose/auc03": 0.0},
+            "self-geometry": {"pose/auc30": adapted, "pose/auc03": 0.02},
+            "self-geometry+guard": {"pose/auc30": guarded, "pose/auc03": 0.02 if accepted else 0.0},
+            "free-bound": {"pose/auc30": bound},
+        },
+        "time_s": {},
+        "guard": {"checked": True, "accepted": accepted},
+    }
+
+
+def test_targets_line_counts_losers_bound_share_and_guard_decisions():
+    scenes = [
+        _scene("a", 0.2, 0.4, True, 0.5),  # kept gain
+        _scene("b", 0.2, 0.1, False, 0.3),  # dropped loss
+        _scene("c", 0.4, 0.3, True, 0.5),  # kept loss: loses 25 %
+    ]
+    summary = bench_quality.suite_summary(scenes)
+    text = make_results.acceptance_lines(summary, scenes)[0]
+    # guarded AUC@30: (0.4 + 0.2 + 0.3) / 3 = 0.3 vs 0.8 / 3: +12.5 %
+    assert "+12 %" in text or "+13 %" in text
+    assert "1 of 3 scenes lose > 10 % of their AUC@30 (c)" in text
+    # bound gain 1.3/3 - 0.8/3 = 0.5/3; guarded gain 0.1/3: share 0.2
+    assert "gain reached: 0.200" in text
+    assert "guard right on 2 of 3" in text
+
+
+def test_targets_line_is_absent_without_a_guarded_row():
+    scenes = [_scene("a", 0.2, 0.4, True, 0.5)]
+    summary = bench_quality.suite_summary(scenes)
+    summary["self-geometry+guard"]["metrics"] = {}
+    assert make_results.acceptance_lines(summary, scenes) == []
