@@ -105,8 +105,10 @@ def base_config(
     image_scale: float = 1.0,
     num_sample_points: int = 100_000,
     recon: bool = False,
+    matcher_backend: str | None = None,
 ) -> Any:
-    """The ``demo`` RunConfig with the benchmark's changes (evaluation modes; pose only on real scenes)."""
+    """The ``demo`` RunConfig with the benchmark's changes (evaluation modes; pose only on real scenes;
+    ``matcher_backend``: another match backend than the default, e.g. ``sift``, for a comparison run)."""
     from selfgeom.matching.base import MatcherConfig
     from selfgeom.pipeline.config import RunConfig
     from selfgeom.stages.colmap_reference import ColmapReferenceConfig
@@ -133,6 +135,8 @@ def base_config(
             "filter_threshold": default.filter_threshold,
         }
         changes["colmap_reference"] = ColmapReferenceConfig.preset("colmap", max_num_features=4096).to_dict()
+    if matcher_backend is not None:
+        changes.setdefault("matcher", {})["backend"] = matcher_backend
     return RunConfig.preset("demo").replace(**changes)
 
 
@@ -468,13 +472,20 @@ def run(
     num_sample_points: int,
     recon: bool = False,
     paper_hp: bool = True,
+    matcher_backend: str | None = None,
 ) -> dict[str, Any]:
     """Run every suite; returns the JSON payload (without the machine record)."""
     from selfgeom.datasets.registry import load_from_config, scene_names
     from selfgeom.pipeline.config import dataset_from_path
 
     suites: dict[str, list[dict[str, Any]]] = {}
-    cfg = base_config(work / "synthetic", iterations=iterations, num_sample_points=num_sample_points, recon=recon)
+    cfg = base_config(
+        work / "synthetic",
+        iterations=iterations,
+        num_sample_points=num_sample_points,
+        recon=recon,
+        matcher_backend=matcher_backend,
+    )
     for spec in specs:
         manifest = C.synthetic_manifest(spec)
         res = run_scene_rows(cfg, manifest, paper_hp=paper_hp)
@@ -489,6 +500,7 @@ def run(
             real=is_real,
             image_scale=real_image_scale,
             num_sample_points=num_sample_points,
+            matcher_backend=matcher_backend,
         )
         for name in scene_names(dcfg):
             manifest = load_from_config(dcfg, name)
@@ -529,6 +541,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-sample-points", type=int, default=100_000)
     parser.add_argument("--recon", action="store_true", help="also F1 (TSDF fusion: minutes per scene on 2 cores)")
     parser.add_argument("--no-paper-hp", action="store_true", help="skip the paper lr / rank row (pass 3)")
+    parser.add_argument(
+        "--matcher-backend",
+        choices=("sift", "lightglue"),
+        default=None,
+        help="match backend instead of the default (a comparison run; write it with --out elsewhere)",
+    )
     parser.add_argument("--work", type=Path, default=C.CACHE / "quality")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -553,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
         num_sample_points=args.num_sample_points,
         recon=args.recon,
         paper_hp=not args.no_paper_hp,
+        matcher_backend=args.matcher_backend,
     )
     wall = time.perf_counter() - t0
     for name, suite in payload["suites"].items():
@@ -581,6 +600,7 @@ def main(argv: list[str] | None = None) -> int:
             "num_sample_points": args.num_sample_points,
             "eval_modes": list(C.RECON_MODES if args.recon else C.FAST_MODES),
             "real_image_scale": args.real_image_scale,
+            "matcher_backend": args.matcher_backend or "default",
             "torch_threads": threads,
             "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
             "real_scenes": [C.record_path(p) for p in real],
