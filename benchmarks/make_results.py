@@ -241,6 +241,42 @@ def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, A
     return ["Targets, after the guard: " + "; ".join(p for p in parts if p) + ".", ""]
 
 
+def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, Any], name: str) -> list[str]:
+    """The synthetic suite's TTA rows with the default matcher beside a comparison run's (``bench_quality
+    --matcher-backend``), on the scenes both runs have."""
+    backend = other["config"].get("matcher_backend", "?")
+    a = {sc["scene"]: sc for sc in default["suites"].get("synthetic", {}).get("scenes", [])}
+    b = {sc["scene"]: sc for sc in other["suites"].get("synthetic", {}).get("scenes", [])}
+    common = [k for k in a if k in b]
+    if not common:
+        return []
+    rows = []
+    for label, runs in (("default matcher", a), (f"{backend} (`{name}.json`)", b)):
+        scenes = [runs[k] for k in common]
+        summary = bench_quality.suite_summary(scenes)
+        base = summary["baseline"]["metrics"]
+        for key in ("baseline", "self-geometry", "self-geometry+guard", "free-bound"):
+            r = summary[key]
+            if r["n_scenes"]:
+                cells = _cells(r["metrics"], None if key == "baseline" else base)
+                rows.append([f"{label}: {ROW_LABELS[key]}", r["n_scenes"], *cells, C.fmt(r["time_s"], 1)])
+        gvg = bench_quality.guard_vs_gt(scenes)
+        right = f"{gvg['right']} of {gvg['n_scenes']}"
+        rows.append([f"{label}: guard right (vs GT AUC@30)", right, *["-"] * len(C.METRIC_COLUMNS), "-"])
+    return [
+        f"### synthetic suite: the default matcher vs {backend} ({len(common)} scenes)",
+        "",
+        (
+            f"Same scenes, model and TTA preset; only the match stage differs ({_machine_line(other)}). "
+            "The pseudo-correspondences decide what TTA can reach: their kept-match precision against GT is "
+            "in the ablations' filter-quality table."
+        ),
+        "",
+        C.markdown_table(HEADERS_Q, rows),
+        "",
+    ]
+
+
 def ablation_section(d: Mapping[str, Any]) -> list[str]:
     cfg = d["config"]
     s = d["summary"]
@@ -769,6 +805,9 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
             lines += section[:2] + notes[name] + section[2:]
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
+        if name == "bench_quality" and "bench_quality" in data:
+            for other in sorted(n for n in data if n.startswith("bench_quality_")):
+                lines += matcher_comparison_section(data["bench_quality"], data[other], other) + notes[other]
     lines += gpu_section(data.get("bench_gpu_adapt"))
     if "bench_matching_real" in data:
         lines += matching_real_section(data["bench_matching_real"])
@@ -788,7 +827,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_pairs",
         "bench_filtering",
     }
-    rest = sorted(n for n in set(data) - known if not n.startswith("bench_pairs_"))
+    rest = sorted(n for n in set(data) - known if not n.startswith(("bench_pairs_", "bench_quality_")))
     if rest:
         lines += ["Not rendered here (see the JSON): " + ", ".join(f"`benchmarks/results/{n}.json`" for n in rest), ""]
     return "\n".join(lines).rstrip() + "\n"

@@ -48,3 +48,22 @@ def test_targets_line_is_absent_without_a_guarded_row():
     summary = bench_quality.suite_summary(scenes)
     summary["self-geometry+guard"]["metrics"] = {}
     assert make_results.acceptance_lines(summary, scenes) == []
+
+
+def test_matcher_comparison_uses_the_scenes_both_runs_have():
+    a = [_scene("a", 0.2, 0.4, True, 0.5), _scene("b", 0.2, 0.1, False, 0.3)]
+    b = [_scene("b", 0.2, 0.3, True, 0.4), _scene("c", 0.5, 0.6, True, 0.7)]
+
+    def run(scenes, backend):
+        return {
+            "config": {"matcher_backend": backend},
+            "machine": {},
+            "suites": {"synthetic": {"scenes": scenes, "summary": bench_quality.suite_summary(scenes)}},
+        }
+
+    lines = make_results.matcher_comparison_section(run(a, "default"), run(b, "sift"), "bench_quality_sift")
+    text = "\n".join(lines)
+    assert "(1 scenes)" in text  # only "b" is in both
+    assert "| default matcher: guard right (vs GT AUC@30) | 1 of 1 |" in text  # dropped a loss
+    assert "| sift (`bench_quality_sift.json`): +Self-Geometry | 1 |" in text
+    assert make_results.matcher_comparison_section(run(a[:1], "default"), run(b[1:], "sift"), "x") == []
