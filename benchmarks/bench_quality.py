@@ -158,6 +158,8 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     m1 = (
         C.scene_metrics(layout, scene) if run1["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
     )
+    # while the predict stage holds the unguarded adapted predictions
+    reference_guard = reference_guard_decision(layout, scene)
     guarded = config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]})
     run2 = C.run_pipeline(guarded, manifest, ("predict", "evaluate"))
     m2 = (
@@ -176,8 +178,10 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         }
     except OSError:
         adapt_info = None
-    bound = free_parameter_bound(config, layout, scene, manifest)
-    reference_guard = reference_guard_decision(layout, scene)
+    try:
+        bound = free_parameter_bound(config, layout, scene, manifest)
+    except Exception as exc:  # noqa: BLE001 - the scene's other rows are kept; the error is recorded
+        bound = {"error": f"{type(exc).__name__}: {exc}"}
     m3: dict[str, Any] = {}
     run3: dict[str, Any] = {"stages": {}}
     paper_s: dict[str, float | None] = {}
@@ -263,7 +267,7 @@ def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) ->
             cam_from_world=p.cam_from_world.double().numpy(), K=p.K.double().numpy(), depth=p.depth.double().numpy()
         ),
         gt,
-        config.evaluate.preset or manifest.gt.eval_preset,
+        config.evaluate.preset or (manifest.gt.eval_preset if manifest.gt else None) or "synthetic",
         modes=modes,
     )
     metrics = {f"{mode}/{k}": float(v) for mode, vals in evaluation.metrics.items() for k, v in vals.items()}
