@@ -282,7 +282,7 @@ def stage_compute_s(layout: Any, scene: str, stage: str) -> float | None:
 
 def scene_metrics(layout: Any, scene: str) -> dict[str, dict[str, float]]:
     """``{method: {"mode/metric": value}}`` from the evaluate stage's table of ``scene``."""
-    from selfgeom.stages.evaluate import read_scene_metrics
+    from selfgeom.artifacts.evaluate import read_scene_metrics
 
     rows, _ = read_scene_metrics(layout, scene)
     out: dict[str, dict[str, float]] = {}

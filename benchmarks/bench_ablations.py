@@ -147,9 +147,9 @@ def filter_quality(layout: Any, scene: str, manifest: Any, *, threshold_px: floa
     import numpy as np
     import torch
 
+    from selfgeom.artifacts.filter import read_filtered
+    from selfgeom.artifacts.match import read_matches
     from selfgeom.matching.quality import label_scene_matches
-    from selfgeom.stages.filter import read_filtered
-    from selfgeom.stages.match import read_matches
 
     sm = read_matches(layout, scene)
     K = torch.tensor(np.array([v.gt.K for v in manifest.views]), dtype=torch.float64)
@@ -213,8 +213,8 @@ def run_scene_variants(
     recon: bool = False,
 ) -> dict[str, Any]:
     """Every variant on one scene: metrics, adapt timings and (filter variants) match quality."""
+    from selfgeom.artifacts.adapt import read_adapt_result, read_history
     from selfgeom.pipeline.config import RunConfig
-    from selfgeom.stages.adapt import read_adapt_result, read_history
 
     base = RunConfig.preset("demo").replace(
         work_dir=str(work / manifest.scene_id),

@@ -37,7 +37,7 @@ def _default_scenes() -> list[Path]:
 
 
 def _gt_focal(layout: Any, scene: str) -> float | None:
-    from selfgeom.stages.ingest import read_manifest
+    from selfgeom.artifacts.ingest import read_manifest
 
     views = read_manifest(layout, scene).views
     if any(v.gt is None or v.gt.K is None for v in views):
@@ -46,8 +46,8 @@ def _gt_focal(layout: Any, scene: str) -> float | None:
 
 
 def _scene_record(layout: Any, scene: str, run: dict[str, Any]) -> dict[str, Any]:
+    from selfgeom.artifacts.export import read_export_info
     from selfgeom.errors import ArtifactError
-    from selfgeom.stages.export import read_export_info
 
     record: dict[str, Any] = {"scene": scene, "run": run}
     try:

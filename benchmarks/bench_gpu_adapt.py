@@ -131,14 +131,14 @@ def measure(
     the code path, peak memory then the process's peak RSS)."""
     import torch
 
+    from selfgeom.artifacts.filter import read_filtered
+    from selfgeom.artifacts.select_views import read_selected_views
     from selfgeom.models.lora import lora_parameters
     from selfgeom.models.registry import get_adapter
-    from selfgeom.pipeline.layout import RunLayout
-    from selfgeom.stages.adapt import load_scene_inputs, match_pairs
-    from selfgeom.stages.filter import read_filtered
-    from selfgeom.stages.select_views import read_selected_views
-    from selfgeom.tta.config import TTAConfig
     from selfgeom.models.runtime import precision_name
+    from selfgeom.pipeline.layout import RunLayout
+    from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
+    from selfgeom.tta.config import TTAConfig
     from selfgeom.tta.loop import predict_all_views, run_tta
     from selfgeom.tta.objectives import TTAScene
 

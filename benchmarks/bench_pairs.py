@@ -122,12 +122,13 @@ def _subset_auc(poses: dict[str, np.ndarray], names: list[str], T_gt: torch.Tens
 def run(
     n_views: int, width: int, height: int, preset: str | None, pairs: dict[str, Any] | None = None
 ) -> dict[str, Any]:
+    from selfgeom.artifacts.match import read_matches
     from selfgeom.matching import MatcherConfig, create_matcher
     from selfgeom.matching.base import load_image_rgb
     from selfgeom.matching.pairs import covisible_pairs, pair_selection_recall
     from selfgeom.pipeline.layout import RunLayout
     from selfgeom.stages.ingest import IngestConfig, ingest
-    from selfgeom.stages.match import match, read_matches
+    from selfgeom.stages.match import match
 
     manifest = _scene(n_views, width, height)
     K, T, D = _gt(manifest)

@@ -98,10 +98,10 @@ def run(
     stages: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Fresh demo run, cached re-run, per-stage times and the complexity split."""
+    from selfgeom.artifacts.adapt import read_adapt_result
     from selfgeom.datasets.registry import load_synthetic
     from selfgeom.pipeline.scene import read_run_record
     from selfgeom.resources import sample_scene_dir
-    from selfgeom.stages.adapt import read_adapt_result
 
     if work.exists():
         shutil.rmtree(work)

@@ -146,7 +146,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     Pass 3 (``paper_hp``) adapts again with :data:`PAPER_HP` in the same work dir, so the adapt and
     predict outputs left on disk are that pass's (a rerun recomputes pass 1's adapt).
     """
-    from selfgeom.stages.adapt import read_adapt_result
+    from selfgeom.artifacts.adapt import read_adapt_result
 
     layout = config.layout()
     scene = manifest.scene_id
@@ -165,7 +165,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     m2 = (
         C.scene_metrics(layout, scene) if run2["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
     )
-    guard_path = layout.stage_file(scene, "predict", "guard.json")
+    guard_path = layout.guard(scene)
     guard = json.loads(guard_path.read_text()) if guard_path.is_file() else None
     try:
         adapt = read_adapt_result(layout, scene)
@@ -238,19 +238,19 @@ def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) ->
     pair), scored like the other rows (the evaluate stage's preset and modes, less the recon ones)."""
     import torch
 
+    from selfgeom.artifacts.filter import read_filtered
+    from selfgeom.artifacts.predictions import read_predictions
     from selfgeom.eval.gt import ground_truth_from_manifest
     from selfgeom.eval.scene import PredictedScene, evaluate_scene
-    from selfgeom.models.registry import get_adapter
-    from selfgeom.stages.adapt import baseline_output, load_scene_inputs, match_pairs, weights_path
-    from selfgeom.stages.baseline import read_predictions
-    from selfgeom.stages.filter import read_filtered
+    from selfgeom.models.registry import get_adapter, weights_path
+    from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
     from selfgeom.tta.bound import FreeParameterConfig, optimise_free_parameters
     from selfgeom.tta.objectives import TTAScene
 
     try:
         adapter = get_adapter(config.adapt.model, weights=weights_path(config.adapt.model, config.adapt.weights))
         inputs, images, names = load_scene_inputs(layout, scene, adapter)
-        baseline = baseline_output(read_predictions(layout, scene, "baseline"))
+        baseline = read_predictions(layout, scene, "baseline").to_output()
         pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
     except OSError as exc:  # an upstream stage failed: no row
         return {"error": f"{type(exc).__name__}: {exc}"}
@@ -279,18 +279,17 @@ def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
     baseline and the unguarded adapted predictions, where the reference registered enough views."""
     import torch
 
+    from selfgeom.artifacts.colmap_reference import read_colmap_reference
+    from selfgeom.artifacts.ingest import read_manifest
+    from selfgeom.artifacts.predictions import read_predictions
     from selfgeom.errors import ArtifactError
     from selfgeom.eval.reference import predictions_from_reconstruction
-    from selfgeom.stages.adapt import baseline_output
-    from selfgeom.stages.baseline import read_predictions
-    from selfgeom.stages.colmap_reference import read_colmap_reference
-    from selfgeom.stages.ingest import read_manifest
     from selfgeom.tta.guard import reference_decision
 
     try:
         reference = read_colmap_reference(layout, scene)
-        base = baseline_output(read_predictions(layout, scene, "baseline"))
-        adapted = baseline_output(read_predictions(layout, scene, "predict"))
+        base = read_predictions(layout, scene, "baseline").to_output()
+        adapted = read_predictions(layout, scene, "predict").to_output()
     except (ArtifactError, OSError):
         return None
     names = read_manifest(layout, scene).view_names
@@ -309,10 +308,10 @@ def da3_timing(
     """Timing-only DA3-small (random weights) on a scene already run: baseline forward + ``iterations`` TTA steps."""
     import torch
 
+    from selfgeom.artifacts.filter import read_filtered
+    from selfgeom.artifacts.select_views import read_selected_views
     from selfgeom.models.registry import get_adapter
-    from selfgeom.stages.adapt import load_scene_inputs, match_pairs
-    from selfgeom.stages.filter import read_filtered
-    from selfgeom.stages.select_views import read_selected_views
+    from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
     from selfgeom.tta.config import TTAConfig
     from selfgeom.tta.loop import run_tta
     from selfgeom.tta.objectives import TTAScene

@@ -120,13 +120,13 @@ def measure_case(
     ``gd_scope = "mvc_aux"`` folds the auxiliary terms into the MVC backward (two passes)."""
     import torch
 
+    from selfgeom.artifacts.filter import read_filtered
+    from selfgeom.artifacts.predictions import read_predictions
+    from selfgeom.artifacts.select_views import read_selected_views
     from selfgeom.models.lora import lora_parameters
     from selfgeom.models.registry import get_adapter
     from selfgeom.pipeline.layout import RunLayout
-    from selfgeom.stages.adapt import baseline_output, load_scene_inputs, match_pairs
-    from selfgeom.stages.baseline import read_predictions
-    from selfgeom.stages.filter import read_filtered
-    from selfgeom.stages.select_views import read_selected_views
+    from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
     from selfgeom.tta.config import TTAConfig
     from selfgeom.tta.loop import run_tta, subset_inputs
     from selfgeom.tta.objectives import TTAScene
@@ -137,7 +137,7 @@ def measure_case(
     adapter = get_adapter(model) if sg else get_adapter(model, random_init=True, long_side=long_side)
     inputs, images, names = load_scene_inputs(layout, scene, adapter)
     if sg:
-        baseline = baseline_output(read_predictions(layout, scene, "baseline"))
+        baseline = read_predictions(layout, scene, "baseline").to_output()
     else:
         with torch.no_grad():
             baseline = adapter(inputs)

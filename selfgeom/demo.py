@@ -20,19 +20,21 @@ from rich.console import Console
 from rich.table import Table
 
 from selfgeom.matching.base import MatcherConfig
-from selfgeom.pipeline.config import RunConfig
+from selfgeom.pipeline.config import (
+    AdaptConfig,
+    BaselineConfig,
+    ColmapReferenceConfig,
+    EvaluateConfig,
+    ExportConfig,
+    FilterStageConfig,
+    IngestConfig,
+    PredictConfig,
+    RunConfig,
+    SelectViewsConfig,
+)
 from selfgeom.pipeline.scene import SceneRunReport
 from selfgeom.pipeline.stages import STAGE_ORDER
 from selfgeom.schemas.config import StageConfig
-from selfgeom.stages.adapt import AdaptConfig
-from selfgeom.stages.baseline import BaselineConfig
-from selfgeom.stages.colmap_reference import ColmapReferenceConfig
-from selfgeom.stages.evaluate import EvaluateConfig
-from selfgeom.stages.export import ExportConfig
-from selfgeom.stages.filter import FilterStageConfig
-from selfgeom.stages.ingest import IngestConfig
-from selfgeom.stages.predict import PredictConfig
-from selfgeom.stages.select_views import SelectViewsConfig
 
 __all__ = [
     "DemoConfig",
@@ -158,7 +160,7 @@ def _print_stages(console: Console, report: SceneRunReport, work_dir: str) -> No
 
 
 def _guard_line(layout: Any, scene: str) -> str | None:
-    path = layout.stage_file(scene, "predict", "guard.json")
+    path = layout.guard(scene)
     if not path.is_file():
         return None
     info = json.loads(path.read_text(encoding="utf-8"))
@@ -167,9 +169,9 @@ def _guard_line(layout: Any, scene: str) -> str | None:
 
 
 def run_demo(config: DemoConfig) -> int:
+    from selfgeom.artifacts.evaluate import read_scene_metrics
     from selfgeom.cli.commands import stage_progress
     from selfgeom.eval.tables import print_summary
-    from selfgeom.stages.evaluate import read_scene_metrics
 
     console = Console()
     _print_env(console)
@@ -186,7 +188,7 @@ def run_demo(config: DemoConfig) -> int:
             notes = [*notes, f"F1 uses {points:,} sampled surface points (protocol: 1,000,000) to keep the demo fast"]
         guard = _guard_line(layout, scene)
         print_summary(rows, console, baseline_method="baseline", notes=[*notes, *([guard] if guard else [])])
-    from selfgeom.stages.export import EXPORT_FILES, model_dir
+    from selfgeom.artifacts.export import EXPORT_FILES, model_dir
 
     outputs = [
         ("COLMAP model (pycolmap.Reconstruction opens it)", model_dir(layout, scene)),

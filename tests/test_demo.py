@@ -10,12 +10,12 @@ from pathlib import Path
 import pycolmap
 import pytest
 
+from selfgeom.artifacts.evaluate import read_scene_metrics
+from selfgeom.artifacts.export import model_dir
 from selfgeom.cli import main
 from selfgeom.demo import DemoConfig, run_demo, run_demo_stages
 from selfgeom.pipeline.config import RunConfig
 from selfgeom.pipeline.stages import STAGE_ORDER
-from selfgeom.stages.evaluate import read_scene_metrics
-from selfgeom.stages.export import model_dir
 
 
 @pytest.fixture(scope="module")

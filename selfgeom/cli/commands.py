@@ -25,8 +25,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn
 from rich.table import Table
 
 from selfgeom import progress
+from selfgeom.artifacts.export import model_dir
 from selfgeom.errors import ConfigError
-from selfgeom.pipeline.config import RunConfig
+from selfgeom.pipeline.config import EvaluateConfig, ExportConfig, RunConfig
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import (
     BatchReport,
@@ -43,8 +44,6 @@ from selfgeom.pipeline.status import SceneStatus, work_dir_status
 from selfgeom.pipeline.store import read_stage_warnings
 from selfgeom.report import ReportConfig
 from selfgeom.schemas.config import StageConfig
-from selfgeom.stages.evaluate import EvaluateConfig
-from selfgeom.stages.export import ExportConfig, model_dir
 
 __all__ = [
     "EvalCommandConfig",
@@ -399,7 +398,7 @@ def _scenes(layout: RunLayout, scenes: Sequence[str]) -> list[str]:
 
 def _run_one_stage(config: RunConfig, scenes: Sequence[str]) -> list[SceneRunReport]:
     """Run ``config.stages`` (one stage) on ingested scenes; their upstream outputs must exist."""
-    from selfgeom.stages.ingest import read_manifest
+    from selfgeom.artifacts.ingest import read_manifest
 
     layout = config.layout()
     console = Console()
@@ -432,8 +431,8 @@ def run_export_command(config: StageConfig) -> int:
 
 def run_eval_command(config: StageConfig) -> int:
     """``selfgeom eval``: (re-)score scenes of a work dir and print the paper-style table."""
+    from selfgeom.artifacts.evaluate import read_scene_metrics
     from selfgeom.eval.tables import print_summary
-    from selfgeom.stages.evaluate import read_scene_metrics
 
     _expect(config, EvalCommandConfig)
     reports = _run_one_stage(

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from selfgeom.errors import ConfigError
-from selfgeom.schemas.config import StageConfig
+from selfgeom.schemas.config import StageConfig, config_to_args, option_flag
 
 __all__ = ["add_config_arguments", "bool_values_as_flags", "config_from_args", "config_to_args", "field_help"]
 
@@ -42,10 +42,6 @@ def _strip_optional(tp: Any) -> tuple[Any, bool]:
         if len(args) == 1:
             return args[0], True
     return tp, False
-
-
-def _flag(prefix: str, name: str) -> str:
-    return "--" + (prefix + name).replace("_", "-")
 
 
 @functools.cache
@@ -114,7 +110,7 @@ def _add_fields(parser: argparse._ActionsContainer, cls: type[StageConfig], pref
     for f in dataclasses.fields(cls):
         tp, optional = _strip_optional(hints[f.name])
         dest = (prefix + f.name).replace(".", "__")
-        flag = _flag(prefix, f.name)
+        flag = option_flag(prefix, f.name)
         default_note = f" (default: {f.default!r})" if f.default is not dataclasses.MISSING else ""
         helptext = (field_help(cls, f) + default_note).replace("%", "%%")
         try:
@@ -244,42 +240,3 @@ def config_from_args(args: argparse.Namespace, cls: type[StageConfig]) -> StageC
             value = None
         _set_nested(overrides, dest, value)
     return cls.from_dict(_merge(data, overrides))
-
-
-def config_to_args(config: StageConfig, base: StageConfig, *, skip: frozenset[str] = frozenset()) -> list[str]:
-    """The options that turn ``base`` into ``config`` (inverse of :func:`config_from_args`).
-
-    Only fields that differ are listed, nested configs as ``--outer.inner``; ``skip`` names
-    top-level fields to leave out (for example paths that do not change a result).
-    """
-    if type(config) is not type(base):
-        raise ConfigError(f"config_to_args: {type(config).__name__} against a {type(base).__name__}")
-    out: list[str] = []
-
-    def walk(cfg: StageConfig, ref: StageConfig | None, prefix: str) -> None:
-        for f in dataclasses.fields(cfg):
-            if not prefix and f.name in skip:
-                continue
-            value = getattr(cfg, f.name)
-            other = getattr(ref, f.name) if ref is not None else _UNSET
-            if value == other:
-                continue
-            if isinstance(value, StageConfig):
-                walk(value, other if isinstance(other, StageConfig) else None, prefix + f.name + ".")
-            elif isinstance(value, bool):
-                out.append(_flag(prefix, f.name) if value else "--no-" + _flag(prefix, f.name)[2:])
-            elif isinstance(value, tuple):
-                out.extend([_flag(prefix, f.name), *(_text(v) for v in value)])
-            else:
-                out.extend([_flag(prefix, f.name), _text(value)])
-
-    walk(config, base, "")
-    return out
-
-
-def _text(value: Any) -> str:
-    if value is None:
-        return "none"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return repr(value) if isinstance(value, float) else str(value)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
 import torch
 
 from selfgeom.errors import GeometryError, ShapeError
@@ -78,6 +79,7 @@ __all__ = [
     "intrinsics_from_local_points",
     "middlebury_to_cam_from_world",
     "opengl_world_from_cam_to_cam_from_world",
+    "original_to_model_px",
     "pi3_camera_poses_to_cam_from_world",
     "px_from_colmap_px",
     "strecha_to_cam_from_world",
@@ -359,6 +361,18 @@ def px_from_colmap_px(uv_colmap_px: torch.Tensor) -> torch.Tensor:
         Same shape.
     """
     return check_tensor("uv_colmap_px", uv_colmap_px, (2,)) - 0.5
+
+
+def original_to_model_px(uv_px: np.ndarray, original_hw: tuple[int, int], model_hw: tuple[int, int]) -> np.ndarray:
+    """Centre-origin pixels ``(M, 2)`` of an image of size ``original_hw`` in the same image resized
+    (no crop) to ``model_hw``: ``u' = (u + 0.5) * s - 0.5`` per axis, ``s = model / original``.
+
+    NumPy float64 in and out: it moves stored match coordinates (original-image px) to the model
+    input (:mod:`selfgeom.models.preprocess` resizes without cropping).
+    """
+    (h0, w0), (h1, w1) = original_hw, model_hw
+    s = np.array([w1 / w0, h1 / h0], dtype=np.float64)
+    return (np.asarray(uv_px, dtype=np.float64) + 0.5) * s - 0.5
 
 
 def _shift_principal_point(K: torch.Tensor, shift: float) -> torch.Tensor:

@@ -17,7 +17,7 @@ import torch
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMAdapter
 
-__all__ = ["DEFAULT_MODEL", "get_adapter", "list_models", "model_code_version"]
+__all__ = ["DEFAULT_MODEL", "get_adapter", "list_models", "model_code_version", "weights_path"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +47,17 @@ def model_code_version(name: str) -> str:
     if name not in _MODELS:
         raise ConfigError(f"unknown model {name!r}; known: {', '.join(_MODELS)}")
     return f"{name}-{_CODE_VERSIONS.get(name, '1')}"
+
+
+def weights_path(model: str, weights: str | Path | None) -> Path | None:
+    """The weights file a stage loads and keys: ``weights``, the shipped sg-tiny weights, or None (no file)."""
+    if weights is not None:
+        return Path(weights)
+    if model == DEFAULT_MODEL:
+        from selfgeom.models.sg_tiny.adapter import default_weights_path
+
+        return default_weights_path()
+    return None
 
 
 def _sg_tiny(

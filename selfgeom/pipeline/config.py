@@ -7,8 +7,9 @@ and ``precision`` apply to every stage that runs a model (``match`` takes the de
 device *type* and the resolved precision (:mod:`selfgeom.models.runtime`), so ``--device auto``
 and ``--device cpu`` share artifacts on a machine without a GPU.
 
-The nested stage configs are the stage functions' own config types, so a run's keys are exactly
-those of calling the stages by hand. Execution fields (engine, Dask, retries, threads) do not
+The nested stage configs are the stage functions' own config types (re-exported here for the
+layers above the pipeline, the CLI and the demo), so a run's keys are exactly those of calling
+the stages by hand. Execution fields (engine, Dask, retries, threads) do not
 enter any stage key: changing them never recomputes anything.
 
 Presets:
@@ -47,7 +48,21 @@ from selfgeom.stages.predict import PredictConfig
 from selfgeom.stages.select_views import SelectViewsConfig
 from selfgeom.tta.config import ObjectiveName, TTAConfig
 
-__all__ = ["DETECT_ORDER", "Engine", "RunConfig", "dataset_from_path"]
+__all__ = [
+    "DETECT_ORDER",
+    "AdaptConfig",
+    "BaselineConfig",
+    "ColmapReferenceConfig",
+    "Engine",
+    "EvaluateConfig",
+    "ExportConfig",
+    "FilterStageConfig",
+    "IngestConfig",
+    "PredictConfig",
+    "RunConfig",
+    "SelectViewsConfig",
+    "dataset_from_path",
+]
 
 Engine = Literal["plain", "prefect"]
 

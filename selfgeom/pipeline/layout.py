@@ -188,6 +188,10 @@ class RunLayout:
         """Parquet ``filter_pairs`` table (per-pair counts, thresholds, usability), written by ``filter``."""
         return self._in(scene, "filter", within) / "pairs.parquet"
 
+    def filter_info(self, scene: str, *, within: Path | None = None) -> Path:
+        """JSON with the filter's views, original and model sizes, config and summary, written by ``filter``."""
+        return self._in(scene, "filter", within) / "filter.json"
+
     def selected_views(self, scene: str, *, within: Path | None = None) -> Path:
         """JSON with the chosen view subset and its scores, written by ``select_views``."""
         return self._in(scene, "select_views", within) / "selection.json"
@@ -206,6 +210,14 @@ class RunLayout:
         """Per-step loss terms of test-time adaptation, written by ``adapt``."""
         return self._in(scene, "adapt", within) / "history.parquet"
 
+    def adapt_result(self, scene: str, *, within: Path | None = None) -> Path:
+        """JSON record of test-time adaptation (best iteration, guard split, timings), written by ``adapt``."""
+        return self._in(scene, "adapt", within) / "result.json"
+
+    def guard(self, scene: str, *, within: Path | None = None) -> Path:
+        """JSON with the no-regression guard's decision, written by ``predict``."""
+        return self._in(scene, "predict", within) / "guard.json"
+
     def export_dir(self, scene: str, *, within: Path | None = None) -> Path:
         """COLMAP model and point clouds, written by ``export``."""
         return self._in(scene, "export", within) / "colmap"
@@ -214,6 +226,14 @@ class RunLayout:
         """SIFT SfM reference reconstruction, written by ``colmap_reference``."""
         return self._in(scene, "colmap_reference", within) / "sparse"
 
+    def colmap_reference_info(self, scene: str, *, within: Path | None = None) -> Path:
+        """JSON summary of the SfM reference (registered views, cameras), written by ``colmap_reference``."""
+        return self._in(scene, "colmap_reference", within) / "reference.json"
+
     def metrics(self, scene: str, *, within: Path | None = None) -> Path:
         """Parquet ``metrics`` table, written by ``evaluate``."""
         return self._in(scene, "evaluate", within) / "metrics.parquet"
+
+    def metric_notes(self, scene: str, *, within: Path | None = None) -> Path:
+        """JSON list of notes on how the metrics were made, written by ``evaluate``."""
+        return self._in(scene, "evaluate", within) / "notes.json"

@@ -490,8 +490,8 @@ def load_scene_manifest(config: RunConfig, layout: RunLayout, name: str) -> tupl
     With a dataset: loaded from it (nothing left out). Without: the manifest stored by an
     earlier ingest under ``work_dir`` (``ingest`` left out: it is done and must stay as it is).
     """
+    from selfgeom.artifacts.ingest import read_manifest
     from selfgeom.datasets.registry import load_from_config
-    from selfgeom.stages.ingest import read_manifest
 
     if config.dataset is not None:
         return load_from_config(config.dataset, name), ()

@@ -10,7 +10,7 @@ Scene report (``<out>/index.html`` and ``<out>/figures/*.png``; default ``out`` 
 3. adaptation: loss terms, DWA weights, learning rate and the best iteration; the gradient
    conflict histogram (angle between grad MVC and grad EC); the adapt result and the guard's decision;
 4. view selection: the select_views stage's target, bins, angles and GRV scores
-   (:func:`selfgeom.stages.select_views.read_selected_views`), drawn on the baseline's top-down
+   (:func:`selfgeom.artifacts.select_views.read_selected_views`), drawn on the baseline's top-down
    camera centres, and the source views per SO(3) bin;
 5. trajectories: top-down camera centres of the reference (GT, else the COLMAP reference, else the
    baseline) and of every prediction, each Sim(3)-aligned onto the reference over the views both
@@ -328,14 +328,14 @@ class _Scene:
 
     @functools.cached_property
     def manifest(self) -> Any:
-        from selfgeom.stages.ingest import read_manifest
+        from selfgeom.artifacts.ingest import read_manifest
 
         self.need("ingest", self.layout.manifest(self.scene), "scene manifest")
         return read_manifest(self.layout, self.scene)
 
     def predictions(self, stage: PredictionStage) -> Any:
         """``Predictions`` of ``baseline`` or ``predict`` (read once)."""
-        from selfgeom.stages.baseline import read_predictions
+        from selfgeom.artifacts.predictions import read_predictions
 
         if stage not in self._predictions:
             what = "baseline predictions" if stage == "baseline" else "adapted predictions"
@@ -349,7 +349,7 @@ class _Scene:
     @functools.cached_property
     def selection(self) -> Any:
         """The select_views stage's ``SelectedViews``."""
-        from selfgeom.stages.select_views import read_selected_views
+        from selfgeom.artifacts.select_views import read_selected_views
 
         self.need("select_views", self.layout.selected_views(self.scene), "view selection")
         return read_selected_views(self.layout, self.scene)
@@ -357,7 +357,7 @@ class _Scene:
     @functools.cached_property
     def history(self) -> dict[str, Any]:
         """The adapt history by column, sorted by iteration (``skipped``/``views`` as lists)."""
-        from selfgeom.stages.adapt import read_history
+        from selfgeom.artifacts.adapt import read_history
 
         self.need("adapt", self.layout.adapt_history(self.scene), "adaptation history")
         table = read_history(self.layout, self.scene).sort_by("iteration")
@@ -370,7 +370,7 @@ class _Scene:
 
     @functools.cached_property
     def metrics(self) -> tuple[list[dict[str, Any]], list[str]]:
-        from selfgeom.stages.evaluate import read_scene_metrics
+        from selfgeom.artifacts.evaluate import read_scene_metrics
 
         self.need("evaluate", self.layout.metrics(self.scene), "metrics")
         rows, notes = read_scene_metrics(self.layout, self.scene)
@@ -387,7 +387,7 @@ class _Scene:
     @functools.cached_property
     def colmap(self) -> Any:
         """The colmap_reference stage's ``ColmapReference`` (model + ``reference.json``)."""
-        from selfgeom.stages.colmap_reference import read_colmap_reference
+        from selfgeom.artifacts.colmap_reference import read_colmap_reference
 
         self.need("colmap_reference", self.layout.colmap_reference_dir(self.scene), "COLMAP reference")
         return read_colmap_reference(self.layout, self.scene)
@@ -542,8 +542,8 @@ def _section_adaptation(ctx: _Context) -> _Html:
     from selfgeom.report.plots import conflict_share, plot_grad_conflict, plot_history
 
     sc, dpi = ctx.scene, ctx.config.dpi
-    result, _ = sc.json_or_reason("adapt", sc.layout.stage_file(sc.scene, "adapt", "result.json"), "adapt result")
-    guard_path = sc.layout.stage_file(sc.scene, "predict", "guard.json")
+    result, _ = sc.json_or_reason("adapt", sc.layout.adapt_result(sc.scene), "adapt result")
+    guard_path = sc.layout.guard(sc.scene)
     guard, no_guard = sc.json_or_reason("predict", guard_path, "guard decision")
     parts: list[object] = []
     try:
@@ -740,7 +740,7 @@ def _section_depth(ctx: _Context) -> _Html:
 
 
 def _section_outputs(ctx: _Context) -> _Html:
-    from selfgeom.stages.export import read_export_info
+    from selfgeom.artifacts.export import read_export_info
 
     sc = ctx.scene
     parts: list[object] = [_tag("h3", "COLMAP export")]

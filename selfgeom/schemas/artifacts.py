@@ -1,7 +1,7 @@
 """Every on-disk artifact schema of selfgeom, versioned, with validating readers and atomic writers.
 
 Tables (Parquet, zstd): ``matches``, ``keypoints``, ``metrics``, ``pair_summary``, ``filtered_matches``,
-``filter_pairs``. Each file's schema
+``filter_pairs``, ``adapt_history``. Each file's schema
 metadata carries ``kind``, ``schema_version``, ``pixel_convention``, ``stage_key`` and ``config``
 (the canonical JSON of the config that produced it). :func:`read_table` refuses a file whose
 columns, types or version differ from the current :data:`TABLES` entry.
@@ -43,6 +43,7 @@ __all__ = [
     "DEPTH",
     "FILTERED_MATCHES_SCHEMA",
     "FILTER_PAIRS_SCHEMA",
+    "HISTORY_SCHEMA",
     "IMAGE",
     "IMAGES",
     "INTRINSICS",
@@ -140,7 +141,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 # Parquet tables
 # --------------------------------------------------------------------------------------------
 
-TableKind = Literal["matches", "keypoints", "metrics", "pair_summary", "filtered_matches", "filter_pairs"]
+TableKind = Literal[
+    "matches", "keypoints", "metrics", "pair_summary", "filtered_matches", "filter_pairs", "adapt_history"
+]
 
 _SCENE = pa.dictionary(pa.int16(), pa.string())
 _IMAGE = pa.dictionary(pa.int32(), pa.string())
@@ -260,6 +263,24 @@ the thresholds used (NaN for a filter that is off), whether the pair is usable f
 not (``reason`` empty when usable)."""
 
 
+_F64 = pa.float64()
+HISTORY_SCHEMA = pa.schema(
+    [
+        ("iteration", pa.int32()), ("lr", _F64), ("target_view", pa.int32()), ("views", pa.string()),
+        ("n_matches", pa.int32()),
+        ("loss_mvc", _F64), ("loss_ec", _F64), ("loss_pc", _F64), ("loss_eds", _F64), ("loss_bdc", _F64),
+        ("raw_mvc_px", _F64), ("raw_ec_px", _F64),
+        ("w_mvc", _F64), ("w_ec", _F64), ("w_pc", _F64), ("w_eds", _F64), ("w_bdc", _F64),
+        ("delta_mvc", _F64), ("delta_ec", _F64), ("delta_bdc", _F64),
+        ("grad_cos", _F64), ("grad_norm", _F64), ("metric", _F64), ("select_metric", _F64), ("is_best", pa.bool_()),
+        ("skipped", pa.string()), ("time_s", _F64), ("terms", pa.string()),
+    ]
+)  # fmt: skip
+"""The adapt stage's history (``adapt_history``): one row per TTA iteration, NaN for a term that is
+off, every column nullable. ``terms``: JSON of a peer objective's own loss terms (null for
+Self-Geometry)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TableSpec:
     """The current schema of one table kind."""
@@ -277,6 +298,7 @@ TABLES: Mapping[TableKind, TableSpec] = {
     "pair_summary": TableSpec("pair_summary", 1, PAIR_SUMMARY_SCHEMA, None),
     "filtered_matches": TableSpec("filtered_matches", 1, FILTERED_MATCHES_SCHEMA, PIXEL_CONVENTION),
     "filter_pairs": TableSpec("filter_pairs", 1, FILTER_PAIRS_SCHEMA, None),
+    "adapt_history": TableSpec("adapt_history", 2, HISTORY_SCHEMA, None),
 }
 
 

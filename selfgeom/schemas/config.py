@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Literal, TypeVar, get_args, get_origin, get_ty
 
 from selfgeom.errors import ConfigError
 
-__all__ = ["StageConfig", "canonical_json", "config_hash"]
+__all__ = ["StageConfig", "canonical_json", "config_hash", "config_to_args", "option_flag"]
 
 C = TypeVar("C", bound="StageConfig")
 
@@ -222,3 +222,50 @@ def _to_plain(value: Any) -> Any:
     if isinstance(value, tuple):
         return [_to_plain(v) for v in value]
     return value
+
+
+def option_flag(prefix: str, name: str) -> str:
+    """The command-line option of field ``name`` under ``prefix`` (``"outer."``): ``--outer.inner-name``."""
+    return "--" + (prefix + name).replace("_", "-")
+
+
+_NO_FIELD = object()
+
+
+def config_to_args(config: StageConfig, base: StageConfig, *, skip: frozenset[str] = frozenset()) -> list[str]:
+    """The command-line options that turn ``base`` into ``config`` (what the CLI parses back).
+
+    Only fields that differ are listed, nested configs as ``--outer.inner``; ``skip`` names
+    top-level fields to leave out (for example paths that do not change a result).
+    """
+    if type(config) is not type(base):
+        raise ConfigError(f"config_to_args: {type(config).__name__} against a {type(base).__name__}")
+    out: list[str] = []
+
+    def walk(cfg: StageConfig, ref: StageConfig | None, prefix: str) -> None:
+        for f in dataclasses.fields(cfg):
+            if not prefix and f.name in skip:
+                continue
+            value = getattr(cfg, f.name)
+            other = getattr(ref, f.name) if ref is not None else _NO_FIELD
+            if value == other:
+                continue
+            if isinstance(value, StageConfig):
+                walk(value, other if isinstance(other, StageConfig) else None, prefix + f.name + ".")
+            elif isinstance(value, bool):
+                out.append(option_flag(prefix, f.name) if value else "--no-" + option_flag(prefix, f.name)[2:])
+            elif isinstance(value, tuple):
+                out.extend([option_flag(prefix, f.name), *(_option_text(v) for v in value)])
+            else:
+                out.extend([option_flag(prefix, f.name), _option_text(value)])
+
+    walk(config, base, "")
+    return out
+
+
+def _option_text(value: Any) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)

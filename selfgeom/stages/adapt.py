@@ -3,7 +3,7 @@
 Inputs: the ingested images, the baseline predictions, the filter stage's matches (every match of
 the usable pairs, moved to model-input px with ``u' = (u + 0.5) s - 0.5``, with the filter's
 ``keep``) and the ``select_views`` target. Output (``<scene>/adapt/``): ``lora/`` (peft format,
-the best state), ``history.parquet`` (one row per iteration, :data:`HISTORY_SCHEMA`) and
+the best state), ``history.parquet`` (one row per iteration, :data:`~selfgeom.schemas.artifacts.HISTORY_SCHEMA`) and
 ``result.json`` (best iteration, stop reason, guard split, timings, target, model, its options,
 LoRA targets).
 
@@ -17,24 +17,17 @@ are removed before the output is published.
 from __future__ import annotations
 
 import dataclasses
-import io
-import json
 import logging
 import math
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any, ClassVar
 
-import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-import torch
-
 from selfgeom import progress
-from selfgeom.datasets.images import read_image_rgb
-from selfgeom.errors import SchemaError
-from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
-from selfgeom.models.registry import model_code_version
+from selfgeom.artifacts.adapt import AdaptRecord, write_adapt_result, write_history
+from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.predictions import read_predictions
+from selfgeom.artifacts.select_views import read_selected_views
+from selfgeom.models.registry import model_code_version, weights_path
 from selfgeom.models.runtime import (
     Precision,
     canonical_model_options,
@@ -45,15 +38,11 @@ from selfgeom.models.runtime import (
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.lock import SceneLock, scene_lock
 from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable, upstream_key
-from selfgeom.schemas.artifacts import atomic_write_bytes
-from selfgeom.schemas.config import StageConfig, canonical_json
-from selfgeom.stages.baseline import Predictions, read_predictions
-from selfgeom.stages.filter import FilteredMatches, original_to_model_px, read_filtered
-from selfgeom.stages.ingest import read_manifest
-from selfgeom.stages.select_views import read_selected_views
+from selfgeom.schemas.config import StageConfig
+from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import FileCheckpoint, TTAResult, run_tta
-from selfgeom.tta.objectives import MatchPair, TTAScene
+from selfgeom.tta.objectives import TTAScene
 
 logger = logging.getLogger(__name__)
 
@@ -64,39 +53,9 @@ def _losses(row: Mapping[str, Any]) -> str:
     return " ".join(f"{k}={v:.3g}" for k, v in terms) or str(row.get("skipped") or "")
 
 
-__all__ = [
-    "CODE_VERSION",
-    "HISTORY_SCHEMA",
-    "AdaptConfig",
-    "AdaptRecord",
-    "baseline_output",
-    "load_scene_inputs",
-    "match_pairs",
-    "read_adapt_result",
-    "read_history",
-    "run_adapt",
-    "weights_path",
-]
+__all__ = ["CODE_VERSION", "AdaptConfig", "run_adapt"]
 
 CODE_VERSION = "adapt-3"
-RESULT_FILE = "result.json"
-_RESULT_VERSION = 1
-
-_F = pa.float64()
-HISTORY_SCHEMA = pa.schema(
-    [
-        ("iteration", pa.int32()), ("lr", _F), ("target_view", pa.int32()), ("views", pa.string()),
-        ("n_matches", pa.int32()),
-        ("loss_mvc", _F), ("loss_ec", _F), ("loss_pc", _F), ("loss_eds", _F), ("loss_bdc", _F),
-        ("raw_mvc_px", _F), ("raw_ec_px", _F),
-        ("w_mvc", _F), ("w_ec", _F), ("w_pc", _F), ("w_eds", _F), ("w_bdc", _F),
-        ("delta_mvc", _F), ("delta_ec", _F), ("delta_bdc", _F),
-        ("grad_cos", _F), ("grad_norm", _F), ("metric", _F), ("select_metric", _F), ("is_best", pa.bool_()),
-        ("skipped", pa.string()), ("time_s", _F), ("terms", pa.string()),
-    ]
-)  # fmt: skip
-"""The adapt history table (contract: one row per iteration; NaN for a term that is off).
-``terms``: JSON of a peer objective's own loss terms (null for Self-Geometry)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -127,122 +86,8 @@ class AdaptConfig(StageConfig):
         parse_model_options(self.model_options)
 
 
-def weights_path(model: str, weights: str | None) -> Path | None:
-    """The weights file to load: ``weights``, the shipped sg-tiny weights, or None (no file)."""
-    if weights is not None:
-        return Path(weights)
-    if model == "sg-tiny":
-        from selfgeom.models.sg_tiny.adapter import default_weights_path
-
-        return default_weights_path()
-    return None
-
-
-def baseline_output(pred: Predictions, device: str | torch.device = "cpu") -> VFMOutput:
-    """The stored baseline predictions as a float32 :class:`VFMOutput` on ``device``."""
-
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=torch.float32)
-
-    return VFMOutput(cam_from_world=t(pred.cam_from_world), K=t(pred.K), depth=t(pred.depth), depth_conf=t(pred.conf))
-
-
-def match_pairs(
-    filtered: FilteredMatches, input_hw: tuple[int, int], original_hw: tuple[tuple[int, int], ...]
-) -> list[MatchPair]:
-    """Every match of the usable pairs in model-input px, with the filter's ``keep``."""
-    out = []
-    for p in filtered.usable_pairs():
-        uv_i = original_to_model_px(p.uv_i, original_hw[p.i], input_hw)
-        uv_j = original_to_model_px(p.uv_j, original_hw[p.j], input_hw)
-        out.append(
-            MatchPair(
-                i=p.i,
-                j=p.j,
-                uv_i=torch.from_numpy(uv_i).float(),
-                uv_j=torch.from_numpy(uv_j).float(),
-                keep=torch.from_numpy(np.asarray(p.keep, dtype=bool)),
-            )
-        )
-    return out
-
-
-def load_scene_inputs(
-    layout: RunLayout, scene: str, adapter: VFMAdapter
-) -> tuple[ModelInput, torch.Tensor, tuple[str, ...]]:
-    """The ingested views preprocessed for ``adapter``, their RGB ``(N, 3, h, w)`` in [0, 1] at the
-    model's resolution, and the view names."""
-    from selfgeom.models.preprocess import preprocess_images
-
-    manifest = read_manifest(layout, scene)
-    images = [read_image_rgb(manifest.resolve(v.image_path), scene=scene) for v in manifest.views]
-    inputs = adapter.preprocess(images)
-    rule = adapter.input_rule
-    unit = (
-        inputs
-        if rule.normalisation == "unit"
-        else preprocess_images(images, dataclasses.replace(rule, normalisation="unit"))
-    )
-    return inputs, unit.images[0].clamp(0.0, 1.0), tuple(manifest.view_names)
-
-
 def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
-
-
-def _history_table(history: list[dict[str, Any]]) -> pa.Table:
-    cols = {f.name: [row.get(f.name) for row in history] for f in HISTORY_SCHEMA}
-    return pa.table(cols, schema=HISTORY_SCHEMA)
-
-
-def _write_history(path: Path, history: list[dict[str, Any]], key: str, config_json: str) -> None:
-    table = _history_table(history).replace_schema_metadata(
-        {"kind": "adapt_history", "schema_version": "2", "stage_key": key, "config": config_json}
-    )
-    buf = io.BytesIO()
-    pq.write_table(table, buf, compression="zstd")
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def read_history(layout: RunLayout, scene: str) -> pa.Table:
-    """The adapt history table of ``scene`` (schema checked)."""
-    path = layout.adapt_history(scene)
-    table = pq.read_table(path)
-    meta = table.schema.metadata or {}
-    if meta.get(b"kind") != b"adapt_history" or not table.schema.remove_metadata().equals(HISTORY_SCHEMA):
-        raise SchemaError(f"{path}: not an adapt history table of schema version 2; re-run the adapt stage")
-    return table
-
-
-@dataclasses.dataclass(frozen=True)
-class AdaptRecord:
-    """``result.json`` of the adapt stage."""
-
-    scene: str
-    model: str
-    weights: str | None
-    target: int
-    best_iteration: int | None
-    best_metric: float | None
-    stop_reason: str | None
-    train_pairs: list[list[int]]
-    holdout_pairs: list[list[int]]
-    guard_note: str
-    lora_targets: list[str]
-    timings: dict[str, float]
-    iterations: int
-    model_options: list[str] = dataclasses.field(default_factory=list)
-    """The adapter options the LoRA was trained with (:func:`~selfgeom.models.runtime.canonical_model_options`)."""
-
-
-def read_adapt_result(layout: RunLayout, scene: str) -> AdaptRecord:
-    """The adapt stage's ``result.json``."""
-    path = layout.stage_file(scene, "adapt", RESULT_FILE)
-    data = json.loads(path.read_text(encoding="utf-8"))
-    if data.pop("result_version", None) != _RESULT_VERSION:
-        raise SchemaError(f"{path}: unknown result_version; re-run the adapt stage")
-    data.pop("stage_key", None)
-    return AdaptRecord(**data)
 
 
 def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: SceneLock | None = None) -> StageResult:
@@ -269,7 +114,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         **parse_model_options(config.model_options),
     )  # fmt: skip
     inputs, images, names = load_scene_inputs(layout, scene, adapter)
-    baseline = baseline_output(read_predictions(layout, scene, "baseline"), device)
+    baseline = read_predictions(layout, scene, "baseline").to_output(device)
     pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
     target = read_selected_views(layout, scene).target
     tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images.to(device), target=target)
@@ -279,7 +124,9 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         on_iteration=lambda done, total, row: progress.report("adapt", done, total, scene=scene, info=_losses(row)),
     )  # fmt: skip
     save_lora(adapter.module, layout.lora_dir(scene, within=work.dir))
-    _write_history(layout.adapt_history(scene, within=work.dir), result.history, key.digest, config.to_json())
+    write_history(
+        layout.adapt_history(scene, within=work.dir), result.history, stage_key=key.digest, config_json=config.to_json()
+    )
     record = AdaptRecord(
         scene=scene, model=config.model, weights=None if weights is None else str(weights), target=result.target,
         best_iteration=result.best_iteration, best_metric=_finite_or_none(result.best_metric),
@@ -288,10 +135,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         lora_targets=list(result.lora_targets), timings=result.timings, iterations=len(result.history),
         model_options=canonical_model_options(config.model_options),
     )  # fmt: skip
-    payload = {"result_version": _RESULT_VERSION, "stage_key": key.digest, **dataclasses.asdict(record)}
-    atomic_write_bytes(
-        layout.stage_file(scene, "adapt", RESULT_FILE, within=work.dir), canonical_json(payload).encode()
-    )
+    write_adapt_result(layout.adapt_result(scene, within=work.dir), record, stage_key=key.digest)
     ckpt.remove()
     logger.info(
         "scene %s: adapted %d iterations, best %s, stop %s", scene, len(result.history), result.best_iteration,

@@ -15,22 +15,22 @@ import dataclasses
 import logging
 from pathlib import Path
 
-import numpy as np
 import torch
 
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.predictions import write_predictions
 from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
+from selfgeom.models.registry import get_adapter, model_code_version, weights_path
 from selfgeom.models.runtime import Precision, keyed_config, parse_model_options
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
-from selfgeom.schemas.artifacts import PREDICTIONS, create_view_arrays, open_view_arrays, write_view
 from selfgeom.schemas.config import StageConfig
-from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "BaselineConfig", "Predictions", "read_predictions", "run_baseline"]
+__all__ = ["CODE_VERSION", "BaselineConfig", "run_baseline"]
 
 CODE_VERSION = "baseline-1"
 
@@ -61,34 +61,12 @@ class BaselineConfig(StageConfig):
         parse_model_options(self.model_options)
 
 
-@dataclasses.dataclass(frozen=True)
-class Predictions:
-    """One prediction set read back: ``cam_from_world (N,4,4)``, ``K (N,3,3)``, ``depth``/``conf (N,h,w)``."""
-
-    image_names: tuple[str, ...]
-    cam_from_world: np.ndarray
-    K: np.ndarray
-    depth: np.ndarray
-    conf: np.ndarray
-
-
-def _weights_path(config: BaselineConfig) -> Path | None:
-    if config.weights is not None:
-        return Path(config.weights)
-    if config.model == "sg-tiny":
-        from selfgeom.models.sg_tiny.adapter import default_weights_path
-
-        return default_weights_path()
-    return None
-
-
 def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> StageResult:
     """Run the frozen model on all views of the ingested ``scene`` and store its predictions."""
-    from selfgeom.models.registry import get_adapter, model_code_version
     from selfgeom.tta.loop import predict_all_views
 
     manifest = read_manifest(layout, scene)
-    weights = _weights_path(config)
+    weights = weights_path(config.model, config.weights)
     key = make_stage_key(
         "baseline", f"{CODE_VERSION}+{model_code_version(config.model)}", keyed_config(config, config.model),
         upstream_keys=[upstream_key(layout, scene, "ingest")],
@@ -104,31 +82,10 @@ def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> Stage
         images = [read_image_rgb(manifest.resolve(v.image_path), scene=scene) for v in manifest.views]
         inputs = adapter.preprocess(images)
         pred: VFMOutput = predict_all_views(adapter, inputs, chunk_size=config.chunk_size)
-        h, w = inputs.input_hw
-        group = create_view_arrays(
-            layout.predictions(scene, "baseline", within=out), PREDICTIONS, len(images), h, w,
-            image_names=manifest.view_names, stage_key=key.digest,
-            extra_attrs={"model": config.model, "input_hw": [h, w]},
-        )
-        for i, name in enumerate(manifest.view_names):
-            write_view(
-                group, i, depth=pred.depth[i].cpu().numpy(), conf=pred.depth_conf[i].cpu().numpy(),
-                K=pred.K[i].double().cpu().numpy(), cam_from_world=pred.cam_from_world[i].double().cpu().numpy(),
-            )
-            logger.debug("scene %s: stored baseline view %s", scene, name)
+        write_predictions(
+            layout.predictions(scene, "baseline", within=out), pred, manifest.view_names, model=config.model,
+            stage_key=key.digest,
+        )  # fmt: skip
         return {}
 
     return run_stage(layout, scene, "baseline", key, write)
-
-
-def read_predictions(layout: RunLayout, scene: str, stage: str = "baseline") -> Predictions:
-    """A complete prediction set of ``scene`` (``baseline`` or ``predict``)."""
-    group = open_view_arrays(layout.predictions(scene, stage), require_complete=True, spec=PREDICTIONS)
-    views = [group.read_view(i) for i in range(len(group.image_names))]
-    return Predictions(
-        image_names=tuple(group.image_names),
-        cam_from_world=np.stack([v["cam_from_world"] for v in views]),
-        K=np.stack([v["K"] for v in views]),
-        depth=np.stack([v["depth"] for v in views]),
-        conf=np.stack([v["conf"] for v in views]),
-    )

@@ -30,27 +30,24 @@ from typing import Any, ClassVar, Literal
 import pycolmap
 
 from selfgeom import progress
-from selfgeom.errors import ArtifactError, BadInputError, ConfigError
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.export.colmap import quiet_colmap
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig
-from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "CODE_VERSION",
-    "ColmapReference",
     "ColmapReferenceConfig",
     "ReferenceReconstructionError",
-    "read_colmap_reference",
     "run_colmap_reference",
 ]
 
 CODE_VERSION = "colmap_reference-1"
-_INFO = "reference.json"
 
 
 class ReferenceReconstructionError(BadInputError):
@@ -105,14 +102,6 @@ class ColmapReferenceConfig(StageConfig):
             raise ConfigError("ColmapReferenceConfig: inlier minimums must be >= 1")
         if self.num_threads == 0 or self.num_threads < -1:
             raise ConfigError(f"ColmapReferenceConfig.num_threads must be -1 or >= 1, got {self.num_threads}")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class ColmapReference:
-    """The stored reference: the model (image names = view names) and ``reference.json``."""
-
-    reconstruction: pycolmap.Reconstruction
-    info: dict[str, Any]
 
 
 def _image_names(paths: list[Path], scene: str) -> tuple[Path, list[str]]:
@@ -244,7 +233,7 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
             "timings": timings,
         }
         text = json.dumps(info, indent=1, sort_keys=True, allow_nan=False)
-        atomic_write_bytes(layout.stage_file(scene, "colmap_reference", _INFO, within=out), text.encode("utf-8"))
+        atomic_write_bytes(layout.colmap_reference_info(scene, within=out), text.encode("utf-8"))
         logger.info(
             "scene %s: COLMAP registered %d of %d views, %d points (%.3f px)",
             scene, len(registered), len(names), rec.num_points3D(), info["mean_reproj_px"] or float("nan"),
@@ -252,12 +241,3 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
         return timings
 
     return run_stage(layout, scene, "colmap_reference", key, write)
-
-
-def read_colmap_reference(layout: RunLayout, scene: str) -> ColmapReference:
-    """The model and ``reference.json`` the colmap_reference stage stored for ``scene``."""
-    info_path = layout.stage_file(scene, "colmap_reference", _INFO)
-    model_dir = layout.colmap_reference_dir(scene)
-    if not info_path.is_file() or not model_dir.is_dir():
-        raise ArtifactError(f"scene {scene!r} has no COLMAP reference ({info_path}); run the colmap_reference stage")
-    return ColmapReference(pycolmap.Reconstruction(str(model_dir)), json.loads(info_path.read_text(encoding="utf-8")))

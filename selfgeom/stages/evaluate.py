@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -40,6 +39,11 @@ from typing import Literal
 import numpy as np
 import torch
 
+from selfgeom.artifacts.colmap_reference import read_colmap_reference
+from selfgeom.artifacts.evaluate import write_scene_metrics
+from selfgeom.artifacts.export import read_exported_model
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError, GeometryError
 from selfgeom.eval.gt import ground_truth_from_manifest, read_gt_geometry
 from selfgeom.eval.pose import DEFAULT_AUC_THRESHOLDS_DEG, auc_key, evaluate_poses, pose_auc_da3
@@ -50,17 +54,13 @@ from selfgeom.eval.reference import (
     predictions_from_reconstruction,
 )
 from selfgeom.eval.scene import MODES, GroundTruthScene, PredictedScene, evaluate_scene
-from selfgeom.eval.tables import MetricRow, metric_rows, read_metrics, write_metrics
+from selfgeom.eval.tables import MetricRow, metric_rows
 from selfgeom.geometry.camera import camera_centers
 from selfgeom.geometry.sim3 import align_poses_umeyama
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.colmap_reference import read_colmap_reference
-from selfgeom.stages.export import read_exported_model
-from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
@@ -71,7 +71,6 @@ __all__ = [
     "dataset_label",
     "evaluate",
     "pose_auc_with_unregistered",
-    "read_scene_metrics",
     "resolve_reference",
 ]
 
@@ -302,17 +301,9 @@ def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResu
             method = METHOD_NAMES[source]
             metrics, notes[method] = _score(config, layout, scene, manifest, source, reference, preset, manifest_gt)
             rows += metric_rows(dataset_label(manifest, preset), scene, method, metrics)
-        write_metrics(layout.metrics(scene, within=out), rows, stage_key=key.digest, config_json=key.config_json)
-        layout.stage_file(scene, "evaluate", "notes.json", within=out).write_text(
-            json.dumps(_merge_notes(notes), indent=1), encoding="utf-8"
+        write_scene_metrics(
+            layout, scene, rows, _merge_notes(notes), within=out, stage_key=key.digest, config_json=key.config_json
         )
         return {}
 
     return run_stage(layout, scene, "evaluate", key, write)
-
-
-def read_scene_metrics(layout: RunLayout, scene: str) -> tuple[list[MetricRow], list[str]]:
-    """The metric rows and notes the evaluate stage wrote for ``scene``."""
-    notes_path = layout.stage_file(scene, "evaluate", "notes.json")
-    notes = json.loads(notes_path.read_text(encoding="utf-8")) if notes_path.is_file() else []
-    return read_metrics(layout.metrics(scene)), notes

@@ -1,7 +1,8 @@
 """Export stage: a prediction set's cameras as a COLMAP model refined on the filtered matches, a fused
 point cloud, and copies of the predictions and the LoRA adapter.
 
-Output (``layout.export_dir(scene)``, COLMAP's own layout; :func:`model_dir` is the path to open):
+Output (``layout.export_dir(scene)``, COLMAP's own layout; :func:`selfgeom.artifacts.export.model_dir` is the
+path to open):
 
 - ``sparse/0/``: the model, binary and text files (:func:`selfgeom.export.colmap.build_model`:
   cameras at the original image size, tracks of the filter stage's kept matches triangulated with
@@ -35,8 +36,12 @@ from typing import Literal
 
 import cv2
 import numpy as np
-import pycolmap
 
+from selfgeom.artifacts.export import EXPORT_FILES, model_dir
+from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.match import read_matches
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import ArtifactError, ConfigError
 from selfgeom.export.colmap import ColmapExportOptions, build_model, intrinsics_at_original_size, write_model
@@ -46,34 +51,12 @@ from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key, write_stage_warnings
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.filter import read_filtered
-from selfgeom.stages.ingest import read_manifest
-from selfgeom.stages.match import read_matches
 
 logger = logging.getLogger(__name__)
 
-__all__ = [
-    "CODE_VERSION",
-    "EXPORT_FILES",
-    "ExportConfig",
-    "model_dir",
-    "read_export_info",
-    "read_exported_model",
-    "run_export",
-]
+__all__ = ["CODE_VERSION", "ExportConfig", "run_export"]
 
 CODE_VERSION = "export-3"
-
-EXPORT_FILES = {
-    "model": "sparse/0",
-    "predicted": "predicted",
-    "ply": "points.ply",
-    "predictions": "predictions.zarr",
-    "lora": "lora",
-    "info": "export.json",
-}
-"""Names inside ``layout.export_dir(scene)``."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -111,11 +94,6 @@ def _finite_or_none(obj: object) -> object:
     if isinstance(obj, (list, tuple)):
         return [_finite_or_none(v) for v in obj]
     return obj
-
-
-def model_dir(layout: RunLayout, scene: str) -> Path:
-    """The exported COLMAP model of ``scene`` (``pycolmap.Reconstruction(model_dir(...))`` opens it)."""
-    return layout.export_dir(scene) / EXPORT_FILES["model"]
 
 
 def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResult:
@@ -185,19 +163,3 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
         return {"model_s": t_model - t0, "ply_copy_s": time.monotonic() - t_model}
 
     return run_stage(layout, scene, "export", key, write)
-
-
-def read_export_info(layout: RunLayout, scene: str) -> dict[str, object]:
-    """``export.json`` of the scene's export stage."""
-    path = layout.export_dir(scene) / EXPORT_FILES["info"]
-    if not path.is_file():
-        raise ArtifactError(f"{path} does not exist; run the export stage of scene {scene!r}")
-    return json.loads(path.read_text(encoding="utf-8"))
-
-
-def read_exported_model(layout: RunLayout, scene: str) -> pycolmap.Reconstruction:
-    """The exported COLMAP model of ``scene``."""
-    path = model_dir(layout, scene)
-    if not layout.marker(scene, "export").is_file() or not (path / "cameras.bin").is_file():
-        raise ArtifactError(f"scene {scene!r} has no exported COLMAP model ({path}); run the export stage")
-    return pycolmap.Reconstruction(str(path))

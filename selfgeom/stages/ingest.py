@@ -22,7 +22,7 @@ from selfgeom.schemas.manifest import SceneManifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "IngestConfig", "ingest", "read_manifest"]
+__all__ = ["CODE_VERSION", "IngestConfig", "ingest"]
 
 CODE_VERSION = "ingest-1"
 
@@ -83,8 +83,3 @@ def ingest(config: IngestConfig, layout: RunLayout, manifest: SceneManifest) -> 
         return {}
 
     return run_stage(layout, sid, "ingest", key, write)
-
-
-def read_manifest(layout: RunLayout, scene: str) -> SceneManifest:
-    """The manifest the ingest stage stored for ``scene``."""
-    return SceneManifest.load(layout.manifest(scene))

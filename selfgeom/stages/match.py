@@ -26,17 +26,17 @@ from pathlib import Path
 from typing import Any
 
 from selfgeom import progress
+from selfgeom.artifacts.ingest import read_manifest
 from selfgeom.matching import create_matcher, resolve_matcher
-from selfgeom.matching.base import MatcherConfig, SceneMatches, resolve_device
+from selfgeom.matching.base import MatcherConfig, resolve_device
 from selfgeom.matching.cache import FeatureCache
-from selfgeom.matching.storage import STATUS_FILE, read_scene_matches, write_scene_matches
+from selfgeom.matching.storage import STATUS_FILE, write_scene_matches
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
-from selfgeom.stages.ingest import read_manifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "FEATURE_CACHE_DIR", "match", "read_matches"]
+__all__ = ["CODE_VERSION", "FEATURE_CACHE_DIR", "match"]
 
 CODE_VERSION = "match-2"
 FEATURE_CACHE_DIR = "features"
@@ -111,8 +111,3 @@ def _report_pairs(matcher: Any, scene: str, batch_size: int) -> None:
         return out
 
     matcher.match_features = match_features
-
-
-def read_matches(layout: RunLayout, scene: str) -> SceneMatches:
-    """The :class:`~selfgeom.matching.base.SceneMatches` the match stage stored."""
-    return read_scene_matches(layout.stage_dir(scene, "match"))

@@ -21,25 +21,24 @@ import math
 from pathlib import Path
 from typing import Any
 
+from selfgeom.artifacts.adapt import read_adapt_result
+from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
-from selfgeom.models.base import VFMOutput
 from selfgeom.models.runtime import Precision, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
-from selfgeom.schemas.artifacts import PREDICTIONS, atomic_write_bytes, create_view_arrays, write_view
+from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig, canonical_json
-from selfgeom.stages.adapt import baseline_output, load_scene_inputs, match_pairs, read_adapt_result
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.filter import read_filtered
+from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
 from selfgeom.tta.guard import guard_decision
 from selfgeom.tta.loop import predict_all_views
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "GUARD_FILE", "PredictConfig", "run_predict"]
+__all__ = ["CODE_VERSION", "PredictConfig", "run_predict"]
 
 CODE_VERSION = "predict-1"
-GUARD_FILE = "guard.json"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -64,14 +63,6 @@ class PredictConfig(StageConfig):
             raise ConfigError(f"PredictConfig.chunk_size must be >= 2, got {self.chunk_size}")
 
 
-def _write(group: Any, pred: VFMOutput) -> None:
-    for i in range(pred.n_views):
-        write_view(
-            group, i, depth=pred.depth[i].cpu().numpy(), conf=pred.depth_conf[i].cpu().numpy(),
-            K=pred.K[i].double().cpu().numpy(), cam_from_world=pred.cam_from_world[i].double().cpu().numpy(),
-        )  # fmt: skip
-
-
 def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageResult:
     """Write the adapted (or, rejected by the guard, the baseline) predictions of ``scene``."""
     from selfgeom.models.lora import load_lora
@@ -90,8 +81,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         load_lora(adapter.module, layout.lora_dir(scene))
         inputs, _, names = load_scene_inputs(layout, scene, adapter)
         adapted = predict_all_views(adapter, inputs, chunk_size=config.chunk_size)
-        base_pred = read_predictions(layout, scene, "baseline")
-        baseline = baseline_output(base_pred, device)
+        baseline = read_predictions(layout, scene, "baseline").to_output(device)
         hold_ids = {tuple(p) for p in record.holdout_pairs}
         pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
         holdout = [p for p in pairs if (p.i, p.j) in hold_ids]
@@ -109,17 +99,11 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             info = {"checked": True, **decision.to_dict()}
         source = "adapted" if use is adapted else "baseline"
         info.update(source=source, holdout_pairs=[list(p) for p in sorted(hold_ids)], stage_key=key.digest)
-        h, w = inputs.input_hw
-        group = create_view_arrays(
-            layout.predictions(scene, "predict", within=out), PREDICTIONS, len(names), h, w,
-            image_names=names, stage_key=key.digest,
-            extra_attrs={"model": record.model, "input_hw": [h, w], "source": source},
+        write_predictions(
+            layout.predictions(scene, "predict", within=out), use, names, model=record.model, stage_key=key.digest,
+            extra_attrs={"source": source},
         )  # fmt: skip
-        _write(group, use)
-        atomic_write_bytes(
-            layout.stage_file(scene, "predict", GUARD_FILE, within=out),
-            canonical_json(_json_ready(info)).encode("utf-8"),
-        )
+        atomic_write_bytes(layout.guard(scene, within=out), canonical_json(_json_ready(info)).encode("utf-8"))
         logger.info("scene %s: predictions from the %s model (%s)", scene, source, info.get("reason"))
         return {}
 

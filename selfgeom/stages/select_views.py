@@ -4,7 +4,7 @@ Rotations are the baseline's ``cam_from_world[:, :3, :3]``; bins, GRV and ties a
 :mod:`selfgeom.tta.fan`. With ``target="fixed0"`` the target is view 0 and the GRV scores are
 still recorded; ``"dynamic"`` starts from the GRV target (the adapt stage re-runs GRV).
 
-Output: ``<scene>/select_views/selection.json`` (read back with :func:`read_selected_views`):
+Output: ``<scene>/select_views/selection.json`` (:mod:`selfgeom.artifacts.select_views`):
 target, GRV candidates, bin width and count, per view the active bins and the entropy it would
 have as the target, the target's sources per bin, every view's bin and angle (deg) to the target.
 """
@@ -12,7 +12,6 @@ have as the target, the target's sources per bin, every view's bin and angle (de
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 from pathlib import Path
@@ -21,20 +20,19 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from selfgeom.errors import ArtifactError, BadInputError, GeometryError, SchemaError
+from selfgeom.artifacts.predictions import read_predictions
+from selfgeom.artifacts.select_views import SelectedViews, write_selected_views
+from selfgeom.errors import BadInputError, GeometryError
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
-from selfgeom.schemas.artifacts import atomic_write_bytes
-from selfgeom.schemas.config import StageConfig, canonical_json
-from selfgeom.stages.baseline import read_predictions
+from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.fan import FANConfig, TargetMode, grv_select, num_bins
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "SelectViewsConfig", "SelectedViews", "read_selected_views", "run_select_views"]
+__all__ = ["CODE_VERSION", "SelectViewsConfig", "run_select_views", "select_views"]
 
 CODE_VERSION = "select_views-1"
-_SELECTION_VERSION = 1
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -55,31 +53,6 @@ class SelectViewsConfig(StageConfig):
 
     def validate(self) -> None:
         FANConfig(bin_width_deg=self.bin_width_deg, target=self.target)  # same rules
-
-
-@dataclasses.dataclass(frozen=True)
-class SelectedViews:
-    """The stored selection. Per view ``v``: ``active_bins[v]`` / ``entropy[v]`` (nats) with ``v``
-    as the target, ``bins[v]`` (``-1`` for the target) and ``angles_deg[v]`` to the target;
-    ``bin_counts`` sources per bin of the target."""
-
-    scene: str
-    view_names: tuple[str, ...]
-    target: int
-    target_mode: str
-    candidates: tuple[int, ...]
-    grv_target: int
-    bin_width_deg: float
-    num_bins: int
-    active_bins: tuple[int, ...]
-    entropy: tuple[float, ...]
-    bins: tuple[int, ...]
-    angles_deg: tuple[float, ...]
-    bin_counts: tuple[int, ...]
-
-    @property
-    def target_name(self) -> str:
-        return self.view_names[self.target]
 
 
 def select_views(R: torch.Tensor, view_names: tuple[str, ...], config: SelectViewsConfig, scene: str) -> SelectedViews:
@@ -115,8 +88,7 @@ def run_select_views(config: SelectViewsConfig, layout: RunLayout, scene: str) -
         pred = read_predictions(layout, scene, "baseline")
         R = torch.from_numpy(np.ascontiguousarray(pred.cam_from_world[:, :3, :3])).double()
         sel = select_views(R, tuple(pred.image_names), config, scene)
-        record = {"selection_version": _SELECTION_VERSION, "stage_key": key.digest, **dataclasses.asdict(sel)}
-        atomic_write_bytes(layout.selected_views(scene, within=out), canonical_json(record).encode("utf-8"))
+        write_selected_views(layout.selected_views(scene, within=out), sel, stage_key=key.digest)
         logger.info(
             "scene %s: target view %s (%s), %d active bins of %d, entropy %.3f",
             scene, sel.target_name, sel.target_mode, sel.active_bins[sel.target], sel.num_bins,
@@ -125,18 +97,3 @@ def run_select_views(config: SelectViewsConfig, layout: RunLayout, scene: str) -
         return {}
 
     return run_stage(layout, scene, "select_views", key, write)
-
-
-def read_selected_views(layout: RunLayout, scene: str) -> SelectedViews:
-    """The :class:`SelectedViews` the select_views stage stored for ``scene``."""
-    path = layout.selected_views(scene)
-    if not path.is_file():
-        raise ArtifactError(f"{path} does not exist; run the select_views stage of scene {scene!r}")
-    data = json.loads(path.read_text(encoding="utf-8"))
-    if data.pop("selection_version", None) != _SELECTION_VERSION:
-        raise SchemaError(f"{path}: selection_version is not {_SELECTION_VERSION}; re-run select_views")
-    data.pop("stage_key", None)
-    fields = {f.name for f in dataclasses.fields(SelectedViews)}
-    if set(data) != fields:
-        raise SchemaError(f"{path}: keys {sorted(data)} differ from {sorted(fields)}; re-run select_views")
-    return SelectedViews(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})

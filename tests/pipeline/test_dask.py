@@ -12,9 +12,9 @@ import os
 import numpy as np
 import pytest
 
+from selfgeom.artifacts.match import read_matches
 from selfgeom.pipeline.config import RunConfig, dataset_from_path
 from selfgeom.pipeline.scene import run_batch
-from selfgeom.stages.match import read_matches
 
 pytestmark = pytest.mark.usefixtures("prefect_server")
 

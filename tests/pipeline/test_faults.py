@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from selfgeom.artifacts.match import read_matches
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.pipeline.config import RunConfig, dataset_from_path
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import read_run_record, run_batch
 from selfgeom.pipeline.status import work_dir_status
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.match import read_matches
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.errors import BadInputError
 from selfgeom.pipeline.config import RunConfig, dataset_from_path
 from selfgeom.pipeline.scene import BatchReport, run_batch
 from selfgeom.pipeline.status import scene_status
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.filter import read_filtered
 
 pytestmark = pytest.mark.usefixtures("prefect_server")
 

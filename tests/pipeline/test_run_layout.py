@@ -26,12 +26,17 @@ def artifact_methods() -> dict[str, str]:
         "matches": "match",
         "filtered_matches": "filter",
         "pair_summary": "filter",
+        "filter_info": "filter",
         "selected_views": "select_views",
         "lora_dir": "adapt",
         "adapt_history": "adapt",
+        "adapt_result": "adapt",
+        "guard": "predict",
         "export_dir": "export",
         "colmap_reference_dir": "colmap_reference",
+        "colmap_reference_info": "colmap_reference",
         "metrics": "evaluate",
+        "metric_notes": "evaluate",
     }
 
 

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 
+from selfgeom.artifacts.evaluate import read_scene_metrics
 from selfgeom.errors import BadInputError, ConfigError, LockedError, SchemaError
 from selfgeom.pipeline.config import RunConfig, dataset_from_path
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import SceneRun, is_transient, read_run_record, retry_delays, run_batch
 from selfgeom.pipeline.stages import STAGE_ORDER, get_spec, narrow_config, plan_stages
 from selfgeom.pipeline.status import scene_status, work_dir_status
-from selfgeom.stages.evaluate import read_scene_metrics
 
 
 def smoke(work: Path, dataset: Path | None = None, **changes) -> RunConfig:

@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pycolmap
 
+from selfgeom.artifacts.select_views import read_selected_views
 from selfgeom.datasets.gt_depth import read_gt_depth
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.eval.tables import write_metrics
@@ -26,10 +27,9 @@ from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import RUN_RECORD_NAME, StageRecord
 from selfgeom.pipeline.store import make_stage_key, run_stage, upstream_key
 from selfgeom.resources import sample_scene_dir
-from selfgeom.schemas.artifacts import PREDICTIONS, create_view_arrays, write_view
-from selfgeom.stages.adapt import HISTORY_SCHEMA
+from selfgeom.schemas.artifacts import HISTORY_SCHEMA, PREDICTIONS, create_view_arrays, write_view
 from selfgeom.stages.ingest import IngestConfig, ingest
-from selfgeom.stages.select_views import SelectViewsConfig, read_selected_views, run_select_views
+from selfgeom.stages.select_views import SelectViewsConfig, run_select_views
 
 MODEL_HW = (96, 128)
 METRICS = {

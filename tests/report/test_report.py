@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.select_views import read_selected_views
 from selfgeom.errors import ConfigError
 from selfgeom.eval.tables import write_metrics
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import StageRecord
 from selfgeom.report import ReportConfig, build_batch_report, build_scene_report, stage_states
-from selfgeom.stages.ingest import read_manifest
-from selfgeom.stages.select_views import read_selected_views
 from tests.report.fake_run import COLMAP_UNREGISTERED, METRICS, build_bare_scene, build_full_scene, write_run_record
 from tests.report.htmlparse import parse
 

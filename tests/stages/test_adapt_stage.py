@@ -17,11 +17,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from selfgeom.artifacts.adapt import read_adapt_result, read_history
 from selfgeom.models.base import resolve_target_modules
 from selfgeom.models.lora import ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE
 from selfgeom.models.registry import get_adapter
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.stages.adapt import HISTORY_SCHEMA, AdaptConfig, read_adapt_result, read_history, run_adapt
+from selfgeom.schemas.artifacts import HISTORY_SCHEMA
+from selfgeom.stages.adapt import AdaptConfig, run_adapt
 
 from .adapt_worker import prepare_run
 

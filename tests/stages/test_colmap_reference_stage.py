@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from selfgeom.artifacts.colmap_reference import read_colmap_reference
 from selfgeom.datasets.folder import load_folder
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.errors import ArtifactError, BadInputError
@@ -22,12 +23,7 @@ from selfgeom.eval.pose import evaluate_poses
 from selfgeom.eval.reference import ground_truth_from_reconstruction, predictions_from_reconstruction
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.resources import sample_scene_dir
-from selfgeom.stages.colmap_reference import (
-    ColmapReferenceConfig,
-    ReferenceReconstructionError,
-    read_colmap_reference,
-    run_colmap_reference,
-)
+from selfgeom.stages.colmap_reference import ColmapReferenceConfig, ReferenceReconstructionError, run_colmap_reference
 from selfgeom.stages.ingest import IngestConfig, ingest
 
 CONFIG = ColmapReferenceConfig.preset("small-images")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
 from selfgeom.demo import DemoConfig, run_demo_stages
 from selfgeom.eval.tables import read_metrics
@@ -14,7 +15,7 @@ from selfgeom.matching.base import MatcherConfig
 from selfgeom.models.registry import get_adapter
 from selfgeom.models.sg_tiny.adapter import save_weights
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.stages.baseline import BaselineConfig, read_predictions
+from selfgeom.stages.baseline import BaselineConfig
 from selfgeom.stages.evaluate import EvaluateConfig
 
 
@@ -73,8 +74,9 @@ def test_changed_config_recomputes_downstream_only(tmp_path, scene_dir, weights)
 def test_edited_manifest_reingests(tmp_path, scene_dir) -> None:
     import dataclasses
 
+    from selfgeom.artifacts.ingest import read_manifest
     from selfgeom.datasets.registry import load_synthetic
-    from selfgeom.stages.ingest import IngestConfig, ingest, read_manifest
+    from selfgeom.stages.ingest import IngestConfig, ingest
 
     layout = RunLayout(tmp_path / "run")
     manifest = load_synthetic(scene_dir)
@@ -106,7 +108,7 @@ def test_new_model_code_recomputes_the_model_stages(tmp_path, scene_dir, weights
 def test_baseline_chunks_many_views_like_predict(tmp_path, scene_dir, weights) -> None:
     import torch
 
-    from selfgeom.stages.adapt import load_scene_inputs
+    from selfgeom.stages.model_inputs import load_scene_inputs
     from selfgeom.tta.loop import predict_all_views
 
     cfg = _config(tmp_path / "run", scene_dir, weights).replace(stages=("ingest", "baseline"))

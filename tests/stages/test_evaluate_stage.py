@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from selfgeom.artifacts.colmap_reference import read_colmap_reference
+from selfgeom.artifacts.evaluate import read_scene_metrics
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.eval.gt import ground_truth_from_manifest
@@ -17,9 +20,9 @@ from selfgeom.eval.pose import evaluate_poses
 from selfgeom.eval.reference import ReconstructionPoses, predictions_from_reconstruction
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.resources import sample_scene_dir
-from selfgeom.stages.baseline import BaselineConfig, read_predictions, run_baseline
-from selfgeom.stages.colmap_reference import ColmapReferenceConfig, read_colmap_reference, run_colmap_reference
-from selfgeom.stages.evaluate import EvaluateConfig, evaluate, pose_auc_with_unregistered, read_scene_metrics
+from selfgeom.stages.baseline import BaselineConfig, run_baseline
+from selfgeom.stages.colmap_reference import ColmapReferenceConfig, run_colmap_reference
+from selfgeom.stages.evaluate import EvaluateConfig, evaluate, pose_auc_with_unregistered
 from selfgeom.stages.ingest import IngestConfig, ingest
 
 

@@ -13,19 +13,13 @@ from pathlib import Path
 import pycolmap
 import pytest
 
+from selfgeom.artifacts.export import EXPORT_FILES, model_dir, read_export_info, read_exported_model
+from selfgeom.artifacts.filter import read_filtered
 from selfgeom.errors import ArtifactError
+from selfgeom.export.colmap import ColmapExportOptions
 from selfgeom.export.ply import read_ply
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.export.colmap import ColmapExportOptions
-from selfgeom.stages.export import (
-    EXPORT_FILES,
-    ExportConfig,
-    model_dir,
-    read_export_info,
-    read_exported_model,
-    run_export,
-)
-from selfgeom.stages.filter import read_filtered
+from selfgeom.stages.export import ExportConfig, run_export
 
 from .export_worker import EXPORT_CONFIG, prepare_run
 

@@ -11,26 +11,25 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.match import read_matches
+from selfgeom.artifacts.predictions import Predictions, read_predictions
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
 from selfgeom.errors import ArtifactError, SchemaError
 from selfgeom.eval.gt import ground_truth_from_manifest
 from selfgeom.geometry.camera import scale_intrinsics
+from selfgeom.geometry.conventions import original_to_model_px
 from selfgeom.matching.base import MatcherConfig, SceneMatches, TooFewMatchesError
 from selfgeom.matching.quality import label_scene_matches
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.store import read_marker
 from selfgeom.schemas.artifacts import read_table, write_table
-from selfgeom.stages.baseline import BaselineConfig, Predictions, read_predictions, run_baseline
-from selfgeom.stages.filter import (
-    FilterStageConfig,
-    filter_scene,
-    original_to_model_px,
-    read_filtered,
-    run_filter,
-)
-from selfgeom.stages.ingest import IngestConfig, ingest, read_manifest
-from selfgeom.stages.match import match, read_matches
+from selfgeom.stages.baseline import BaselineConfig, run_baseline
+from selfgeom.stages.filter import FilterStageConfig, filter_scene, run_filter
+from selfgeom.stages.ingest import IngestConfig, ingest
+from selfgeom.stages.match import match
 
 MATCHER = MatcherConfig(backend="sift", max_keypoints=512, device="cpu")
 

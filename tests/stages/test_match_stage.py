@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from selfgeom.artifacts.match import read_matches
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
 from selfgeom.matching import weights
@@ -22,7 +23,7 @@ from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import read_run_record, run_scene
 from selfgeom.pipeline.store import read_marker
 from selfgeom.stages.ingest import IngestConfig, ingest
-from selfgeom.stages.match import FEATURE_CACHE_DIR, match, read_matches
+from selfgeom.stages.match import FEATURE_CACHE_DIR, match
 
 PACKAGED = weights.packaged_weights_dir()
 needs_package = pytest.mark.skipif(PACKAGED is None, reason=f"{weights.PACKAGE} is not installed")

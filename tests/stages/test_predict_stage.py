@@ -11,12 +11,14 @@ import pytest
 import torch
 
 import selfgeom.stages.predict as predict_module
+from selfgeom.artifacts.adapt import read_adapt_result
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.models.lora import load_lora
 from selfgeom.models.registry import get_adapter
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.stages.adapt import AdaptConfig, load_scene_inputs, read_adapt_result, run_adapt
-from selfgeom.stages.baseline import read_predictions
-from selfgeom.stages.predict import GUARD_FILE, PredictConfig, run_predict
+from selfgeom.stages.adapt import AdaptConfig, run_adapt
+from selfgeom.stages.model_inputs import load_scene_inputs
+from selfgeom.stages.predict import PredictConfig, run_predict
 from selfgeom.tta.guard import GuardDecision
 from selfgeom.tta.loop import predict_all_views
 
@@ -40,7 +42,7 @@ def _copy(adapted: tuple[Path, str], dst: Path) -> tuple[RunLayout, str]:
 
 
 def _guard(layout: RunLayout, scene: str) -> dict:
-    return json.loads(layout.stage_file(scene, "predict", GUARD_FILE).read_text())
+    return json.loads(layout.guard(scene).read_text())
 
 
 def _expected_adapted(layout: RunLayout, scene: str):

@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 import torch
 
+from selfgeom.artifacts.predictions import read_predictions
+from selfgeom.artifacts.select_views import read_selected_views
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.stages.baseline import BaselineConfig, read_predictions, run_baseline
+from selfgeom.stages.baseline import BaselineConfig, run_baseline
 from selfgeom.stages.ingest import IngestConfig, ingest
-from selfgeom.stages.select_views import SelectViewsConfig, read_selected_views, run_select_views, select_views
+from selfgeom.stages.select_views import SelectViewsConfig, run_select_views, select_views
 from selfgeom.tta.fan import grv_select, so3_bins
 
 

@@ -33,18 +33,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from selfgeom.artifacts.adapt import read_adapt_result, read_history
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.eval.gt import ground_truth_from_manifest
 from selfgeom.eval.scene import PredictedScene, evaluate_scene
 from selfgeom.matching.base import MatcherConfig
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.resources import sample_scene_dir
-from selfgeom.stages.adapt import AdaptConfig, read_adapt_result, read_history, run_adapt
-from selfgeom.stages.baseline import BaselineConfig, read_predictions, run_baseline
+from selfgeom.stages.adapt import AdaptConfig, run_adapt
+from selfgeom.stages.baseline import BaselineConfig, run_baseline
 from selfgeom.stages.filter import FilterStageConfig, run_filter
-from selfgeom.stages.ingest import IngestConfig, ingest, read_manifest
+from selfgeom.stages.ingest import IngestConfig, ingest
 from selfgeom.stages.match import match
-from selfgeom.stages.predict import GUARD_FILE, PredictConfig, run_predict
+from selfgeom.stages.predict import PredictConfig, run_predict
 from selfgeom.stages.select_views import SelectViewsConfig, run_select_views
 
 
@@ -113,7 +116,7 @@ def test_self_geometry_end_to_end_on_sg_tiny(tmp_path, capsys) -> None:
     adapted = read_predictions(layout, scene, "predict")
     adapted_cams, adapted_depth = np.array(adapted.cam_from_world), np.array(adapted.depth)
     run_predict(PredictConfig(), layout, scene)
-    guard = json.loads(layout.stage_file(scene, "predict", GUARD_FILE).read_text())
+    guard = json.loads(layout.guard(scene).read_text())
     with capsys.disabled():
         print(f"\nfixed-batch consistency {first:.3f} -> {last:.3f} px; guard {guard}")
         print(f"GT baseline {base}\nGT adapted  {final}")

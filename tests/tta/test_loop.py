@@ -22,7 +22,7 @@ from selfgeom.models.lora import LoRAConfig, inject_lora
 from selfgeom.models.registry import get_adapter
 from selfgeom.models.sg_tiny.adapter import SGTinyAdapter
 from selfgeom.models.sg_tiny.model import SGTinyConfig
-from selfgeom.stages.adapt import HISTORY_SCHEMA
+from selfgeom.schemas.artifacts import HISTORY_SCHEMA
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import LOOP_COLUMNS, FileCheckpoint, predict_all_views, run_tta
 from selfgeom.tta.objectives import MatchPair, SelfGeometry, TTAScene

@@ -53,7 +53,6 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, safe_open, save_file
 
-from selfgeom.cli.configargs import config_to_args
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.eval.pose import evaluate_poses, mean_over_scenes
 from selfgeom.eval.scene import GroundTruthScene, PredictedScene, evaluate_scene
@@ -82,7 +81,7 @@ from selfgeom.models.sg_tiny.model import (
     apply_camera_correction,
     intrinsics_from_focal,
 )
-from selfgeom.schemas.config import StageConfig
+from selfgeom.schemas.config import StageConfig, config_to_args
 
 logger = logging.getLogger(__name__)
 
