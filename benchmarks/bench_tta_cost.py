@@ -123,12 +123,13 @@ def measure_case(
     from selfgeom.artifacts.filter import read_filtered
     from selfgeom.artifacts.predictions import read_predictions
     from selfgeom.artifacts.select_views import read_selected_views
+    from selfgeom.models.inputs import subset_inputs
     from selfgeom.models.lora import lora_parameters
     from selfgeom.models.registry import get_adapter
     from selfgeom.pipeline.layout import RunLayout
     from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
     from selfgeom.tta.config import TTAConfig
-    from selfgeom.tta.loop import run_tta, subset_inputs
+    from selfgeom.tta.loop import run_tta
     from selfgeom.tta.objectives import TTAScene
 
     threads = C.pin_threads(1)

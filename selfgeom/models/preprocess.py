@@ -5,7 +5,7 @@ Images enter as uint8 RGB ``(H, W, 3)`` numpy arrays or tensors (what
 channel-first, float or 16-bit images) is refused with :class:`BadInputError`: a silent
 conversion would hide a loader bug, and the caller knows best how to drop alpha or expand gray.
 
-Resize (:class:`~selfgeom.models.base.InputRule`): each model's official loader's size
+Resize (:class:`~selfgeom.models.inputs.InputRule`): each model's official loader's size
 arithmetic (:func:`model_input_hw`) and resampling (DA3's two cv2 steps,
 :func:`selfgeom.datasets.sampling.resize_for_model`; one PIL bicubic resize for VGGT, one PIL
 LANCZOS resize for π3). Only resizes: every pipeline stage maps original pixels to model pixels by
@@ -29,7 +29,7 @@ import torch
 
 from selfgeom.datasets.sampling import model_input_size, resize_for_model
 from selfgeom.errors import BadInputError
-from selfgeom.models.base import InputRule, ModelInput
+from selfgeom.models.inputs import InputRule, ModelInput
 
 __all__ = [
     "IMAGENET_MEAN",

@@ -52,6 +52,7 @@ from torch import nn
 
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
+from selfgeom.models.inputs import subset_inputs
 from selfgeom.models.lora import inject_lora, lora_parameters
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.dwa import DynamicWeightAveraging
@@ -80,7 +81,6 @@ __all__ = [
     "predict_all_views",
     "run_tta",
     "set_train_mode",
-    "subset_inputs",
 ]
 
 LOOP_COLUMNS: tuple[str, ...] = (
@@ -207,16 +207,6 @@ class FileCheckpoint:
 
 
 # ---- forward helpers ----------------------------------------------------------------------------
-
-
-def subset_inputs(inputs: ModelInput, views: Sequence[int]) -> ModelInput:
-    """The model input of ``views`` (in that order)."""
-    idx = torch.as_tensor(list(views), dtype=torch.long)
-    return ModelInput(
-        images=inputs.images.index_select(1, idx.to(inputs.images.device)),
-        original_hw=tuple(inputs.original_hw[v] for v in views),
-        input_hw=inputs.input_hw,
-    )
 
 
 def set_train_mode(module: nn.Module) -> None:

@@ -26,12 +26,13 @@ from selfgeom.geometry.conventions import original_to_model_px
 from selfgeom.geometry.epipolar import reproject_pixels
 from selfgeom.geometry.so3 import rotation_6d_to_rotmat
 from selfgeom.models.base import VFMOutput, resolve_target_modules
+from selfgeom.models.inputs import subset_inputs
 from selfgeom.models.lora import LoRAConfig, inject_lora, lora_parameters
 from selfgeom.models.sg_tiny.adapter import SGTinyAdapter, default_weights_path
 from selfgeom.models.sg_tiny.model import SGTiny, SGTinyConfig
 from selfgeom.schemas.artifacts import HISTORY_SCHEMA
 from selfgeom.tta.config import TTAConfig
-from selfgeom.tta.loop import FileCheckpoint, run_tta, subset_inputs
+from selfgeom.tta.loop import FileCheckpoint, run_tta
 from selfgeom.tta.objectives import Batch, MatchPair, Objective, TTAContext, TTAScene
 from selfgeom.tta.peers.config import PEER_TTA_PRESETS, FreeGeometryConfig, TCOConfig
 from selfgeom.tta.peers.free_geometry import (
