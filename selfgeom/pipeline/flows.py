@@ -54,9 +54,8 @@ from selfgeom.pipeline.scene import (
     record_load_failure,
     record_scene_crash,
     retry_delays,
-    torch_threads,
 )
-from selfgeom.pipeline.stages import call_stage, get_spec
+from selfgeom.pipeline.stages import StageSpec, call_stage, get_spec
 from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
@@ -116,39 +115,21 @@ def scene_flow(config: dict[str, Any], scene: str) -> dict[str, Any]:
     except (SelfGeomError, OSError) as exc:
         return record_load_failure(cfg, layout, scene, exc).to_dict()
     sid = manifest.scene_id
-    run = SceneRun(cfg, layout, sid, skip=skip)
     delays = retry_delays(cfg)
     stage = stage_task.with_options(retries=len(delays), retry_delay_seconds=delays or 0)
-    with torch_threads(cfg.torch_threads):
-        for spec in run.plan:
-            by = run.blocked_by(spec)
-            if by:
-                run.block(spec, by)
-                continue
-            run.start(spec)
-            t0 = time.monotonic()
-            try:
-                stage_config = run.config_for(spec)
-            except SelfGeomError as exc:
-                run.fail(spec, exc, 0.0)
-                continue
-            state = stage(
-                spec.name,
-                stage_config,
-                str(layout.root),
-                sid,
-                manifest if spec.takes_manifest else None,
-                return_state=True,
-            )
-            if state.is_completed():
-                result, attempts = state.result()
-                run.finish(spec, result, time.monotonic() - t0, attempts)
-            else:
-                exc = state.result(raise_on_failure=False)
-                if not isinstance(exc, BaseException):
-                    exc = RuntimeError(f"stage task ended in state {state.type.value}: {state.message}")
-                run.fail(spec, exc, time.monotonic() - t0, getattr(exc, "attempts", 1))
-    return run.close().to_dict()
+
+    def call(spec: StageSpec, stage_config: StageConfig) -> tuple[StageResult, int]:
+        state = stage(
+            spec.name, stage_config, str(layout.root), sid, manifest if spec.takes_manifest else None, return_state=True
+        )
+        if state.is_completed():
+            return state.result()
+        exc = state.result(raise_on_failure=False)
+        if isinstance(exc, Exception):
+            raise exc
+        raise RuntimeError(f"stage task ended in state {state.type.value}: {state.message}")
+
+    return SceneRun(cfg, layout, sid, skip=skip).execute(call).to_dict()
 
 
 @task(name="scene", task_run_name="scene-{scene}", cache_policy=NO_CACHE)

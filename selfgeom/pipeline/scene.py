@@ -11,8 +11,8 @@ are never touched. Transient errors (:func:`is_transient`) are retried with the 
 full disk or a read-only work directory becomes a typed error (:mod:`selfgeom.pipeline.faults`)
 and is not retried.
 
-:class:`SceneRun` is that bookkeeping on its own, shared with the Prefect flows
-(:mod:`selfgeom.pipeline.flows`), which only replace the stage call by a Prefect task.
+:class:`SceneRun` is that bookkeeping and the stage loop (:meth:`SceneRun.execute`), shared with
+the Prefect flows (:mod:`selfgeom.pipeline.flows`), which only replace the stage call by a Prefect task.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ __all__ = [
     "BatchReport",
     "SceneRun",
     "SceneRunReport",
+    "StageCall",
     "StageEvent",
     "StageRecord",
     "StageState",
@@ -188,6 +189,8 @@ class StageEvent:
 
 
 Observer = Callable[[StageEvent], None]
+StageCall = Callable[[StageSpec, StageConfig], tuple[StageResult, int]]
+"""Runs one stage under its config: the result and the attempt that gave it, or raises (with ``attempts``)."""
 
 
 def read_run_record(layout: RunLayout, scene: str) -> dict[str, Any] | None:
@@ -325,6 +328,28 @@ class SceneRun:
         self._write()
         return self.report
 
+    def execute(self, call: StageCall) -> SceneRunReport:
+        """Run the plan with ``call`` (under ``config.torch_threads``) and close the run.
+
+        A stage with a failed or blocked upstream is blocked; any error of a stage (its config
+        included) is recorded and the scene goes on. Both engines run scenes through this loop.
+        """
+        with torch_threads(self.config.torch_threads):
+            for spec in self.plan:
+                by = self.blocked_by(spec)
+                if by:
+                    self.block(spec, by)
+                    continue
+                self.start(spec)
+                t0 = time.monotonic()
+                try:
+                    result, attempts = call(spec, self.config_for(spec))
+                except Exception as exc:  # noqa: BLE001 - any stage error is recorded; the scene goes on
+                    self.fail(spec, exc, time.monotonic() - t0, getattr(exc, "attempts", 1))
+                    continue
+                self.finish(spec, result, time.monotonic() - t0, attempts)
+        return self.close()
+
     def _write(self) -> None:
         """Write ``run.json``; a full disk or read-only directory is logged once (the report keeps the records)."""
         stages = {**self._prior, **{k: r.to_dict() for k, r in self.report.stages.items()}}
@@ -420,21 +445,7 @@ def run_scene(
     scene = manifest.scene_id
     run = SceneRun(config, layout, scene, stages=stages, with_upstream=with_upstream, skip=skip, observer=observer)
     delays = retry_delays(config)
-    with torch_threads(config.torch_threads):
-        for spec in run.plan:
-            by = run.blocked_by(spec)
-            if by:
-                run.block(spec, by)
-                continue
-            run.start(spec)
-            t0 = time.monotonic()
-            try:
-                result, attempts = _call_with_retries(spec, run.config_for(spec), layout, scene, manifest, delays)
-            except Exception as exc:  # noqa: BLE001 - any stage error is recorded; the scene goes on
-                run.fail(spec, exc, time.monotonic() - t0, getattr(exc, "attempts", 1))
-                continue
-            run.finish(spec, result, time.monotonic() - t0, attempts)
-    return run.close()
+    return run.execute(lambda spec, cfg: _call_with_retries(spec, cfg, layout, scene, manifest, delays))
 
 
 def record_load_failure(config: RunConfig, layout: RunLayout, name: str, exc: BaseException) -> SceneRunReport:
