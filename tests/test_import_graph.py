@@ -100,7 +100,7 @@ def test_no_stage_imports_another_stage(graph) -> None:
     """A stage reads its upstreams' outputs through :mod:`selfgeom.artifacts`, never through their modules."""
     from selfgeom.pipeline.stages import specs
 
-    stage_modules = {s.run_ref.partition(":")[0] for s in specs()}
+    stage_modules = {s.module for s in specs()}
     assert len(stage_modules) == len(specs())
     _, edges = graph
     found = [f"{e.where}: {e.source} imports {e.target}" for e in edges

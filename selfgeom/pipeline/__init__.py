@@ -3,7 +3,8 @@
 - :mod:`selfgeom.pipeline.layout`: ``RunLayout``, the only source of artifact paths.
 - :mod:`selfgeom.pipeline.store`: content keys and atomic / resumable stage outputs.
 - :mod:`selfgeom.pipeline.lock`: the per-scene lock.
-- :mod:`selfgeom.pipeline.stages`: the stage registry (config type, function, upstream stages).
+- :mod:`selfgeom.pipeline.spec`: ``StageSpec``, the declaration each stage module makes once (``SPEC``).
+- :mod:`selfgeom.pipeline.stages`: the stage registry (the specs in dependency order), planning, calls.
 - :mod:`selfgeom.pipeline.config`: ``RunConfig``, every stage's config plus the engine settings.
 - :mod:`selfgeom.pipeline.scene`: the plain runner (one scene, a batch) and its run records.
 - :mod:`selfgeom.pipeline.status`: per scene, per stage: done / failed (why) / pending.

@@ -55,7 +55,8 @@ from selfgeom.pipeline.scene import (
     record_scene_crash,
     retry_delays,
 )
-from selfgeom.pipeline.stages import StageSpec, call_stage, get_spec
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.stages import call_stage, get_spec
 from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest

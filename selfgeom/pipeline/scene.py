@@ -33,7 +33,8 @@ from selfgeom.errors import LockedError, MissingUpstreamError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
 from selfgeom.pipeline.faults import check_work_dir_writable, typed_storage_error
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.stages import STAGE_ORDER, StageSpec, call_stage, narrow_config, plan_stages
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.stages import STAGE_ORDER, call_stage, narrow_config, plan_stages
 from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig

@@ -1,120 +1,48 @@
-"""The stage registry: every pipeline stage by name, with its config type, function and upstreams.
+"""The stage registry: every pipeline stage's :class:`~selfgeom.pipeline.spec.StageSpec`, in dependency order.
 
-A :class:`StageSpec` says how the runners call a stage: ``ingest`` takes the scene manifest, every
-other stage takes ``(config, layout, scene_id)``. ``upstream`` are the stages whose outputs a
-stage reads (a failed or missing upstream blocks it); ``optional_upstream`` are read when
-present (``evaluate`` scores the adapted, exported and COLMAP predictions only when those stages
-succeeded; its config is narrowed to what is there, see :func:`narrow_config`).
-
-The stage modules are imported when a spec is first resolved, not when this module is imported.
+Each stage declares itself once, in its module (``SPEC``, :mod:`selfgeom.pipeline.spec`); this
+module collects the specs, plans runs from their upstreams and calls the stages.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import gc
-import importlib
-from collections.abc import Callable, Collection, Iterable, Mapping
-from typing import Any
+from collections.abc import Collection, Iterable, Mapping
 
 from selfgeom.errors import ConfigError
 from selfgeom.pipeline.layout import STAGES, RunLayout, StageName, check_stage
 from selfgeom.pipeline.memory import peak_memory
+from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
+from selfgeom.stages import (
+    adapt,
+    baseline,
+    colmap_reference,
+    evaluate,
+    export,
+    ingest,
+    match,
+    predict,
+    select_views,
+)
+from selfgeom.stages import filter as filter_stage
 
-__all__ = ["STAGE_ORDER", "StageSpec", "call_stage", "get_spec", "narrow_config", "plan_stages", "specs"]
+__all__ = ["STAGE_ORDER", "call_stage", "get_spec", "narrow_config", "plan_stages", "specs"]
 
-
-@dataclasses.dataclass(frozen=True)
-class StageSpec:
-    """One stage: ``run`` is ``"module:function"``, ``config_type`` is ``"module:Class"``."""
-
-    name: StageName
-    config_field: str
-    """Field of :class:`~selfgeom.pipeline.config.RunConfig` that holds this stage's config."""
-    run_ref: str
-    config_ref: str
-    upstream: tuple[StageName, ...] = ()
-    optional_upstream: tuple[StageName, ...] = ()
-    source_field: str | None = None
-    """Config field naming one more upstream stage (export's ``source``: ``predict`` or ``baseline``)."""
-    takes_manifest: bool = False
-    long: bool = False
-    """Minutes rather than seconds on a CPU (progress displays say so)."""
-
-    @property
-    def run(self) -> Callable[..., StageResult]:
-        return _resolve(self.run_ref)
-
-    @property
-    def config_type(self) -> type[StageConfig]:
-        return _resolve(self.config_ref)
-
-    def upstream_for(self, config: StageConfig | None) -> tuple[StageName, ...]:
-        """``upstream`` plus the stage the config's ``source_field`` names (``None``: the default config)."""
-        if self.source_field is None:
-            return self.upstream
-        if config is None:
-            config = self.config_type()
-        extra = check_stage(getattr(config, self.source_field))
-        return self.upstream if extra in self.upstream else (*self.upstream, extra)
-
-
-def _resolve(ref: str) -> Any:
-    module, _, attr = ref.partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-_S = "selfgeom.stages."
 _SPECS: tuple[StageSpec, ...] = (
-    StageSpec("ingest", "ingest", _S + "ingest:ingest", _S + "ingest:IngestConfig", takes_manifest=True),
-    StageSpec("baseline", "baseline", _S + "baseline:run_baseline", _S + "baseline:BaselineConfig", ("ingest",)),
-    StageSpec("match", "matcher", _S + "match:match", "selfgeom.matching.base:MatcherConfig", ("ingest",)),
-    StageSpec("filter", "filter", _S + "filter:run_filter", _S + "filter:FilterStageConfig", ("match", "baseline")),
-    StageSpec(
-        "select_views",
-        "select_views",
-        _S + "select_views:run_select_views",
-        _S + "select_views:SelectViewsConfig",
-        ("baseline",),
-    ),
-    StageSpec(
-        "adapt",
-        "adapt",
-        _S + "adapt:run_adapt",
-        _S + "adapt:AdaptConfig",
-        ("ingest", "baseline", "filter", "select_views"),
-        long=True,
-    ),
-    StageSpec(
-        "predict", "predict", _S + "predict:run_predict", _S + "predict:PredictConfig", ("adapt", "baseline", "filter")
-    ),
-    StageSpec(
-        "export",
-        "export",
-        _S + "export:run_export",
-        _S + "export:ExportConfig",
-        ("ingest", "match", "filter"),
-        source_field="source",
-    ),
-    StageSpec(
-        "colmap_reference",
-        "colmap_reference",
-        _S + "colmap_reference:run_colmap_reference",
-        _S + "colmap_reference:ColmapReferenceConfig",
-        ("ingest",),
-        long=True,
-    ),
-    StageSpec(
-        "evaluate",
-        "evaluate",
-        _S + "evaluate:evaluate",
-        _S + "evaluate:EvaluateConfig",
-        ("ingest", "baseline"),
-        optional_upstream=("predict", "export", "colmap_reference"),
-    ),
+    ingest.SPEC,
+    baseline.SPEC,
+    match.SPEC,
+    filter_stage.SPEC,
+    select_views.SPEC,
+    adapt.SPEC,
+    predict.SPEC,
+    export.SPEC,
+    colmap_reference.SPEC,
+    evaluate.SPEC,
 )
 _BY_NAME = {s.name: s for s in _SPECS}
 STAGE_ORDER: tuple[StageName, ...] = tuple(s.name for s in _SPECS)

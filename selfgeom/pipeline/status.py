@@ -124,7 +124,7 @@ def _code_version(stage: StageName, marker: StageMarker) -> str | None:
     recorded = marker.code_version
     if recorded is None:
         return None
-    module = importlib.import_module(get_spec(stage).run_ref.partition(":")[0])
+    module = importlib.import_module(get_spec(stage).module)
     version = str(module.CODE_VERSION)
     if "+" not in recorded:
         return version

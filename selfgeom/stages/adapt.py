@@ -37,7 +37,8 @@ from selfgeom.models.runtime import (
 )
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.lock import SceneLock, scene_lock
-from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable
 from selfgeom.schemas.config import StageConfig
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
 from selfgeom.tta.config import TTAConfig
@@ -53,7 +54,7 @@ def _losses(row: Mapping[str, Any]) -> str:
     return " ".join(f"{k}={v:.3g}" for k, v in terms) or str(row.get("skipped") or "")
 
 
-__all__ = ["CODE_VERSION", "AdaptConfig", "run_adapt"]
+__all__ = ["CODE_VERSION", "SPEC", "AdaptConfig", "run_adapt"]
 
 CODE_VERSION = "adapt-3"
 
@@ -98,7 +99,7 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
     weights = weights_path(config.model, config.weights)
     key = make_stage_key(
         "adapt", f"{CODE_VERSION}+{model_code_version(config.model)}", keyed_config(config, config.model),
-        upstream_keys=[upstream_key(layout, scene, s) for s in ("ingest", "baseline", "filter", "select_views")],
+        upstream_keys=SPEC.upstream_keys(layout, scene),
         raw_inputs=[] if weights is None else [weights],
     )  # fmt: skip
     work = open_resumable(layout, scene, "adapt", key, lock=lock)
@@ -142,3 +143,6 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
         result.stop_reason,
     )  # fmt: skip
     return work.finalize({k: float(v) for k, v in result.timings.items()})
+
+
+SPEC = StageSpec("adapt", "adapt", run_adapt, AdaptConfig, ("ingest", "baseline", "filter", "select_views"), long=True)

@@ -25,12 +25,13 @@ from selfgeom.models.base import VFMOutput
 from selfgeom.models.registry import get_adapter, model_code_version, weights_path
 from selfgeom.models.runtime import Precision, keyed_config, parse_model_options
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "BaselineConfig", "run_baseline"]
+__all__ = ["CODE_VERSION", "SPEC", "BaselineConfig", "run_baseline"]
 
 CODE_VERSION = "baseline-1"
 
@@ -69,7 +70,7 @@ def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> Stage
     weights = weights_path(config.model, config.weights)
     key = make_stage_key(
         "baseline", f"{CODE_VERSION}+{model_code_version(config.model)}", keyed_config(config, config.model),
-        upstream_keys=[upstream_key(layout, scene, "ingest")],
+        upstream_keys=SPEC.upstream_keys(layout, scene),
         raw_inputs=[] if weights is None else [weights],
     )
 
@@ -89,3 +90,6 @@ def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> Stage
         return {}
 
     return run_stage(layout, scene, "baseline", key, write)
+
+
+SPEC = StageSpec("baseline", "baseline", run_baseline, BaselineConfig, ("ingest",))

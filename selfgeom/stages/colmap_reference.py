@@ -34,7 +34,8 @@ from selfgeom.artifacts.ingest import read_manifest
 from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.export.colmap import quiet_colmap
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig
 
@@ -181,9 +182,7 @@ def _reconstruct(
 def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene: str) -> StageResult:
     """Reconstruct the ingested ``scene`` with COLMAP and store the largest model."""
     manifest = read_manifest(layout, scene)
-    key = make_stage_key(
-        "colmap_reference", CODE_VERSION, config, upstream_keys=[upstream_key(layout, scene, "ingest")]
-    )
+    key = make_stage_key("colmap_reference", CODE_VERSION, config, upstream_keys=SPEC.upstream_keys(layout, scene))
 
     def write(out: Path) -> dict[str, float]:
         paths = [manifest.resolve(v.image_path) for v in manifest.views]
@@ -241,3 +240,8 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
         return timings
 
     return run_stage(layout, scene, "colmap_reference", key, write)
+
+
+SPEC = StageSpec(
+    "colmap_reference", "colmap_reference", run_colmap_reference, ColmapReferenceConfig, ("ingest",), long=True
+)

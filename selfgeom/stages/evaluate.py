@@ -58,7 +58,8 @@ from selfgeom.eval.tables import MetricRow, metric_rows
 from selfgeom.geometry.camera import camera_centers
 from selfgeom.geometry.sim3 import align_poses_umeyama
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
 
@@ -286,7 +287,7 @@ def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResu
     upstream = ["ingest", *sources, *(["colmap_reference"] if reference == "colmap" else [])]
     key = make_stage_key(
         "evaluate", CODE_VERSION, {"evaluate": config.to_dict(), "reference": reference},
-        upstream_keys=[upstream_key(layout, scene, s) for s in dict.fromkeys(upstream)],  # type: ignore[arg-type]
+        upstream_keys=SPEC.upstream_keys(layout, scene, stages=dict.fromkeys(upstream)),
     )  # fmt: skip
 
     def write(out: Path) -> dict[str, float]:
@@ -307,3 +308,13 @@ def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResu
         return {}
 
     return run_stage(layout, scene, "evaluate", key, write)
+
+
+SPEC = StageSpec(
+    "evaluate",
+    "evaluate",
+    evaluate,
+    EvaluateConfig,
+    ("ingest", "baseline"),
+    optional_upstream=("predict", "export", "colmap_reference"),
+)

@@ -48,13 +48,14 @@ from selfgeom.export.colmap import ColmapExportOptions, build_model, intrinsics_
 from selfgeom.export.ply import fused_point_cloud, write_ply
 from selfgeom.export.tracks import PairKeypointMatches, build_tracks
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key, write_stage_warnings
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, write_stage_warnings
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "ExportConfig", "run_export"]
+__all__ = ["CODE_VERSION", "SPEC", "ExportConfig", "run_export"]
 
 CODE_VERSION = "export-3"
 
@@ -100,7 +101,7 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
     """Export the ``config.source`` predictions of ``scene`` (see the module docstring)."""
     key = make_stage_key(
         "export", CODE_VERSION, config,
-        upstream_keys=[upstream_key(layout, scene, s) for s in ("ingest", "match", "filter", config.source)],
+        upstream_keys=SPEC.upstream_keys(layout, scene, config),
     )  # fmt: skip
 
     def write(out: Path) -> dict[str, float]:
@@ -163,3 +164,6 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
         return {"model_s": t_model - t0, "ply_copy_s": time.monotonic() - t_model}
 
     return run_stage(layout, scene, "export", key, write)
+
+
+SPEC = StageSpec("export", "export", run_export, ExportConfig, ("ingest", "match", "filter"), source_field="source")

@@ -48,12 +48,13 @@ from selfgeom.geometry.epipolar import fundamental_from_poses
 from selfgeom.matching.base import SceneMatches, TooFewMatchesError
 from selfgeom.matching.filtering import FilterConfig, ec_residuals, filter_matches, mvc_residuals, sample_depth
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "FilterStageConfig", "filter_scene", "run_filter"]
+__all__ = ["CODE_VERSION", "SPEC", "FilterStageConfig", "filter_scene", "run_filter"]
 
 CODE_VERSION = "filter-1"
 
@@ -176,7 +177,7 @@ def run_filter(config: FilterStageConfig, layout: RunLayout, scene: str) -> Stag
     """
     key = make_stage_key(
         "filter", CODE_VERSION, config,
-        upstream_keys=[upstream_key(layout, scene, "match"), upstream_key(layout, scene, "baseline")],
+        upstream_keys=SPEC.upstream_keys(layout, scene),
     )  # fmt: skip
 
     def write(out: Path) -> dict[str, float]:
@@ -209,3 +210,6 @@ def run_filter(config: FilterStageConfig, layout: RunLayout, scene: str) -> Stag
         return {}
 
     return run_stage(layout, scene, "filter", key, write)
+
+
+SPEC = StageSpec("filter", "filter", run_filter, FilterStageConfig, ("match", "baseline"))

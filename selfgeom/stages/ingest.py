@@ -16,13 +16,14 @@ from typing import Literal
 from selfgeom.datasets.images import image_size, validate_image
 from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.pipeline.layout import RunLayout
+from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "IngestConfig", "ingest"]
+__all__ = ["CODE_VERSION", "SPEC", "IngestConfig", "ingest"]
 
 CODE_VERSION = "ingest-1"
 
@@ -83,3 +84,6 @@ def ingest(config: IngestConfig, layout: RunLayout, manifest: SceneManifest) -> 
         return {}
 
     return run_stage(layout, sid, "ingest", key, write)
+
+
+SPEC = StageSpec("ingest", "ingest", ingest, IngestConfig, takes_manifest=True)

@@ -32,11 +32,12 @@ from selfgeom.matching.base import MatcherConfig, resolve_device
 from selfgeom.matching.cache import FeatureCache
 from selfgeom.matching.storage import STATUS_FILE, write_scene_matches
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "FEATURE_CACHE_DIR", "match"]
+__all__ = ["CODE_VERSION", "FEATURE_CACHE_DIR", "SPEC", "match"]
 
 CODE_VERSION = "match-2"
 FEATURE_CACHE_DIR = "features"
@@ -63,7 +64,7 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
         "match",
         CODE_VERSION,
         {"matcher": keyed, "weights": weight_ids},
-        upstream_keys=[upstream_key(layout, scene, "ingest")],
+        upstream_keys=SPEC.upstream_keys(layout, scene),
     )
 
     cache_use: dict[str, int] = {}
@@ -91,6 +92,9 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
 
     result = run_stage(layout, scene, "match", key, write)
     return dataclasses.replace(result, details={"selection": _stored_selection(result.path), **cache_use})
+
+
+SPEC = StageSpec("match", "matcher", match, MatcherConfig, ("ingest",))
 
 
 def _report_pairs(matcher: Any, scene: str, batch_size: int) -> None:

@@ -27,7 +27,8 @@ from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
 from selfgeom.models.runtime import Precision, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig, canonical_json
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
@@ -36,7 +37,7 @@ from selfgeom.tta.loop import predict_all_views
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "PredictConfig", "run_predict"]
+__all__ = ["CODE_VERSION", "SPEC", "PredictConfig", "run_predict"]
 
 CODE_VERSION = "predict-1"
 
@@ -68,7 +69,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     from selfgeom.models.lora import load_lora
     from selfgeom.models.registry import get_adapter
 
-    upstream = [upstream_key(layout, scene, s) for s in ("adapt", "baseline", "filter")]
+    upstream = SPEC.upstream_keys(layout, scene)
     record = read_adapt_result(layout, scene)
     key = make_stage_key("predict", CODE_VERSION, keyed_config(config, record.model), upstream_keys=upstream)
 
@@ -108,6 +109,9 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         return {}
 
     return run_stage(layout, scene, "predict", key, write)
+
+
+SPEC = StageSpec("predict", "predict", run_predict, PredictConfig, ("adapt", "baseline", "filter"))
 
 
 def _json_ready(info: dict[str, Any]) -> dict[str, Any]:

@@ -24,13 +24,14 @@ from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.artifacts.select_views import SelectedViews, write_selected_views
 from selfgeom.errors import BadInputError, GeometryError
 from selfgeom.pipeline.layout import RunLayout
-from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, upstream_key
+from selfgeom.pipeline.spec import StageSpec
+from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.fan import FANConfig, TargetMode, grv_select, num_bins
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CODE_VERSION", "SelectViewsConfig", "run_select_views", "select_views"]
+__all__ = ["CODE_VERSION", "SPEC", "SelectViewsConfig", "run_select_views", "select_views"]
 
 CODE_VERSION = "select_views-1"
 
@@ -82,7 +83,7 @@ def select_views(R: torch.Tensor, view_names: tuple[str, ...], config: SelectVie
 
 def run_select_views(config: SelectViewsConfig, layout: RunLayout, scene: str) -> StageResult:
     """Select the target view of ``scene`` from its baseline rotations and store the selection."""
-    key = make_stage_key("select_views", CODE_VERSION, config, upstream_keys=[upstream_key(layout, scene, "baseline")])
+    key = make_stage_key("select_views", CODE_VERSION, config, upstream_keys=SPEC.upstream_keys(layout, scene))
 
     def write(out: Path) -> dict[str, float]:
         pred = read_predictions(layout, scene, "baseline")
@@ -97,3 +98,6 @@ def run_select_views(config: SelectViewsConfig, layout: RunLayout, scene: str) -
         return {}
 
     return run_stage(layout, scene, "select_views", key, write)
+
+
+SPEC = StageSpec("select_views", "select_views", run_select_views, SelectViewsConfig, ("baseline",))
