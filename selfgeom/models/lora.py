@@ -41,6 +41,7 @@ __all__ = [
     "load_lora",
     "lora_parameters",
     "save_lora",
+    "set_train_mode",
 ]
 
 logger = logging.getLogger(__name__)
@@ -102,6 +103,16 @@ def _peft_config(cfg: LoRAConfig, pattern: str) -> Any:
 def lora_parameters(module: nn.Module) -> list[nn.Parameter]:
     """The LoRA parameters of ``module`` (what the optimiser gets), in module order."""
     return [p for n, p in module.named_parameters() if ".lora_A." in n or ".lora_B." in n]
+
+
+def set_train_mode(module: nn.Module) -> None:
+    """Train mode for the LoRA dropout only: base dropout / batch-norm stay deterministic."""
+    module.train()
+    for name, m in module.named_modules():
+        if "lora_" in name:
+            continue
+        if isinstance(m, (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.modules.batchnorm._BatchNorm)):
+            m.eval()
 
 
 def _lora_layer_names(module: nn.Module) -> list[str]:

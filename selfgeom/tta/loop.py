@@ -53,7 +53,7 @@ from torch import nn
 from selfgeom.errors import ArtifactError, BadInputError, ConfigError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
 from selfgeom.models.inputs import subset_inputs
-from selfgeom.models.lora import inject_lora, lora_parameters
+from selfgeom.models.lora import inject_lora, lora_parameters, set_train_mode
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.dwa import DynamicWeightAveraging
 from selfgeom.tta.fan import AngularNeighborSampler, resolve_target
@@ -66,8 +66,8 @@ from selfgeom.tta.objectives import (
     Objective,
     TTAContext,
     TTAScene,
-    make_objective,
 )
+from selfgeom.tta.registry import make_objective
 from selfgeom.tta.schedule import learning_rate
 
 logger = logging.getLogger(__name__)
@@ -80,7 +80,6 @@ __all__ = [
     "TTAScene",
     "predict_all_views",
     "run_tta",
-    "set_train_mode",
 ]
 
 LOOP_COLUMNS: tuple[str, ...] = (
@@ -207,16 +206,6 @@ class FileCheckpoint:
 
 
 # ---- forward helpers ----------------------------------------------------------------------------
-
-
-def set_train_mode(module: nn.Module) -> None:
-    """Train mode for the LoRA dropout only: base dropout / batch-norm stay deterministic."""
-    module.train()
-    for name, m in module.named_modules():
-        if "lora_" in name:
-            continue
-        if isinstance(m, (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.modules.batchnorm._BatchNorm)):
-            m.eval()
 
 
 def _scaled(out: VFMOutput, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -392,7 +381,7 @@ def run_tta(
         config: the TTA settings.
         baseline: the frozen model's all-view prediction (detached).
         checkpoint: resumable state store (saved every ``config.checkpoint_every`` iterations).
-        objective: default :func:`selfgeom.tta.objectives.make_objective` of ``config``.
+        objective: default :func:`selfgeom.tta.registry.make_objective` of ``config``.
         on_iteration: called after each iteration with (iterations done, total, its history row).
 
     Returns:

@@ -11,7 +11,8 @@ metric, history rows and checkpoints. An objective decides, per iteration:
    DWA weights at hand; e.g. the weighted sum of terms it never treats apart);
 3. :meth:`Objective.combine`: the update direction ``(P,)`` from those flattened gradients.
 
-Another objective (Free-Geometry, TCO) implements the same methods; state it needs beyond the
+Another objective (Free-Geometry, TCO, :mod:`selfgeom.tta.peers`) implements the same methods
+(:mod:`selfgeom.tta.registry` names them all); state it needs beyond the
 context (a frozen teacher, its tokens) is built in :meth:`Objective.setup`, which runs once after
 LoRA injection and before the first iteration.
 
@@ -67,7 +68,6 @@ __all__ = [
     "SelfGeometry",
     "TTAContext",
     "TTAScene",
-    "make_objective",
 ]
 
 SELF_GEOMETRY_LOSSES: tuple[str, ...] = ("mvc", "ec", "pc", "eds", "bdc")
@@ -479,16 +479,3 @@ class SelfGeometry:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         return None
-
-
-def make_objective(config: TTAConfig) -> Objective:
-    """The objective named by ``config.objective``."""
-    if config.objective == "free-geometry":
-        from selfgeom.tta.peers.free_geometry import FreeGeometry
-
-        return FreeGeometry(config, config.free_geometry)
-    if config.objective == "tco":
-        from selfgeom.tta.peers.tco import TCO
-
-        return TCO(config, config.tco)
-    return SelfGeometry(config)

@@ -53,8 +53,8 @@ import torch.nn.functional as F
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.models.base import ModelInput, VFMAdapter, VFMOutput
 from selfgeom.models.inputs import subset_inputs
+from selfgeom.models.lora import set_train_mode
 from selfgeom.tta.config import TTAConfig
-from selfgeom.tta.loop import set_train_mode
 from selfgeom.tta.objectives import Batch, LossTerms, TTAContext
 from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, WeightedSumObjective, frozen_model, peer_row
 from selfgeom.tta.peers.config import FreeGeometryConfig
