@@ -1,5 +1,6 @@
 """The package's import graph, read from the source with :mod:`ast` (imports inside functions and
-``TYPE_CHECKING`` blocks count): layers depend one way and no modules import each other in a cycle.
+``TYPE_CHECKING`` blocks count): layers depend one way and no modules import each other in a cycle
+(:func:`test_no_import_cycles`).
 
 An edge ``a -> b`` means module ``a`` names module ``b`` in an import statement (``from p import x``
 names ``p.x`` when that is a module, else ``p``). Importing ``p.x`` also runs ``p/__init__.py``;
@@ -106,6 +107,56 @@ def test_no_stage_imports_another_stage(graph) -> None:
     found = [f"{e.where}: {e.source} imports {e.target}" for e in edges
              if e.source in stage_modules and e.target in stage_modules]  # fmt: skip
     assert found == []
+
+
+def _cycles(edges: list[Edge]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    succ: dict[str, list[str]] = {}
+    for e in edges:
+        succ.setdefault(e.source, []).append(e.target)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in succ.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while not component or component[-1] != v:
+                component.append(stack.pop())
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(succ):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_cycles(graph) -> None:
+    """No modules import each other, directly or through others (function-level and
+    ``TYPE_CHECKING`` imports included)."""
+    _, edges = graph
+    cycles = _cycles(edges)
+    where = [f"{e.where}: {e.source} -> {e.target}" for c in cycles for e in edges if {e.source, e.target} <= set(c)]
+    assert cycles == [], where
+
+
+def test_the_cycle_finder_finds_cycles() -> None:
+    def e(a: str, b: str) -> Edge:
+        return Edge(a, b, "-")
+
+    assert _cycles([e("a", "b"), e("b", "c")]) == []
+    found = _cycles([e("a", "b"), e("b", "c"), e("c", "a"), e("c", "d"), e("d", "d2"), e("d2", "d")])
+    assert sorted(found) == [["a", "b", "c"], ["d", "d2"]]
 
 
 def test_the_graph_sees_the_imports_it_must(graph) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from selfgeom.errors import BadInputError, ConfigError
+from selfgeom.matching.features import ViewFeatures
 from selfgeom.matching.pairs import PairSelectionConfig
 from selfgeom.schemas.config import StageConfig
 from selfgeom.schemas.manifest import SceneManifest
@@ -194,30 +195,6 @@ class MatcherConfig(StageConfig):
         if self.max_image_side_px is not None:
             scale = min(scale, self.max_image_side_px / long_side)
         return scale
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class ViewFeatures:
-    """Features of one view.
-
-    ``keypoints_px`` ``(K, 2)`` float32 (x, y) in original-image pixels, ``scores`` ``(K,)`` float32
-    detector responses, ``descriptors`` ``(K, D)`` float32 on the matcher's device; SIFT also gives
-    ``scales_px`` (detection sigma, original pixels) and ``oris_rad`` (image frame). ``net`` holds
-    backend inputs at the extraction resolution (LightGlue: keypoints, image size, SIFT scale and
-    orientation); it is empty for the SIFT backend.
-    """
-
-    keypoints_px: np.ndarray
-    scores: np.ndarray
-    descriptors: torch.Tensor
-    image_hw: tuple[int, int]
-    net: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
-    scales_px: np.ndarray | None = None
-    oris_rad: np.ndarray | None = None
-
-    @property
-    def num_keypoints(self) -> int:
-        return int(self.keypoints_px.shape[0])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

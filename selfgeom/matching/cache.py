@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from selfgeom.matching.base import ViewFeatures
+from selfgeom.matching.features import ViewFeatures
 from selfgeom.schemas.config import canonical_json
 
 logger = logging.getLogger(__name__)

@@ -223,7 +223,7 @@ def load_extractor(arch: str, path: Path | None, **kwargs: object) -> nn.Module:
     import kornia.feature as KF
 
     if arch == "superpoint":
-        from selfgeom.matching.lightglue import SuperPoint
+        from selfgeom.matching.superpoint import SuperPoint
 
         model: nn.Module = SuperPoint(**kwargs)  # type: ignore[arg-type]
     elif arch == "disk":
