@@ -109,8 +109,8 @@ class MatcherConfig(StageConfig):
     """Resize factor of the images before extraction; keypoints are returned in original pixels."""
     contrast_threshold: float = 0.02
     """OpenCV SIFT ``contrastThreshold`` (SIFT features). OpenCV divides it by the 3 layers per
-    octave, so 0.02 is COLMAP's default peak threshold 0.0067; OpenCV's own default 0.04 found
-    30 % fewer keypoints and 0.804 instead of 0.840 precision at 2 px on synthetic indoor views."""
+    octave, so 0.02 is COLMAP's default peak threshold 0.0067 (OpenCV's own default 0.04 finds
+    fewer keypoints in small synthetic views)."""
     ratio: float = 0.8
     """Lowe ratio test threshold on ``d1 / d2`` (``sift`` backend)."""
     mutual: bool = True

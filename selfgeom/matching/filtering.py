@@ -24,13 +24,11 @@ one scene-wide threshold, or a flat list with a ``group`` id per match for per-p
 - ``fixed_px``: ``t = fixed_px``.
 
 Use one scene-wide threshold (a flat list without ``group``) unless an ablation says otherwise.
-The defaults (``mad`` with k = 4 for both filters, floors 1 px EC / 2 px MVC) come from
-``benchmarks/bench_filtering.py`` (6 held-out synthetic scenes, 20.7k SIFT matches, raw precision
-0.845 at 2 px): k = 4 maximises the mean EC+MVC F1 over two camera-noise levels (0.987 at
-0.5 deg / 1 % / 2 % depth, 0.976 at 1 deg / 3 % / 5 %; exact cameras 0.996). With the weak sg-tiny
-baseline the thresholds grow to its error scale and filtering neither helps nor hurts (F1 0.916).
-Per-pair MAD thresholds break on pairs that are mostly outliers (beyond MAD's 50 % breakdown point),
-and fixed pixel thresholds lose most correct matches once the cameras are off.
+The defaults (``mad`` with k = 4 for both filters, floors 1 px EC / 2 px MVC) are the ones
+``benchmarks/bench_filtering.py`` picks: the k maximising the mean EC+MVC F1 on held-out synthetic
+scenes over two camera-noise levels (its results: ``benchmarks/RESULTS.md``). Per-pair MAD thresholds
+break on pairs that are mostly outliers (beyond MAD's 50 % breakdown point), and fixed pixel
+thresholds lose most correct matches once the cameras are off.
 
 Adaptive thresholds are clamped to ``[min_px, max_px]`` (``min_px`` stops a near-perfect set from
 cutting its own noise; ``max_px`` bounds a set dominated by outliers). A match is kept when
@@ -116,11 +114,7 @@ class FilterConfig(StageConfig):
     """Apply the EC (Sampson) filter."""
     use_mvc: bool = True
     """Apply the MVC (reprojection) filter, after EC."""
-    # MAD multiple k = 4 for both filters: benchmarks/bench_filtering.py (6 held-out synthetic
-    # scenes, SIFT on all pairs, 20.7k matches, raw precision 0.845) picks the k maximising the
-    # mean EC+MVC F1 under GT cameras/depth with 0.5 deg/1 %/2 % and 1 deg/3 %/5 % noise:
-    # k = 1, 2, 3, 4, 5, 6, 8 gives 0.830, 0.957, 0.979, 0.982, 0.981, 0.980, 0.976 (k = 4: precision /
-    # recall 0.977 / 0.997 and 0.965 / 0.988; exact GT 0.996-0.997 / 0.994 for every k: the px floors decide).
+    # MAD multiple k = 4 for both filters: benchmarks/bench_filtering.py's choice (see the module docstring).
     ec: ThresholdRule = dataclasses.field(default_factory=ThresholdRule)
     """Threshold on ``sqrt(Sampson)``, px."""
     mvc: ThresholdRule = dataclasses.field(default_factory=lambda: ThresholdRule(min_px=2.0))

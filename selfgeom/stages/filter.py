@@ -9,15 +9,9 @@ survivors). Pixels are moved to the model input with the centre-origin rule
 resize without cropping, :mod:`selfgeom.models.preprocess`), so residuals are in model-input px.
 
 Thresholds: ``threshold_scope="pair"`` (default) computes each filter's MAD threshold per pair
-(``group`` = pair); ``"scene"`` uses one threshold over the scene's matches. The sg-tiny baseline's
-residuals differ a lot between pairs (median MVC residual of tens of px), so one scene-wide
-threshold follows the worst pairs. Measured on 4 synthetic scenes (``demo`` preset, 6 views
-192x144, seeds 200000-200002 and 3, shipped sg-tiny, SIFT 512 keypoints, GT labels at 2 px;
-precision / recall of the kept matches, raw precision first): per pair 0.889 -> 0.929 / 0.993,
-0.928 -> 0.951 / 0.973, 0.825 -> 0.865 / 1.000, 0.957 -> 0.967 / 0.960; scene-wide 0.906 / 1.000,
-0.946 / 0.872, 0.850 / 0.917, 0.962 / 0.896: per pair is better in precision on all four and in
-recall on three. (``matching.filtering`` recommends scene-wide thresholds from a benchmark with
-near-GT cameras, 0.5-1 deg noise, not a weak model's predictions.)
+(``group`` = pair); ``"scene"`` uses one threshold over the scene's matches. A weak baseline's
+residuals (sg-tiny's) differ a lot between pairs, and one scene-wide threshold follows the worst
+pairs; ``matching.filtering``'s scene-wide recommendation assumes near-GT cameras.
 A pair with fewer than ``min_matches`` kept matches is marked unusable (its matches are not
 kept); fewer than ``min_pairs`` usable pairs fails the stage with
 :class:`~selfgeom.matching.base.TooFewMatchesError`.

@@ -150,12 +150,10 @@ def per_loss_gradients(
     one ``autograd.grad`` per loss (for the fallback to be possible the batched attempt always
     retains the graph; it is freed when the caller drops the losses). The failure is remembered
     for the parameter set (keyed by its first tensor, held weakly): later calls with the same
-    parameters, i.e. the rest of the TTA run, go straight to the per-loss backward. ``batched=False`` runs one ``autograd.grad`` per loss. ``None``
-    picks sequential on CPU and batched on other devices: on CPU the vmapped backward costs more
-    than the sequential ones (sg-tiny + LoRA r=64, 6 views at 128 x 96, one thread, CPU time per
-    step: forward + 3 gradients 541 ms batched vs 431 ms sequential, forward + one backward of
-    the sum 273 ms). On a GPU one batched pass may fill the device better; that default is
-    not measured yet (no GPU was available).
+    parameters, i.e. the rest of the TTA run, go straight to the per-loss backward.
+    ``batched=False`` runs one ``autograd.grad`` per loss. ``None`` picks sequential on CPU, where
+    the vmapped backward costs more than the sequential ones, and batched on other devices, where
+    one batched pass may fill the device better.
     ``retain_graph`` keeps the graph after the last backward (e.g. for a further backward).
 
     Args:
