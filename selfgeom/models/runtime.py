@@ -18,6 +18,7 @@ on the command line does not matter.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import logging
@@ -27,9 +28,11 @@ from typing import Any, Literal
 import torch
 
 from selfgeom.errors import ConfigError
+from selfgeom.schemas.config import StageConfig
 
 __all__ = [
     "OFFICIAL_AUTOCAST_MODELS",
+    "ModelRunConfig",
     "Precision",
     "autocast_dtype",
     "canonical_model_options",
@@ -112,6 +115,28 @@ def canonical_model_options(options: Sequence[str]) -> list[str]:
     """The options parsed, sorted by key and re-rendered (``key=<JSON value>``): the form in stage keys."""
     parsed = parse_model_options(options)
     return [f"{k}={json.dumps(parsed[k])}" for k in sorted(parsed)]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ModelRunConfig(StageConfig):
+    """The model a stage runs, its weights, device, precision and options (baseline and adapt)."""
+
+    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
+    weights: str | None = dataclasses.field(
+        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
+    )
+    device: str = dataclasses.field(
+        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
+    )
+    precision: Precision = dataclasses.field(
+        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
+    )
+    model_options: tuple[str, ...] = dataclasses.field(
+        default=(), metadata={"help": "adapter options KEY=VALUE, e.g. long_side=252 (adapt: the baseline's)"}
+    )
+
+    def validate(self) -> None:
+        parse_model_options(self.model_options)
 
 
 def check_adapter_options(model: str, factory: Callable[..., Any], options: Mapping[str, Any]) -> None:

@@ -29,7 +29,7 @@ from selfgeom.artifacts.predictions import read_predictions
 from selfgeom.artifacts.select_views import read_selected_views
 from selfgeom.models.registry import model_code_version, weights_path
 from selfgeom.models.runtime import (
-    Precision,
+    ModelRunConfig,
     canonical_model_options,
     keyed_config,
     parse_model_options,
@@ -39,7 +39,6 @@ from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.lock import SceneLock, scene_lock
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, open_resumable
-from selfgeom.schemas.config import StageConfig
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import FileCheckpoint, TTAResult, run_tta
@@ -60,7 +59,7 @@ CODE_VERSION = "adapt-3"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class AdaptConfig(StageConfig):
+class AdaptConfig(ModelRunConfig):
     """The model to adapt and the TTA settings (presets: those of :class:`TTAConfig`)."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
@@ -68,23 +67,7 @@ class AdaptConfig(StageConfig):
         for name, over in TTAConfig.PRESETS.items()  # type: ignore[arg-type]
     }
 
-    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
-    weights: str | None = dataclasses.field(
-        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
-    )
-    device: str = dataclasses.field(
-        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
-    )
-    precision: Precision = dataclasses.field(
-        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
-    )
-    model_options: tuple[str, ...] = dataclasses.field(
-        default=(), metadata={"help": "adapter options KEY=VALUE, e.g. long_side=252 (the baseline's)"}
-    )
     tta: TTAConfig = dataclasses.field(default_factory=TTAConfig)
-
-    def validate(self) -> None:
-        parse_model_options(self.model_options)
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -23,11 +23,10 @@ from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
 from selfgeom.models.registry import get_adapter, model_code_version, weights_path
-from selfgeom.models.runtime import Precision, keyed_config, parse_model_options
+from selfgeom.models.runtime import ModelRunConfig, keyed_config, parse_model_options
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
-from selfgeom.schemas.config import StageConfig
 
 logger = logging.getLogger(__name__)
 
@@ -37,20 +36,7 @@ CODE_VERSION = "baseline-1"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class BaselineConfig(StageConfig):
-    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
-    weights: str | None = dataclasses.field(
-        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
-    )
-    device: str = dataclasses.field(
-        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
-    )
-    precision: Precision = dataclasses.field(
-        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
-    )
-    model_options: tuple[str, ...] = dataclasses.field(
-        default=(), metadata={"help": "adapter options KEY=VALUE, e.g. long_side=252"}
-    )
+class BaselineConfig(ModelRunConfig):
     chunk_size: int = dataclasses.field(
         default=64, metadata={"help": "views per forward (each chunk includes view 0); more views are chunked"}
     )
@@ -59,7 +45,7 @@ class BaselineConfig(StageConfig):
     def validate(self) -> None:
         if self.chunk_size < 2:
             raise ConfigError(f"BaselineConfig.chunk_size must be >= 2, got {self.chunk_size}")
-        parse_model_options(self.model_options)
+        super().validate()
 
 
 def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> StageResult:
