@@ -83,17 +83,6 @@ REFERENCE_MIN_REGISTERED = 0.8
 """The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the views."""
 PAPER_HP = {"lora": {"r": 64, "alpha": 64.0}, "optim": {"lr": 5e-5}}
 """The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (pass 3's row)."""
-PIPELINE_STAGES = (
-    "ingest",
-    "baseline",
-    "match",
-    "filter",
-    "select_views",
-    "adapt",
-    "predict",
-    "colmap_reference",
-    "evaluate",
-)
 SG_STAGES = ("match", "filter", "select_views", "adapt", "predict")
 
 
@@ -147,14 +136,16 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     predict outputs left on disk are that pass's (a rerun recomputes pass 1's adapt).
     """
     from selfgeom.artifacts.adapt import read_adapt_result
+    from selfgeom.pipeline.stages import STAGE_ORDER
 
+    stages = tuple(s for s in STAGE_ORDER if s != "export")  # every stage but the COLMAP export
     layout = config.layout()
     scene = manifest.scene_id
     t0 = time.perf_counter()
     unguarded = config.replace(predict={"guard": False})
-    run1 = C.run_pipeline(unguarded, manifest, PIPELINE_STAGES)
+    run1 = C.run_pipeline(unguarded, manifest, stages)
     # Compute time of each stage's current output (its marker), whether this run computed or reused it.
-    compute_s = {st: C.stage_compute_s(layout, scene, st) for st in PIPELINE_STAGES}
+    compute_s = {st: C.stage_compute_s(layout, scene, st) for st in stages}
     m1 = (
         C.scene_metrics(layout, scene) if run1["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
     )
