@@ -119,6 +119,7 @@ def base_config(
         # photographs: the matcher's own defaults, not the demo preset's settings for small synthetic renders
         default = MatcherConfig()
         changes["matcher"] = {
+            "backend": default.backend,
             "image_scale": image_scale,
             "min_image_side_px": default.min_image_side_px,
             "filter_threshold": default.filter_threshold,
@@ -216,9 +217,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
         "stages": {"pass1": run1["stages"], "pass2": run2["stages"], "pass3": run3["stages"]},
-        "failed": sorted(
-            {n for run in (run1, run2, run3) for n, r in run["stages"].items() if r["state"] == "failed"}
-        ),
+        "failed": sorted({n for run in (run1, run2, run3) for n, r in run["stages"].items() if r["state"] == "failed"}),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -594,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
             "num_sample_points": args.num_sample_points,
             "eval_modes": list(C.RECON_MODES if args.recon else C.FAST_MODES),
             "real_image_scale": args.real_image_scale,
-            "matcher_backend": args.matcher_backend or "default",
+            "matcher_backend": base_config(args.work, matcher_backend=args.matcher_backend).matcher.backend,
             "torch_threads": threads,
             "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
             "real_scenes": [C.record_path(p) for p in real],

@@ -241,17 +241,24 @@ def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, A
     return ["Targets, after the guard: " + "; ".join(p for p in parts if p) + ".", ""]
 
 
+def _matcher_label(d: Mapping[str, Any]) -> str:
+    """The synthetic suite's match backend of a bench_quality record (records before the field: the
+    demo preset's ALIKED + LightGlue of that time)."""
+    names = {"sift": "SIFT", "lightglue": "ALIKED + LightGlue"}
+    return names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
+
+
 def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, Any], name: str) -> list[str]:
     """The synthetic suite's TTA rows with the default matcher beside a comparison run's (``bench_quality
     --matcher-backend``), on the scenes both runs have."""
-    backend = other["config"].get("matcher_backend", "?")
+    backend, own = _matcher_label(other), _matcher_label(default)
     a = {sc["scene"]: sc for sc in default["suites"].get("synthetic", {}).get("scenes", [])}
     b = {sc["scene"]: sc for sc in other["suites"].get("synthetic", {}).get("scenes", [])}
     common = [k for k in a if k in b]
     if not common:
         return []
     rows = []
-    for label, runs in (("default matcher", a), (f"{backend} (`{name}.json`)", b)):
+    for label, runs in ((own, a), (f"{backend} (`{name}.json`)", b)):
         scenes = [runs[k] for k in common]
         summary = bench_quality.suite_summary(scenes)
         base = summary["baseline"]["metrics"]
@@ -264,7 +271,7 @@ def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, A
         right = f"{gvg['right']} of {gvg['n_scenes']}"
         rows.append([f"{label}: guard right (vs GT AUC@30)", right, *["-"] * len(C.METRIC_COLUMNS), "-"])
     return [
-        f"### synthetic suite: the default matcher vs {backend} ({len(common)} scenes)",
+        f"### synthetic suite: {own} vs {backend} ({len(common)} scenes)",
         "",
         (
             f"Same scenes, model and TTA preset; only the match stage differs ({_machine_line(other)}). "
@@ -707,8 +714,9 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
                     f"{C.fmt(paper_row['metrics'].get('pose/auc30'))}"
                 )
         out.append(
-            f"- Matcher: SIFT (CPU) instead of LightGlue; TTA preset `{cfg['tta_preset']}` (lr 3e-3, LoRA r 16) "
-            "instead of the paper's lr 5e-5, r 64"
+            f"- Matcher: {_matcher_label(q)} on the synthetic suite, ALIKED + LightGlue on the real scenes (the "
+            f"paper: LightGlue); TTA preset `{cfg['tta_preset']}` (lr 3e-3, LoRA r 16, 100 iterations, every "
+            "view and matched pair each iteration) instead of the paper's lr 5e-5, r 64, 50 iterations"
             + (f" (measured AUC@30, {'; '.join(measured)})" if measured else "")
             + "; the +Self-Geometry row trains on the pairs the guard's hold-out leaves (~80 %)."
         )

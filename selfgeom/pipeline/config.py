@@ -14,7 +14,8 @@ enter any stage key: changing them never recomputes anything.
 
 Presets:
 
-- ``demo``: CPU, sg-tiny, the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
+- ``demo``: CPU, sg-tiny, SIFT matches (the method's pseudo-correspondences on small synthetic
+  renders; see the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
   leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
@@ -77,8 +78,12 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 # demo: small synthetic renders (the sample scene is 192x144) are enlarged to 512 px for ALIKED, and LightGlue
 # keeps matches above 0.3 (its 0.1 default, made for photographs, passes many wrong matches on these renders)
+# The demo's small synthetic renders: SIFT pseudo-correspondences. Measured on the held-out synthetic
+# suite (benchmarks/RESULTS.md, same scenes, model and TTA): sg-tiny + Self-Geometry after the guard
+# gains with SIFT matches and not with ALIKED + LightGlue on the renders enlarged to 512 px, whose kept
+# matches hold more outliers. `selfgeom run` keeps the ALIKED + LightGlue default (real photographs).
 _DEMO: dict[str, Any] = {
-    "matcher": {"min_image_side_px": 512, "filter_threshold": 0.3},
+    "matcher": {"backend": "sift"},
     "adapt": {"tta": _tta("sg-tiny")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},

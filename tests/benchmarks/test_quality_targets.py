@@ -61,9 +61,10 @@ def test_matcher_comparison_uses_the_scenes_both_runs_have():
             "suites": {"synthetic": {"scenes": scenes, "summary": bench_quality.suite_summary(scenes)}},
         }
 
-    lines = make_results.matcher_comparison_section(run(a, "default"), run(b, "sift"), "bench_quality_sift")
+    lines = make_results.matcher_comparison_section(run(a, "lightglue"), run(b, "sift"), "bench_quality_sift")
     text = "\n".join(lines)
     assert "(1 scenes)" in text  # only "b" is in both
-    assert "| default matcher: guard right (vs GT AUC@30) | 1 of 1 |" in text  # dropped a loss
-    assert "| sift (`bench_quality_sift.json`): +Self-Geometry | 1 |" in text
-    assert make_results.matcher_comparison_section(run(a[:1], "default"), run(b[1:], "sift"), "x") == []
+    assert "ALIKED + LightGlue vs SIFT (1 scenes)" in text
+    assert "| ALIKED + LightGlue: guard right (vs GT AUC@30) | 1 of 1 |" in text  # dropped a loss
+    assert "| SIFT (`bench_quality_sift.json`): +Self-Geometry | 1 |" in text
+    assert make_results.matcher_comparison_section(run(a[:1], "lightglue"), run(b[1:], "sift"), "x") == []
