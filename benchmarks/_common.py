@@ -313,4 +313,13 @@ def mean_metrics(per_scene: Iterable[Mapping[str, float] | None]) -> dict[str, f
 
 
 def python_cmd(script: str, *args: str) -> str:
-    return " ".join([Path(sys.executable).name, f"benchmarks/{script}", *args])
+    """The command line as results record it: paths beside the checkout relative to it, other absolute
+    paths (a machine's temporary work directory) as ``DIR``."""
+
+    def arg(a: str) -> str:
+        if not Path(a).is_absolute():
+            return a
+        rec = record_path(a)
+        return "DIR" if Path(rec).is_absolute() else rec
+
+    return " ".join([Path(sys.executable).name, f"benchmarks/{script}", *map(arg, args)])

@@ -68,3 +68,12 @@ def test_matcher_comparison_uses_the_scenes_both_runs_have():
     assert "| ALIKED + LightGlue: guard right (vs GT AUC@30) | 1 of 1 |" in text  # dropped a loss
     assert "| SIFT (`bench_quality_sift.json`): +Self-Geometry | 1 |" in text
     assert make_results.matcher_comparison_section(run(a[:1], "lightglue"), run(b[1:], "sift"), "x") == []
+
+
+def test_recorded_commands_carry_no_machine_directory(tmp_path):
+    import _common as C
+
+    shared = C.REPO.parent / "shared" / "data" / "real"
+    cmd = C.python_cmd("bench_export.py", "--work-dir", str(tmp_path), "--real", str(shared), "--n", "3")
+    assert cmd.endswith("benchmarks/bench_export.py --work-dir DIR --real ../shared/data/real --n 3")
+    assert str(tmp_path) not in cmd
