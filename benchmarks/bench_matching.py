@@ -54,7 +54,9 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -294,6 +296,32 @@ def _summary(rows: list[dict]) -> dict:
     }
 
 
+def _matcher_record(
+    config: Mapping[str, Any],
+    long_side_px: int,
+    kps: Sequence[np.ndarray],
+    rows: list[dict[str, Any]],
+    timing: tuple[float, float, float, float],
+    n_images: int,
+    n_pairs: int,
+) -> dict[str, Any]:
+    """One matcher's entry: ``timing`` is (extract wall s, match wall s, extract CPU s, match CPU s)."""
+    t_ext, t_match, c_ext, c_match = timing
+    return {
+        "config": dict(config),
+        "extraction_long_side_px": long_side_px,
+        "keypoints_mean": float(np.mean([k.shape[0] for k in kps])),
+        "extract_s_per_image": t_ext / n_images,
+        "match_s_per_pair": t_match / n_pairs,
+        "s_per_pair": (t_ext + t_match) / n_pairs,
+        "total_s": t_ext + t_match,
+        "cpu": _cpu(c_ext, c_match, n_images, n_pairs),
+        "all": _summary(rows),
+        "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
+        "pairs_detail": rows,
+    }
+
+
 def _cpu(c_ext: float, c_match: float, n_views: int, n_pairs: int) -> dict:
     """The same per-image / per-pair figures in CPU seconds of this process (one thread: the time one
     free core would take; the wall clock also counts the other users of a shared machine)."""
@@ -346,19 +374,9 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
         kps = [f.keypoints_px for f in feats]
         raw = [(i, j, a.astype(np.int64), b.astype(np.int64)) for (i, j), (a, b, _s) in zip(pairs, res, strict=True)]
         rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
-        matchers[name] = {
-            "config": {k: v for k, v in cfg.to_dict().items() if k not in ("pairs",)},
-            "extraction_long_side_px": round(max(hw[0]) * scale[0]),
-            "keypoints_mean": float(np.mean([k.shape[0] for k in kps])),
-            "extract_s_per_image": t_ext / n,
-            "match_s_per_pair": t_match / len(pairs),
-            "s_per_pair": (t_ext + t_match) / len(pairs),
-            "total_s": t_ext + t_match,
-            "cpu": _cpu(c_ext, c_match, n, len(pairs)),
-            "all": _summary(rows),
-            "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
-            "pairs_detail": rows,
-        }
+        config = {k: v for k, v in cfg.to_dict().items() if k not in ("pairs",)}
+        timing = (t_ext, t_match, c_ext, c_match)
+        matchers[name] = _matcher_record(config, round(max(hw[0]) * scale[0]), kps, rows, timing, n, len(pairs))
         del matcher, feats
     # pycolmap SIFT: extraction at the same long side and budget, exhaustive matching, no verification
     with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
@@ -376,19 +394,9 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
     raw = [(i, j, *by_pair.get((i, j), (empty, empty))) for i, j in pairs]
     scale = [min(1.0, max_side / max(h)) for h in hw]
     rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
-    matchers["pycolmap_sift"] = {
-        "config": {"max_num_features": budget, "max_image_size": max_side, "num_threads": 1, "verification": False},
-        "extraction_long_side_px": round(max(hw[0]) * scale[0]),
-        "keypoints_mean": float(np.mean([k.shape[0] for k in kps])),
-        "extract_s_per_image": t_ext / n,
-        "match_s_per_pair": t_match / len(pairs),
-        "s_per_pair": (t_ext + t_match) / len(pairs),
-        "total_s": t_ext + t_match,
-        "cpu": _cpu(c_ext, c_match, n, len(pairs)),
-        "all": _summary(rows),
-        "wide": _summary([r for r in rows if r["gap"] >= WIDE_GAP]),
-        "pairs_detail": rows,
-    }
+    config = {"max_num_features": budget, "max_image_size": max_side, "num_threads": 1, "verification": False}
+    timing = (t_ext, t_match, c_ext, c_match)
+    matchers["pycolmap_sift"] = _matcher_record(config, round(max(hw[0]) * scale[0]), kps, rows, timing, n, len(pairs))
     out["matchers"] = matchers
     return out
 
