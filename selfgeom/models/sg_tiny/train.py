@@ -289,6 +289,20 @@ class TrainTinyConfig(StageConfig):
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+def _validate_keep_best(
+    model: SGTiny, val_clips: Any, meta: dict[str, Any], run_dir: Path, step: int, label: str
+) -> dict[str, Any]:
+    """Validate, append the entry to ``meta["val"]`` and export the weights when they are the best so far."""
+    mean, _ = evaluate_heldout(model, val_clips)
+    entry = {"step": step, **{k: mean[k] for k in ("auc03", "auc30", "abs_rel", "focal_rel_err") if k in mean}}
+    meta["val"].append(entry)
+    logger.info("%s %d validation %s", label, step, entry)
+    if meta["best"] is None or entry["auc30"] > meta["best"]["auc30"]:
+        meta["best"] = entry
+        save_weights(model, run_dir / BEST_FILE, extra_metadata={"step": str(step)})
+    return entry
+
+
 # ----------------------------------------------------------------------------------------- losses
 
 
@@ -648,13 +662,7 @@ def _train(cfg: TrainTinyConfig, run_dir: Path, shape: dict[str, int], train_see
         return step_origin_wall + time.monotonic() - t_invocation
 
     def validate(step: int) -> None:
-        mean, _ = evaluate_heldout(model, val_clips)
-        entry = {"step": step, **{k: mean[k] for k in ("auc03", "auc30", "abs_rel", "focal_rel_err") if k in mean}}
-        meta["val"].append(entry)
-        logger.info("step %d validation %s", step, entry)
-        if meta["best"] is None or entry["auc30"] > meta["best"]["auc30"]:
-            meta["best"] = entry
-            save_weights(model, run_dir / BEST_FILE, extra_metadata={"step": str(step)})
+        entry = _validate_keep_best(model, val_clips, meta, run_dir, step, "step")
         if cfg.target_val_auc30 is not None and entry["auc30"] >= cfg.target_val_auc30:
             meta["done"] = True
 
@@ -805,13 +813,7 @@ def _train_head(
     wall0 = float(meta["wall_s"])
 
     def validate(step: int) -> None:
-        mean, _ = evaluate_heldout(model, val_clips)
-        entry = {"step": step, **{k: mean[k] for k in ("auc03", "auc30", "abs_rel", "focal_rel_err") if k in mean}}
-        meta["val"].append(entry)
-        logger.info("camera head step %d validation %s", step, entry)
-        if meta["best"] is None or entry["auc30"] > meta["best"]["auc30"]:
-            meta["best"] = entry
-            save_weights(model, run_dir / BEST_FILE, extra_metadata={"step": str(step)})
+        _validate_keep_best(model, val_clips, meta, run_dir, step, "camera head step")
 
     step = int(meta["step"])
     if step == 0 and not meta["val"]:
