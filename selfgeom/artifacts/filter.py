@@ -25,7 +25,7 @@ from selfgeom.schemas.config import canonical_json
 
 __all__ = ["FilteredMatches", "FilteredPair", "ModelPxPair", "read_filtered", "write_filtered"]
 
-_INFO_VERSION = 1
+_INFO_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -34,8 +34,9 @@ class FilteredPair:
 
     ``idx_i``/``idx_j`` keypoint indices of the match stage, ``uv_i``/``uv_j`` ``(M, 2)`` float32
     original-image px, ``ec_px``/``mvc_px`` baseline residuals in model-input px (``inf`` where
-    undefined), ``after_ec`` / ``after_mvc`` (passed EC / both filters) and ``keep`` (``after_mvc``
-    of a usable pair) bool; ``usable`` pair-level, ``reason`` why not.
+    undefined), ``verified`` (fits the pair's model-free fundamental matrix), ``after_ec`` /
+    ``after_mvc`` (passed EC / both filters) and ``keep`` (verified and ``after_mvc``, in a usable
+    pair) bool; ``usable`` pair-level, ``reason`` why not.
     """
 
     pair: int
@@ -48,6 +49,7 @@ class FilteredPair:
     score: np.ndarray
     ec_px: np.ndarray
     mvc_px: np.ndarray
+    verified: np.ndarray
     after_ec: np.ndarray
     after_mvc: np.ndarray
     keep: np.ndarray
@@ -129,6 +131,7 @@ class FilteredMatches:
             "num_pairs": len(self.pairs),
             "num_usable_pairs": len(usable),
             "n_raw": int(sum(p.n_raw for p in self.pairs)),
+            "n_verified": int(sum(int(p.verified.sum()) for p in self.pairs)),
             "n_after_ec": int(sum(int(p.after_ec.sum()) for p in self.pairs)),
             "n_after_mvc": int(sum(int(p.after_mvc.sum()) for p in self.pairs)),
             "n_kept": int(sum(p.n_kept for p in self.pairs)),
@@ -161,6 +164,7 @@ def _matches_table(scene: str, pairs: Sequence[FilteredPair]) -> pa.Table:
             "score": cat(lambda p: p.score, np.float32),
             "ec_px": cat(lambda p: p.ec_px, np.float32),
             "mvc_px": cat(lambda p: p.mvc_px, np.float32),
+            "verified": cat(lambda p: p.verified, bool),
             "after_ec": cat(lambda p: p.after_ec, bool),
             "after_mvc": cat(lambda p: p.after_mvc, bool),
             "keep": cat(lambda p: p.keep, bool),
@@ -179,6 +183,7 @@ def _pairs_table(scene: str, names: Sequence[str], pairs: Sequence[FilteredPair]
             "image_i": _dict_column(names, np.array([p.i for p in pairs], np.int32), pa.int32()),
             "image_j": _dict_column(names, np.array([p.j for p in pairs], np.int32), pa.int32()),
             "n_raw": pa.array([p.n_raw for p in pairs], pa.int32()),
+            "n_verified": pa.array([int(p.verified.sum()) for p in pairs], pa.int32()),
             "n_after_ec": pa.array([int(p.after_ec.sum()) for p in pairs], pa.int32()),
             "n_after_mvc": pa.array([int(p.after_mvc.sum()) for p in pairs], pa.int32()),
             "ec_threshold_px": pa.array([p.ec_threshold_px for p in pairs], pa.float32()),
@@ -246,6 +251,7 @@ def read_filtered(layout: RunLayout, scene: str) -> FilteredMatches:
                 score=arr["score"][sel].astype(np.float32),
                 ec_px=arr["ec_px"][sel].astype(np.float32),
                 mvc_px=arr["mvc_px"][sel].astype(np.float32),
+                verified=arr["verified"][sel].astype(bool),
                 after_ec=arr["after_ec"][sel].astype(bool),
                 after_mvc=arr["after_mvc"][sel].astype(bool),
                 keep=arr["keep"][sel].astype(bool),

@@ -19,7 +19,8 @@ Presets:
   leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
-- ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
+- ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``) and filter (EC + MVC only, no
+  model-free verification: ``FilterStageConfig`` preset ``paper``), full protocol evaluation.
 - ``fast``: like ``demo`` with 10 TTA iterations and 20,000 evaluation points.
 - ``smoke``: for tests: 512 SIFT keypoints, the TTA ``smoke`` preset, pose + depth metrics only.
 """
@@ -76,8 +77,6 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
-# demo: small synthetic renders (the sample scene is 192x144) are enlarged to 512 px for ALIKED, and LightGlue
-# keeps matches above 0.3 (its 0.1 default, made for photographs, passes many wrong matches on these renders)
 # The demo's small synthetic renders: SIFT pseudo-correspondences. Measured on the held-out synthetic
 # suite (benchmarks/RESULTS.md, same scenes, model and TTA): sg-tiny + Self-Geometry after the guard
 # gains with SIFT matches and not with ALIKED + LightGlue on the renders enlarged to 512 px, whose kept
@@ -108,7 +107,7 @@ class RunConfig(StageConfig):
 
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "demo": _DEMO,
-        "paper": {"adapt": {"tta": _tta("paper")}},
+        "paper": {"adapt": {"tta": _tta("paper")}, "filter": FilterStageConfig.PRESETS["paper"]},
         "fast": _FAST,
         "smoke": _SMOKE,
     }

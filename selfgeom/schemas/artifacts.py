@@ -229,6 +229,7 @@ FILTERED_MATCHES_SCHEMA = pa.schema(
         _f("score", pa.float32()),
         _f("ec_px", pa.float32()),
         _f("mvc_px", pa.float32()),
+        _f("verified", pa.bool_()),
         _f("after_ec", pa.bool_()),
         _f("after_mvc", pa.bool_()),
         _f("keep", pa.bool_()),
@@ -238,8 +239,9 @@ FILTERED_MATCHES_SCHEMA = pa.schema(
 is the matches table's pair index; ``i < j`` are view indices (scene order, as matched; not the
 canonical name order of ``matches``), ``idx_*`` keypoint indices, ``uv_*`` centre-origin pixels of
 the original image; ``ec_px`` (``sqrt`` Sampson) and ``mvc_px`` (``j`` reprojected into ``i``) are
-residuals under the baseline (``inf`` where undefined); ``after_ec`` passed the EC filter,
-``after_mvc`` passed both, ``keep`` passed both and belongs to a usable pair."""
+residuals under the baseline (``inf`` where undefined); ``verified`` fits the pair's model-free
+robust fundamental matrix (True everywhere with verification off), ``after_ec`` passed the EC
+filter, ``after_mvc`` passed both, ``keep`` is verified, passed both and belongs to a usable pair."""
 
 FILTER_PAIRS_SCHEMA = pa.schema(
     [
@@ -250,6 +252,7 @@ FILTER_PAIRS_SCHEMA = pa.schema(
         _f("image_i", _IMAGE),
         _f("image_j", _IMAGE),
         _f("n_raw", pa.int32()),
+        _f("n_verified", pa.int32()),
         _f("n_after_ec", pa.int32()),
         _f("n_after_mvc", pa.int32()),
         _f("ec_threshold_px", pa.float32()),
@@ -296,8 +299,8 @@ TABLES: Mapping[TableKind, TableSpec] = {
     "keypoints": TableSpec("keypoints", 1, KEYPOINTS_SCHEMA, PIXEL_CONVENTION),
     "metrics": TableSpec("metrics", 1, METRICS_SCHEMA, None),
     "pair_summary": TableSpec("pair_summary", 1, PAIR_SUMMARY_SCHEMA, None),
-    "filtered_matches": TableSpec("filtered_matches", 1, FILTERED_MATCHES_SCHEMA, PIXEL_CONVENTION),
-    "filter_pairs": TableSpec("filter_pairs", 1, FILTER_PAIRS_SCHEMA, None),
+    "filtered_matches": TableSpec("filtered_matches", 2, FILTERED_MATCHES_SCHEMA, PIXEL_CONVENTION),
+    "filter_pairs": TableSpec("filter_pairs", 2, FILTER_PAIRS_SCHEMA, None),
     "adapt_history": TableSpec("adapt_history", 2, HISTORY_SCHEMA, None),
 }
 

@@ -4,7 +4,11 @@ baseline predictions, once at scene initialisation (Algorithm 1, line 2).
 Input: the match stage's matches (original-image pixels) and the baseline predictions (model-input
 resolution). Each usable pair ``(i, j)``, ``i < j``, is filtered with view ``i`` as the target and
 ``j`` as the source (:func:`selfgeom.matching.filtering.filter_matches`: EC, then MVC on the EC
-survivors). Pixels are moved to the model input with the centre-origin rule
+survivors). Beyond the paper, ``verify="fundamental"`` (default; the ``paper`` preset turns it off)
+also requires each kept match to fit a robust fundamental matrix of its pair's matches alone
+(:mod:`selfgeom.matching.verification`), which does not depend on the baseline: the EC / MVC
+thresholds come from the baseline's residuals and cannot reject outliers a weak baseline explains
+as badly as the inliers. The EC / MVC thresholds are computed on all matches, as without it. Pixels are moved to the model input with the centre-origin rule
 ``u' = (u + 0.5) * s - 0.5``, ``s = model size / original size`` per axis and view (the models
 resize without cropping, :mod:`selfgeom.models.preprocess`), so residuals are in model-input px.
 
@@ -41,6 +45,7 @@ from selfgeom.geometry.conventions import original_to_model_px
 from selfgeom.geometry.epipolar import fundamental_from_poses
 from selfgeom.matching.base import SceneMatches, TooFewMatchesError
 from selfgeom.matching.filtering import FilterConfig, ec_residuals, filter_matches, mvc_residuals, sample_depth
+from selfgeom.matching.verification import verify_fundamental
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
@@ -50,7 +55,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["CODE_VERSION", "SPEC", "FilterStageConfig", "filter_scene", "run_filter"]
 
-CODE_VERSION = "filter-1"
+CODE_VERSION = "filter-2"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -58,8 +63,8 @@ class FilterStageConfig(StageConfig):
     """EC + MVC filtering of the stored matches under the baseline, and the usability rules."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        "paper": {},
-        "raw": {"filter": FilterConfig.PRESETS["raw"]},
+        "paper": {"verify": "none"},
+        "raw": {"filter": FilterConfig.PRESETS["raw"], "verify": "none"},
         "ec": {"filter": FilterConfig.PRESETS["ec"]},
         "mvc": {"filter": FilterConfig.PRESETS["mvc"]},
         "scene-threshold": {"threshold_scope": "scene"},
@@ -69,12 +74,20 @@ class FilterStageConfig(StageConfig):
     """Which filters and their threshold rules."""
     threshold_scope: Literal["pair", "scene"] = "pair"
     """Robust thresholds per pair or one over the whole scene."""
+    verify: Literal["none", "fundamental"] = "fundamental"
+    """``fundamental`` (beyond the paper; ``none`` in the ``paper`` preset): a kept match must also
+    fit its pair's robust fundamental matrix (MAGSAC++ on the pair's raw matches, model-free)."""
+    verify_threshold: float = 0.004
+    """The verification's inlier threshold as a fraction of the pair's longer original image side
+    (1 px at 256 px, 4 px at 1024 px: COLMAP's 4 px on photographs)."""
     min_matches: int = 8
     """A pair keeping fewer matches is unusable (8: the fewest that constrain a fundamental matrix)."""
     min_pairs: int = 1
     """Fewer usable pairs fail the stage with TooFewMatchesError."""
 
     def validate(self) -> None:
+        if not 0.0 < self.verify_threshold < 0.1:
+            raise ConfigError(f"FilterStageConfig.verify_threshold must be in (0, 0.1), got {self.verify_threshold}")
         if self.min_matches < 1 or self.min_pairs < 1:
             raise ConfigError(
                 f"FilterStageConfig: min_matches and min_pairs must be >= 1, got {self.min_matches}, {self.min_pairs}"
@@ -133,11 +146,12 @@ def filter_scene(
     filtered = []
     for g, (k, p) in enumerate(pairs):
         sel = (group == g).numpy()
+        uv_i0, uv_j0 = matches.uv(p)
+        verified = _verified(config, uv_i0, uv_j0, matches.image_hw[p.i], matches.image_hw[p.j])
         passed = out.keep.numpy()[sel]
-        n_kept = int(passed.sum())
+        n_kept = int((passed & verified).sum())
         usable = n_kept >= config.min_matches
         reason = "" if usable else f"{n_kept} matches kept < min_matches={config.min_matches}"
-        uv_i0, uv_j0 = matches.uv(p)
         filtered.append(
             FilteredPair(
                 pair=k,
@@ -150,9 +164,10 @@ def filter_scene(
                 score=p.scores.astype(np.float32),
                 ec_px=ec_px.numpy()[sel].astype(np.float32),
                 mvc_px=mvc_px.numpy()[sel].astype(np.float32),
+                verified=verified,
                 after_ec=after_ec.numpy()[sel].copy(),
                 after_mvc=passed,
-                keep=passed & usable,
+                keep=passed & verified & usable,
                 ec_threshold_px=threshold(out.ec, g),
                 mvc_threshold_px=threshold(out.mvc, g),
                 usable=usable,
@@ -160,6 +175,16 @@ def filter_scene(
             )
         )
     return filtered, model_hw
+
+
+def _verified(
+    config: FilterStageConfig, uv_i: np.ndarray, uv_j: np.ndarray, hw_i: tuple[int, int], hw_j: tuple[int, int]
+) -> np.ndarray:
+    """``(M,)`` bool: the pair's matches that pass the model-free verification (all with ``none``)."""
+    if config.verify == "none":
+        return np.ones(uv_i.shape[0], bool)
+    side = max(*hw_i, *hw_j)
+    return verify_fundamental(uv_i, uv_j, threshold_px=config.verify_threshold * side)
 
 
 def run_filter(config: FilterStageConfig, layout: RunLayout, scene: str) -> StageResult:

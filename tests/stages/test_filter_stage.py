@@ -17,7 +17,7 @@ from selfgeom.artifacts.match import read_matches
 from selfgeom.artifacts.predictions import Predictions, read_predictions
 from selfgeom.datasets.registry import load_synthetic
 from selfgeom.datasets.synthetic import SyntheticSceneConfig, load_or_generate
-from selfgeom.errors import ArtifactError, SchemaError
+from selfgeom.errors import ArtifactError, ConfigError, SchemaError
 from selfgeom.eval.gt import ground_truth_from_manifest
 from selfgeom.geometry.camera import scale_intrinsics
 from selfgeom.geometry.conventions import original_to_model_px
@@ -90,14 +90,16 @@ def test_artifacts_are_consistent_with_the_upstream_stages(run: tuple[RunLayout,
         )
         np.testing.assert_array_equal(p.uv_i, matches.keypoints_px[p.i][p.idx_i])
         np.testing.assert_array_equal(p.uv_j, matches.keypoints_px[p.j][p.idx_j])
-        assert np.all(p.keep <= p.after_mvc) and np.all(p.after_mvc <= p.after_ec)
+        assert np.all(p.keep <= p.after_mvc) and np.all(p.after_mvc <= p.after_ec) and np.all(p.keep <= p.verified)
+        assert p.n_kept == int((p.verified & p.after_mvc).sum()) * p.usable
         assert np.all(p.ec_px[p.keep] <= p.ec_threshold_px + 1e-4)
         assert np.all(p.mvc_px[p.keep] <= p.mvc_threshold_px + 1e-4) and p.mvc_threshold_px >= 2.0
         assert p.usable == (p.n_kept >= 8) and p.reason == ""
     pairs = read_table(layout.pair_summary(scene), "filter_pairs").to_pydict()
     assert pairs["n_raw"] == [p.n_raw for p in fm.pairs]
     assert pairs["n_after_ec"] == [int(p.after_ec.sum()) for p in fm.pairs]
-    assert pairs["n_after_mvc"] == [p.n_kept for p in fm.pairs]
+    assert pairs["n_after_mvc"] == [int(p.after_mvc.sum()) for p in fm.pairs]
+    assert pairs["n_verified"] == [int(p.verified.sum()) for p in fm.pairs]
     assert pairs["image_i"] == [fm.view_names[p.i] for p in fm.pairs]
     meta = pq.read_schema(layout.filtered_matches(scene)).metadata
     assert meta[b"stage_key"].decode() == read_marker(layout, scene, "filter").key
@@ -149,6 +151,28 @@ def test_filter_beats_raw_precision_against_gt(run: tuple[RunLayout, str]) -> No
     assert precision >= raw_precision + 0.02 and recall >= 0.9, (raw_precision, precision, recall)
 
 
+def test_verification_rejects_what_a_wrong_baseline_cannot(run: tuple[RunLayout, str]) -> None:
+    """The model-free verification keeps (nearly) every GT-correct match and removes wrong ones whatever
+    the baseline predicts: under cameras far from GT it still lifts precision; the paper preset skips it."""
+    layout, scene = run
+    matches, pred = read_matches(layout, scene), read_predictions(layout, scene)
+    labels = _gt_labels(layout, scene, matches)
+    on, _ = filter_scene(matches, pred, FilterStageConfig())
+    off, _ = filter_scene(matches, pred, FilterStageConfig.preset("paper"))
+    assert all(p.verified.all() for p in off)
+    correct = np.concatenate([labels[p.pair][0] for p in on])
+    known = np.concatenate([labels[p.pair][1] for p in on])
+    verified = np.concatenate([p.verified for p in on])
+    assert verified[correct & known].mean() >= 0.9 and (~verified[known & ~correct]).mean() >= 0.5
+    keep_on = np.concatenate([p.keep for p in on])
+    keep_off = np.concatenate([p.keep for p in off])
+    assert correct[keep_on & known].mean() >= correct[keep_off & known].mean()
+    for a, b in zip(on, off, strict=True):  # EC / MVC verdicts and thresholds do not depend on it
+        assert np.array_equal(a.after_mvc, b.after_mvc) and a.ec_threshold_px == b.ec_threshold_px
+    with pytest.raises(ConfigError, match="verify_threshold"):
+        FilterStageConfig(verify_threshold=0.0)
+
+
 def test_gt_predictions_give_subpixel_residuals_for_correct_matches(run: tuple[RunLayout, str]) -> None:
     layout, scene = run
     gt = ground_truth_from_manifest(read_manifest(layout, scene), with_geometry=False)
@@ -179,7 +203,7 @@ def test_pairs_below_the_minimum_are_marked_and_too_few_fails(run: tuple[RunLayo
     )
     assert any(not p.usable for p in marked) and any(p.usable for p in marked)
     for p in marked:
-        assert p.usable == (int(p.after_mvc.sum()) >= cut)
+        assert p.usable == (int((p.after_mvc & p.verified).sum()) >= cut)
         assert p.usable or (not p.keep.any() and p.after_mvc.any() and "min_matches" in p.reason)
     with pytest.raises(TooFewMatchesError) as err:
         run_filter(FilterStageConfig(min_matches=10_000), layout, scene)

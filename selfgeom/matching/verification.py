@@ -1,0 +1,67 @@
+"""Model-free geometric verification of a pair's matches (beyond the paper): a robust fundamental
+matrix fitted to the matches alone, as COLMAP and hloc verify every pair before using it.
+
+The paper filters pseudo-correspondences only under the model's own predictions (EC, then MVC;
+:mod:`selfgeom.matching.filtering`). Those thresholds come from the baseline's residuals, so a weak
+baseline (large, spread residuals) cannot tell a wrong match from a right one. A fundamental matrix
+estimated from the matches does not depend on the model: matches off its epipolar lines are wrong
+whatever the baseline predicts.
+
+Estimator: OpenCV's USAC MAGSAC++ (``cv2.USAC_MAGSAC``), which falls back to ``cv2.FM_RANSAC`` where
+USAC's estimator fails on degenerate input (OpenCV 5 raises instead of returning no model). Both
+are seeded: the same matches give the same mask. Pixels are centre-origin, original-image px.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from selfgeom.errors import ShapeError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["MIN_VERIFY_MATCHES", "verify_fundamental"]
+
+MIN_VERIFY_MATCHES = 15
+"""Fewer matches than this are not verified (every match rejected): seven points fit any F, and a
+robust fit needs a margin of inliers over that."""
+
+
+def verify_fundamental(
+    uv_i: np.ndarray,
+    uv_j: np.ndarray,
+    *,
+    threshold_px: float,
+    confidence: float = 0.9999,
+    max_iters: int = 10_000,
+    seed: int = 0,
+) -> np.ndarray:
+    """``(M,)`` bool: the matches ``uv_i[m] <-> uv_j[m]`` (``(M, 2)`` px) consistent with one robust
+    fundamental matrix within ``threshold_px``; all False for fewer than :data:`MIN_VERIFY_MATCHES`."""
+    a = np.ascontiguousarray(uv_i, dtype=np.float64)
+    b = np.ascontiguousarray(uv_j, dtype=np.float64)
+    if a.ndim != 2 or a.shape[-1] != 2 or a.shape != b.shape:
+        raise ShapeError(f"verify_fundamental: uv_i {a.shape} and uv_j {b.shape} must both be (M, 2)")
+    m = a.shape[0]
+    if m < MIN_VERIFY_MATCHES:
+        return np.zeros(m, bool)
+    params = cv2.UsacParams()
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MAGSAC
+    params.threshold = float(threshold_px)
+    params.confidence = float(confidence)
+    params.maxIterations = int(max_iters)
+    params.loMethod = cv2.LOCAL_OPTIM_SIGMA
+    params.randomGeneratorState = int(seed)
+    try:
+        _, mask = cv2.findFundamentalMat(a, b, params)
+    except cv2.error as exc:
+        logger.debug("USAC MAGSAC failed on %d matches (%s); using RANSAC", m, str(exc).strip().splitlines()[-1])
+        cv2.setRNGSeed(int(seed))
+        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, float(threshold_px), float(confidence), int(max_iters))
+    if mask is None:
+        return np.zeros(m, bool)
+    return mask.ravel().astype(bool)
