@@ -14,8 +14,10 @@ preset on top (``no-mvc``, ``no-ec``, ``gd-none``, ``gd-mvc-preserving``, ``gd-b
 ``bin30``, ``bin45``, ``fixed-target``, ``dynamic-target``, ``order-asc``, ``order-desc``); the
 FAN blocks sample one source view per SO(3) bin per iteration (:data:`FAN_VARIANTS`; the preset
 shows every view every iteration, where bins and orders do not matter); ``bin30``/``bin45``/``fixed-target`` also set the select_views stage's
-preset of that name (the target is chosen with the same bins / rule); the filtering variants set both the filter stage (``FilterStageConfig`` presets ``raw``/``ec``/``mvc``)
-and the per-iteration re-filter (``FilterConfig`` presets of the same name). The baseline is
+preset of that name (the target is chosen with the same bins / rule); the filtering variants set both the filter stage (``FilterStageConfig`` presets ``raw``/``ec``/``mvc``/``paper``,
+all without the model-free verification, as in the paper) and the per-iteration re-filter
+(``FilterConfig`` presets of the same name); ``ours`` adds the verification (beyond the paper, no
+paper figure: the paper's D row is ``filter-paper``). The baseline is
 evaluated once per scene; variants evaluate only their adapted predictions.
 
 Filtering quality: precision / recall / F1 of the filter stage's ``keep`` (the first filtering
@@ -82,7 +84,8 @@ VARIANTS: tuple[tuple[str, str, str, str | None, str | None, tuple[float, ...] |
     ("filtering", "filter-raw", "A: raw", None, "raw", (0.01, 0.04, 0.37, 0.17, 0.17)),
     ("filtering", "filter-ec", "B: EC filter", None, "ec", (0.03, 0.14, 0.54, 0.31, 0.32)),
     ("filtering", "filter-mvc", "C: MVC filter", None, "mvc", (0.06, 0.24, 0.79, 0.46, 0.54)),
-    ("filtering", "ours", "D: EC + MVC (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("filtering", "filter-paper", "D: EC + MVC (paper's Ours)", None, "paper", (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("filtering", "ours", "E: verified + EC + MVC (ours, beyond the paper)", None, None, None),
     ("fan-bins", "fan-ours", "A: 15 deg (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-bins", "bin30", "B: 30 deg", "bin30", None, (0.04, 0.24, 0.83, 0.48, 0.62)),
     ("fan-bins", "bin45", "C: 45 deg", "bin45", None, (0.06, 0.24, 0.81, 0.46, 0.62)),
@@ -97,7 +100,7 @@ PAPER_FILTER_QUALITY = {
     "filter-raw": (0.39, 1.00, 0.73),
     "filter-ec": (0.56, 0.93, 0.74),
     "filter-mvc": (0.62, 0.93, 0.76),
-    "ours": (0.63, 0.88, 0.75),
+    "filter-paper": (0.63, 0.88, 0.75),
 }
 """Paper's filtering table, Precision / Recall / F1 (its Raw F1 0.73 is as printed)."""
 FAN_VARIANTS = frozenset({"fan-ours", "bin30", "bin45", "fixed-target", "dynamic-target", "order-asc", "order-desc"})
@@ -293,7 +296,7 @@ def summarise(scenes: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> d
         if not rows:  # none of this block's variants was run (e.g. --small)
             continue
         ours_rank = sorted(rows, key=lambda v: -_score(means.get(v[1])))
-        paper_rank = sorted(rows, key=lambda v: -C.mean(v[5]))
+        paper_rank = sorted((v for v in rows if v[5]), key=lambda v: -C.mean(v[5]))
         ours_order = [v[1] for v in ours_rank]
         scores = [x for x in (_score(means.get(v[1])) for v in rows) if math.isfinite(x)]
         spread = max(scores) - min(scores) if scores else float("nan")
@@ -308,14 +311,14 @@ def summarise(scenes: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> d
                     "ours_abs_rel": means.get(v[1], {}).get("depth/abs_rel"),
                     "ours_abs_rel_med": means.get(v[1], {}).get("depth/abs_rel_median_scaled"),
                     "score_ours": _score(means.get(v[1])),
-                    "score_paper": C.mean(v[5]),
+                    "score_paper": C.mean(v[5]) if v[5] else None,
                 }
                 for v in rows
             ],
             "order_ours": ours_order,
             "order_paper": paper_order,
             "same_best": bool(ours_order) and ours_order[0] == paper_order[0],
-            "same_order": ours_order == paper_order,
+            "same_order": [n for n in ours_order if n in paper_order] == paper_order,
             "score_spread": spread,
             "distinguishable": spread > TIE_TOL,
         }

@@ -213,6 +213,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "evaluate": secs(["evaluate"]),
         },
         "guard": guard,
+        "guard_both": other_rule_decision(guard, "both"),
         "guard_reference": reference_guard,
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
@@ -262,6 +263,22 @@ def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) ->
     )
     metrics = {f"{mode}/{k}": float(v) for mode, vals in evaluation.metrics.items() for k, v in vals.items()}
     return {"metrics": metrics, "seconds": seconds, "metric_start": res.metric_start, "metric_end": res.metric_end}
+
+
+def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str, Any] | None:
+    """What held-out rule ``rule`` (:data:`selfgeom.tta.guard.GuardRule`) decides on the medians the
+    guard recorded, for scoring the rules side by side on the same adapted model."""
+    import math
+
+    keys = ("mvc_base", "mvc_adapted", "ec_base", "ec_adapted")
+    if not guard or not guard.get("checked") or any(guard.get(k) is None for k in keys):
+        return None
+    m_b, m_a, e_b, e_a = (float(guard[k]) for k in keys)
+    if rule == "both":
+        accepted = m_a <= m_b and e_a <= e_b and (m_a < m_b or e_a < e_b)
+    else:
+        accepted = math.sqrt(m_a * e_a) < math.sqrt(m_b * e_b)
+    return {"checked": True, "accepted": accepted, "rule": rule}
 
 
 def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
@@ -358,6 +375,7 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["guard_checked"] = len(decided)
     out["guard_vs_gt"] = guard_vs_gt(scenes)
     out["guard_reference_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_reference")
+    out["guard_both_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_both")
     out["bound_recovered"] = bound_recovered(out)
     return out
 

@@ -159,6 +159,13 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         )
         out.append("")
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
+        both = bench_quality.guard_vs_gt(suite["scenes"], guard_key="guard_both")
+        if both["n_scenes"]:
+            out += [
+                "The `both` rule (neither held-out median may rise; the default before the `combined` rule) "
+                "on the same medians: " + bench_quality.guard_vs_gt_line(both).removeprefix("guard vs GT ") + ".",
+                "",
+            ]
         ref = bench_quality.guard_vs_gt(suite["scenes"], guard_key="guard_reference")
         if ref["n_scenes"]:
             out += [

@@ -65,8 +65,8 @@ class FilterStageConfig(StageConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {"verify": "none"},
         "raw": {"filter": FilterConfig.PRESETS["raw"], "verify": "none"},
-        "ec": {"filter": FilterConfig.PRESETS["ec"]},
-        "mvc": {"filter": FilterConfig.PRESETS["mvc"]},
+        "ec": {"filter": FilterConfig.PRESETS["ec"], "verify": "none"},
+        "mvc": {"filter": FilterConfig.PRESETS["mvc"], "verify": "none"},
         "scene-threshold": {"threshold_scope": "scene"},
     }
 

@@ -23,18 +23,22 @@ __all__ = ["load_scene_inputs", "match_pairs"]
 def match_pairs(
     filtered: FilteredMatches, input_hw: tuple[int, int], original_hw: tuple[tuple[int, int], ...]
 ) -> list[MatchPair]:
-    """Every match of the usable pairs in model-input px, with the filter's ``keep``."""
+    """The verified matches of the usable pairs in model-input px, with the filter's ``keep``.
+
+    Matches the model-free verification rejected are left out: TTA's re-filtering re-decides only
+    the baseline-dependent EC / MVC verdicts, and the guard's held-out pairs are scored on the rest."""
     out = []
     for p in filtered.usable_pairs():
-        uv_i = original_to_model_px(p.uv_i, original_hw[p.i], input_hw)
-        uv_j = original_to_model_px(p.uv_j, original_hw[p.j], input_hw)
+        v = np.asarray(p.verified, dtype=bool)
+        uv_i = original_to_model_px(p.uv_i[v], original_hw[p.i], input_hw)
+        uv_j = original_to_model_px(p.uv_j[v], original_hw[p.j], input_hw)
         out.append(
             MatchPair(
                 i=p.i,
                 j=p.j,
                 uv_i=torch.from_numpy(uv_i).float(),
                 uv_j=torch.from_numpy(uv_j).float(),
-                keep=torch.from_numpy(np.asarray(p.keep, dtype=bool)),
+                keep=torch.from_numpy(np.asarray(p.keep, dtype=bool)[v]),
             )
         )
     return out

@@ -32,7 +32,7 @@ from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig, canonical_json
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
-from selfgeom.tta.guard import guard_decision
+from selfgeom.tta.guard import GuardRule, guard_decision
 from selfgeom.tta.loop import predict_all_views
 
 logger = logging.getLogger(__name__)
@@ -51,6 +51,10 @@ class PredictConfig(StageConfig):
     )
     guard: bool = dataclasses.field(
         default=True, metadata={"help": "keep the baseline if held-out residuals get worse"}
+    )
+    guard_rule: GuardRule = dataclasses.field(
+        default="combined",
+        metadata={"help": "combined: sqrt(MVC * EC) of the held-out medians must drop; both: neither may rise"},
     )
     device: str = dataclasses.field(
         default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
@@ -95,7 +99,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
                 {"checked": False, "accepted": True, "reason": f"no held-out pairs ({record.guard_note})"},
             )
         else:
-            decision = guard_decision(holdout, baseline, adapted)
+            decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule)
             use = adapted if decision.accepted else baseline
             info = {"checked": True, **decision.to_dict()}
         source = "adapted" if use is adapted else "baseline"

@@ -2,24 +2,30 @@
 
 Before adaptation :func:`split_holdout_pairs` sets aside a seeded share of whole usable pairs; their
 matches never enter training. After adaptation :func:`guard_decision` compares the baseline and the
-adapted all-view predictions on *every* match of those pairs (the raw matches, not the filter
-stage's survivors: the filter thresholds come from the baseline's own residuals, so its survivors
-would favour the baseline; the medians are robust to the outliers instead). Per match, with view
+adapted all-view predictions on *every* verified match of those pairs (the matches that fit
+their pair's model-free fundamental matrix, not the filter stage's EC / MVC survivors: those
+thresholds come from the baseline's own residuals, so its survivors would favour the baseline; the
+medians are robust to the remaining outliers). Per match, with view
 ``i`` as target and ``j`` as source (the stored order):
 
 - MVC px: ``uv_j`` lifted with ``D_j`` (bilinear at ``uv_j``) and reprojected into ``i``, distance to
   ``uv_i`` (``inf`` if the depth is invalid or the point lands behind camera ``i``);
 - EC px: ``sqrt(Sampson)`` under ``F_{i<-j}`` of the predicted cameras.
 
-The adapted model is accepted iff neither median gets worse and at least one gets strictly better.
+Rules (:data:`GuardRule`): ``combined`` (default) accepts the adapted model iff the geometric mean
+``sqrt(MVC * EC)`` of the two held-out medians gets strictly smaller, the quantity the TTA loop
+already uses to pick its kept state (:mod:`selfgeom.tta.loop`), so a large gain on one residual
+can outweigh a smaller loss on the other; ``both`` accepts iff neither median gets worse and at
+least one gets strictly better.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -34,12 +40,17 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "GuardDecision",
+    "GuardRule",
     "guard_decision",
     "holdout_residuals",
     "reference_agreement",
     "reference_decision",
     "split_holdout_pairs",
 ]
+
+
+GuardRule = Literal["combined", "both"]
+"""How the held-out MVC and EC medians decide (module docstring)."""
 
 
 def split_holdout_pairs(
@@ -106,6 +117,8 @@ class GuardDecision:
     n_pairs: int = 0
     n_matches: int = 0
     signal: str = "holdout"
+    rule: str = ""
+    """The held-out :data:`GuardRule` that decided (empty for the ``reference`` signal)."""
     ref_auc_base: float = float("nan")
     ref_auc_adapted: float = float("nan")
     ref_registered: int = 0
@@ -120,22 +133,32 @@ def _median(x: torch.Tensor) -> float:
     return float("nan") if x.numel() == 0 else float(x.median())
 
 
-def guard_decision(holdout: Sequence[MatchPair], baseline: VFMOutput, adapted: VFMOutput) -> GuardDecision:
-    """Accept ``adapted`` iff its held-out median MVC and EC are both <= the baseline's and one is <."""
+def guard_decision(
+    holdout: Sequence[MatchPair], baseline: VFMOutput, adapted: VFMOutput, *, rule: GuardRule = "combined"
+) -> GuardDecision:
+    """Accept ``adapted`` by ``rule`` on the held-out median MVC and EC (module docstring)."""
     mvc_b, ec_b = holdout_residuals(holdout, baseline)
     mvc_a, ec_a = holdout_residuals(holdout, adapted)
     m_b, m_a, e_b, e_a = _median(mvc_b), _median(mvc_a), _median(ec_b), _median(ec_a)
     n = int(mvc_b.numel())
+    medians = f"MVC {m_b:.3f} -> {m_a:.3f} px, EC {e_b:.3f} -> {e_a:.3f} px"
+    worse = [name for name, b, a in (("MVC", m_b, m_a), ("EC", e_b, e_a)) if a > b]
     if n == 0 or any(np.isnan(v) for v in (m_b, m_a, e_b, e_a)):
         accepted, reason = False, "no held-out matches to compare on"
-    elif m_a <= m_b and e_a <= e_b and (m_a < m_b or e_a < e_b):
-        accepted, reason = True, f"held-out median MVC {m_b:.3f} -> {m_a:.3f} px, EC {e_b:.3f} -> {e_a:.3f} px"
+    elif rule == "combined":
+        c_b, c_a = math.sqrt(m_b * e_b), math.sqrt(m_a * e_a)
+        accepted = c_a < c_b
+        verdict = "improved" if accepted else "did not improve"
+        if worse and not accepted:
+            verdict += f", {' and '.join(worse)} got worse"
+        reason = f"held-out sqrt(MVC * EC) {c_b:.3f} -> {c_a:.3f} px {verdict} ({medians})"
+    elif not worse and (m_a < m_b or e_a < e_b):
+        accepted, reason = True, f"held-out median {medians}"
     else:
         accepted = False
-        worse = [name for name, b, a in (("MVC", m_b, m_a), ("EC", e_b, e_a)) if a > b]
         reason = (
             f"held-out median {' and '.join(worse)} got worse" if worse else "no held-out median improved"
-        ) + f" (MVC {m_b:.3f} -> {m_a:.3f} px, EC {e_b:.3f} -> {e_a:.3f} px)"
+        ) + f" ({medians})"
     logger.info("guard: %s (%s)", "accept" if accepted else "reject", reason)
     return GuardDecision(
         accepted=accepted,
@@ -146,6 +169,7 @@ def guard_decision(holdout: Sequence[MatchPair], baseline: VFMOutput, adapted: V
         reason=reason,
         n_pairs=len(holdout),
         n_matches=n,
+        rule=rule,
     )
 
 

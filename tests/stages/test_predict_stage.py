@@ -73,8 +73,9 @@ def test_predict_writes_the_adapted_model_in_the_baseline_schema(adapted, tmp_pa
 
 
 def _fixed_decision(accepted: bool):
-    def decide(holdout, baseline, adapted):
+    def decide(holdout, baseline, adapted, *, rule):
         assert holdout, "the guard must get the adapt stage's held-out pairs"
+        assert rule == PredictConfig().guard_rule
         return GuardDecision(accepted, 2.0, 1.0 if accepted else 3.0, 1.0, 0.5, "constructed", len(holdout), 7)
 
     return decide

@@ -98,13 +98,29 @@ def test_guard_accepts_better_rejects_worse_and_equal() -> None:
     worse = guard_decision(pairs, baseline=exact, adapted=bad)
     assert not worse.accepted and "worse" in worse.reason
     same = guard_decision(pairs, baseline=bad, adapted=bad)
-    assert not same.accepted and "no held-out median improved" in same.reason
-    # depth-only regression: EC (depth-free) is unchanged, MVC worse -> reject
-    depth_only = guard_decision(pairs, baseline=exact, adapted=_perturbed(exact, 0.0, 1.2))
-    assert not depth_only.accepted and depth_only.ec_adapted == pytest.approx(depth_only.ec_base)
-    assert "MVC" in depth_only.reason
-    # depth-only improvement with EC equal: accepted (strictly better on one, not worse on the other)
-    assert guard_decision(pairs, baseline=_perturbed(exact, 0.0, 1.2), adapted=exact).accepted
+    assert not same.accepted and "did not improve" in same.reason and same.rule == "combined"
+    assert "no held-out median improved" in guard_decision(pairs, baseline=bad, adapted=bad, rule="both").reason
+    # depth-only regression: EC (depth-free) is unchanged, MVC worse -> reject under both rules
+    for rule in ("combined", "both"):
+        depth_only = guard_decision(pairs, baseline=exact, adapted=_perturbed(exact, 0.0, 1.2), rule=rule)
+        assert not depth_only.accepted and depth_only.ec_adapted == pytest.approx(depth_only.ec_base)
+        assert "MVC" in depth_only.reason
+        # depth-only improvement with EC equal: accepted (strictly better on one, not worse on the other)
+        assert guard_decision(pairs, baseline=_perturbed(exact, 0.0, 1.2), adapted=exact, rule=rule).accepted
+
+
+def test_combined_rule_trades_a_large_gain_against_a_small_loss() -> None:
+    """Depth much better, cameras slightly worse: ``combined`` accepts (its sqrt(MVC * EC) drops),
+    ``both`` rejects (EC rose); the reverse trade (depth much worse) is rejected by both."""
+    exact, pairs = _scene()
+    base = _perturbed(exact, 0.004, 1.3)
+    adapted = _perturbed(exact, 0.005, 1.0)
+    combined = guard_decision(pairs, baseline=base, adapted=adapted)
+    assert combined.ec_adapted > combined.ec_base and combined.mvc_adapted < combined.mvc_base
+    c = (combined.mvc_base * combined.ec_base) ** 0.5, (combined.mvc_adapted * combined.ec_adapted) ** 0.5
+    assert combined.accepted == (c[1] < c[0]) and combined.accepted, c
+    assert not guard_decision(pairs, baseline=base, adapted=adapted, rule="both").accepted
+    assert not guard_decision(pairs, baseline=adapted, adapted=base).accepted
 
 
 def test_guard_without_matches_rejects() -> None:
