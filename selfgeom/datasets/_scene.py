@@ -11,7 +11,7 @@ import dataclasses
 import logging
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 
@@ -24,6 +24,7 @@ __all__ = [
     "MIN_VIEWS",
     "ROTATION_TOL",
     "ImageCheck",
+    "SamplingOptions",
     "ViewCandidate",
     "build_manifest",
     "cam_from_world_tuple",
@@ -38,6 +39,16 @@ logger = logging.getLogger(__name__)
 
 ImageCheck = Literal["decode", "header"]
 """``decode``: fully decode each selected image (detects truncation); ``header``: read sizes only."""
+
+
+class SamplingOptions(TypedDict, total=False):
+    """The frame sampling and image check every loader takes; defaults: :func:`build_manifest`'s
+    (``max_frames=DA3_MAX_FRAMES``, ``seed=DA3_SEED``, ``check_images="decode"``)."""
+
+    max_frames: int | None
+    seed: int
+    check_images: ImageCheck
+
 
 MIN_VIEWS = 2
 ROTATION_TOL = 1e-3

@@ -13,16 +13,24 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pycolmap
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, intrinsics_tuple
+from selfgeom.datasets._scene import (
+    SamplingOptions,
+    ViewCandidate,
+    build_manifest,
+    cam_from_world_tuple,
+    intrinsics_tuple,
+)
 from selfgeom.datasets.images import natural_sort_key
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = [
     "COLMAP_PIXEL_OFFSET",
@@ -126,9 +134,7 @@ def load_colmap(
     scene_id: str | None = None,
     name_filter: Callable[[str], bool] | None = None,
     order: Literal["natural", "lexicographic"] = "natural",
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
+    **sampling: Unpack[SamplingOptions],
 ) -> SceneManifest:
     """Scene from a COLMAP model: registered images, ordered by name, with K and pose as GT.
 
@@ -207,8 +213,6 @@ def load_colmap(
             "colmap_cameras": cameras,
             "view_camera_ids": view_camera,
         },
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+        **sampling,
         source=mdir,
     )

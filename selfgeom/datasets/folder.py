@@ -13,13 +13,16 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from PIL import Image, UnidentifiedImageError
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest
+from selfgeom.datasets._scene import SamplingOptions, ViewCandidate, build_manifest
 from selfgeom.datasets.images import list_image_files
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.schemas.manifest import SceneManifest
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = ["NOT_VIEW_MODES", "NOT_VIEW_NAME_PARTS", "is_folder_scene", "load_folder", "view_image_files"]
 
@@ -72,9 +75,7 @@ def load_folder(
     path: str | Path,
     *,
     scene_id: str | None = None,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
+    **sampling: Unpack[SamplingOptions],
 ) -> SceneManifest:
     """Scene of the photos directly in ``path`` (``img2`` before ``img10``); the root is ``path``.
 
@@ -99,8 +100,6 @@ def load_folder(
             "source": str(root),
             "skipped_files": [{"name": name, "why": why} for name, why in skipped],
         },
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+        **sampling,
         source=root,
     )

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, check_K
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
+from selfgeom.datasets._scene import SamplingOptions, ViewCandidate, build_manifest, cam_from_world_tuple, check_K
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = ["MiddleburyView", "find_par_file", "load_middlebury", "read_par_file"]
 
@@ -84,9 +87,7 @@ def load_middlebury(
     *,
     par_file: str | Path | None = None,
     scene_id: str | None = None,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
+    **sampling: Unpack[SamplingOptions],
 ) -> SceneManifest:
     """Scene of a Middlebury directory (images next to the ``*_par.txt``); every listed image must exist."""
     root = Path(scene_dir).resolve()
@@ -108,8 +109,6 @@ def load_middlebury(
         dataset="middlebury",
         candidates=candidates,
         provenance={"loader": "middlebury", "par_file": str(par)},
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+        **sampling,
         source=par,
     )

@@ -14,14 +14,17 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from selfgeom.datasets._scene import ImageCheck, ViewCandidate, build_manifest, cam_from_world_tuple, check_K
+from selfgeom.datasets._scene import SamplingOptions, ViewCandidate, build_manifest, cam_from_world_tuple, check_K
 from selfgeom.datasets.images import list_image_files
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = ["StrechaCamera", "is_strecha_scene", "load_strecha", "read_strecha_camera"]
 
@@ -97,9 +100,7 @@ def load_strecha(
     scene_dir: str | Path,
     *,
     scene_id: str | None = None,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
+    **sampling: Unpack[SamplingOptions],
 ) -> SceneManifest:
     """Scene of a Strecha directory; images in natural name order, every one with its camera.
 
@@ -147,8 +148,6 @@ def load_strecha(
         dataset="strecha",
         candidates=candidates,
         provenance={"loader": "strecha", "source": str(root)},
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+        **sampling,
         source=root,
     )

@@ -20,25 +20,27 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from selfgeom.datasets._scene import (
-    ImageCheck,
+    SamplingOptions,
     ViewCandidate,
-    build_manifest,
     cam_from_world_tuple,
-    gt_geometry,
     intrinsics_tuple,
     present_scenes,
     relpath,
 )
 from selfgeom.datasets.colmap import COLMAP_PIXEL_OFFSET
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
+from selfgeom.datasets.da3._protocol import protocol_manifest
 from selfgeom.errors import BadInputError
 from selfgeom.geometry.so3 import quat_wxyz_to_rotmat
 from selfgeom.schemas.manifest import SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = [
     "CALIB_DIR",
@@ -149,14 +151,7 @@ def list_scenes(root: str | Path) -> list[str]:
     return present_scenes(SCENES, lambda s: r / s / CALIB_DIR, dataset="ETH3D", root=r)
 
 
-def load_eth3d(
-    root: str | Path,
-    scene: str,
-    *,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
-) -> SceneManifest:
+def load_eth3d(root: str | Path, scene: str, **sampling: Unpack[SamplingOptions]) -> SceneManifest:
     """One ETH3D scene as the protocol reads it; manifest root = ``root``."""
     r = Path(root).resolve()
     sid = f"eth3d-{scene}"
@@ -203,22 +198,16 @@ def load_eth3d(
         "scene %s: %d of %d images used (filtered %d, missing image or camera %d)",
         sid, len(candidates), len(entries), filtered, missing,
     )  # fmt: skip
-    mesh = sdir / "combined_mesh.ply"
-    return build_manifest(
-        scene_id=sid,
-        root=r,
-        dataset="eth3d",
-        candidates=candidates,
-        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
-        provenance={
-            "loader": "eth3d",
-            "scene": scene,
-            "num_filtered": filtered,
-            "num_missing": missing,
-            "da3_principal_point_offset_px": COLMAP_PIXEL_OFFSET,
-        },
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+    return protocol_manifest(
+        "eth3d",
+        scene,
+        r,
+        candidates,
+        geometry=sdir / "combined_mesh.ply",
+        kind="mesh",
+        eval_preset=EVAL_PRESET,
         source=imgs_p,
+        provenance={"num_filtered": filtered, "num_missing": missing},
+        principal_point_offset_px=COLMAP_PIXEL_OFFSET,
+        **sampling,
     )

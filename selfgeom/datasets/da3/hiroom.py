@@ -20,21 +20,17 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from selfgeom.datasets._scene import (
-    ImageCheck,
-    ViewCandidate,
-    build_manifest,
-    cam_from_world_tuple,
-    check_K,
-    gt_geometry,
-    relpath,
-)
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
+from selfgeom.datasets._scene import SamplingOptions, ViewCandidate, cam_from_world_tuple, check_K, relpath
+from selfgeom.datasets.da3._protocol import protocol_manifest
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = ["DEPTH_SCALE_M", "EVAL_PRESET", "SCENE_LIST", "gt_point_cloud_path", "list_scenes", "load_hiroom"]
 
@@ -70,14 +66,7 @@ def _load_npy(path: Path, shape: tuple[int, int], scene_id: str, what: str) -> n
     return arr.astype(np.float64)
 
 
-def load_hiroom(
-    root: str | Path,
-    scene: str,
-    *,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
-) -> SceneManifest:
+def load_hiroom(root: str | Path, scene: str, **sampling: Unpack[SamplingOptions]) -> SceneManifest:
     """One HiRoom scene as the protocol reads it; manifest root = ``root``."""
     r = Path(root).resolve()
     sid = f"hiroom-{scene}"
@@ -112,16 +101,14 @@ def load_hiroom(
         candidates.append(ViewCandidate(name=name, image_path=image_dir / name, gt=gt, calib_path=pose))
     if no_pose:
         logger.info("scene %s: %d images without a pose file skipped", sid, no_pose)
-    pcd = gt_point_cloud_path(r, scene)
-    return build_manifest(
-        scene_id=sid,
-        root=r,
-        dataset="hiroom",
-        candidates=candidates,
-        scene_gt=gt_geometry(pcd, r, kind="points", eval_preset=EVAL_PRESET, scene=sid),
-        provenance={"loader": "hiroom", "scene": scene, "da3_principal_point_offset_px": 0.0},
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+    return protocol_manifest(
+        "hiroom",
+        scene,
+        r,
+        candidates,
+        geometry=gt_point_cloud_path(r, scene),
+        kind="points",
+        eval_preset=EVAL_PRESET,
         source=image_dir,
+        **sampling,
     )

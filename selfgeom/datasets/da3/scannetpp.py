@@ -24,23 +24,19 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from selfgeom.datasets._scene import (
-    ImageCheck,
-    ViewCandidate,
-    build_manifest,
-    cam_from_world_tuple,
-    gt_geometry,
-    present_scenes,
-    relpath,
-)
+from selfgeom.datasets._scene import SamplingOptions, ViewCandidate, cam_from_world_tuple, present_scenes, relpath
 from selfgeom.datasets.colmap import camera_K, camera_record, read_colmap_model
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
+from selfgeom.datasets.da3._protocol import protocol_manifest
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneManifest, ViewGT, ViewRecord
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = [
     "DEPTH_SCALE_M",
@@ -94,14 +90,7 @@ def list_scenes(root: str | Path) -> list[str]:
     return present_scenes(SCENES, lambda s: r / s / MODEL_SUBDIR, dataset="ScanNet++", root=r)
 
 
-def load_scannetpp(
-    root: str | Path,
-    scene: str,
-    *,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
-) -> SceneManifest:
+def load_scannetpp(root: str | Path, scene: str, **sampling: Unpack[SamplingOptions]) -> SceneManifest:
     """One ScanNet++ scene as the protocol reads it; manifest root = ``root``."""
     r = Path(root).resolve()
     sid = f"scannetpp-{scene}"
@@ -151,24 +140,17 @@ def load_scannetpp(
         view_camera[name] = int(im.camera_id)
     if missing:
         logger.info("scene %s: %d iPhone images missing on disk or unregistered", sid, missing)
-    mesh = r / scene / "scans" / "mesh_aligned_0.05.ply"
-    return build_manifest(
-        scene_id=sid,
-        root=r,
-        dataset="scannetpp",
-        candidates=candidates,
-        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
-        provenance={
-            "loader": "scannetpp",
-            "scene": scene,
-            "colmap_cameras": cameras,
-            "view_camera_ids": view_camera,
-            "da3_principal_point_offset_px": 0.0,
-        },
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+    return protocol_manifest(
+        "scannetpp",
+        scene,
+        r,
+        candidates,
+        geometry=r / scene / "scans" / "mesh_aligned_0.05.ply",
+        kind="mesh",
+        eval_preset=EVAL_PRESET,
         source=mdir,
+        provenance={"colmap_cameras": cameras, "view_camera_ids": view_camera},
+        **sampling,
     )
 
 

@@ -29,21 +29,24 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from selfgeom.datasets._scene import (
-    ImageCheck,
+    SamplingOptions,
     ViewCandidate,
     build_manifest,
     cam_from_world_tuple,
-    gt_geometry,
     present_scenes,
     relpath,
 )
-from selfgeom.datasets.sampling import DA3_MAX_FRAMES, DA3_SEED
+from selfgeom.datasets.da3._protocol import protocol_manifest
 from selfgeom.errors import BadInputError
 from selfgeom.schemas.manifest import SceneGT, SceneManifest, ViewGT
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing.Unpack from Python 3.11
 
 __all__ = [
     "CX",
@@ -143,9 +146,7 @@ def load_sevenscenes_sequence(
     folder: str | Path,
     *,
     scene_id: str | None = None,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
+    **sampling: Unpack[SamplingOptions],
 ) -> SceneManifest:
     """One 7Scenes sequence in the download layout (see the module docstring); manifest root = ``folder``."""
     d = Path(folder).resolve()
@@ -173,21 +174,12 @@ def load_sevenscenes_sequence(
         candidates=candidates,
         scene_gt=SceneGT(eval_preset=EVAL_PRESET),
         provenance={"loader": "7scenes-sequence", "source": str(d), "da3_principal_point_offset_px": 0.0},
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
         source=d,
+        **sampling,
     )
 
 
-def load_sevenscenes(
-    root: str | Path,
-    scene: str,
-    *,
-    max_frames: int | None = DA3_MAX_FRAMES,
-    seed: int = DA3_SEED,
-    check_images: ImageCheck = "decode",
-) -> SceneManifest:
+def load_sevenscenes(root: str | Path, scene: str, **sampling: Unpack[SamplingOptions]) -> SceneManifest:
     """One 7Scenes scene as the protocol reads it; manifest root = ``root``.
 
     Frames missing their colour or pose file are skipped (logged); a missing depth file leaves
@@ -216,16 +208,15 @@ def load_sevenscenes(
         logger.info("scene %s: %d of %d frame slots lack a colour or pose file", sid, skipped, n_slots)
     if no_depth:
         logger.warning("scene %s: %d frames have no depth file (no GT mask for them)", sid, no_depth)
-    mesh = _data(r) / "meshes" / f"{scene}.ply"
-    return build_manifest(
-        scene_id=sid,
-        root=r,
-        dataset="7scenes",
-        candidates=candidates,
-        scene_gt=gt_geometry(mesh, r, kind="mesh", eval_preset=EVAL_PRESET, scene=sid),
-        provenance={"loader": "7scenes", "scene": scene, "sequence": seq, "da3_principal_point_offset_px": 0.0},
-        max_frames=max_frames,
-        seed=seed,
-        check_images=check_images,
+    return protocol_manifest(
+        "7scenes",
+        scene,
+        r,
+        candidates,
+        geometry=_data(r) / "meshes" / f"{scene}.ply",
+        kind="mesh",
+        eval_preset=EVAL_PRESET,
         source=folder,
+        provenance={"sequence": seq},
+        **sampling,
     )
