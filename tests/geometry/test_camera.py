@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from selfgeom.errors import ShapeError
@@ -25,19 +25,9 @@ from selfgeom.geometry.camera import (
     unproject_pixels,
 )
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
+from tests.geometry._helpers import F64, SEEDS, property_settings, random_pose
 
-SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
-PROPERTY = settings(max_examples=60, deadline=None)
-F64 = torch.float64
-
-
-def random_pose(
-    g: torch.Generator, batch: tuple[int, ...] = (), dtype=F64
-) -> torch.Tensor:
-    """``(*batch, 4, 4)`` rigid transform with rotation angle up to ~2.7 rad."""
-    R = axis_angle_to_rotmat(torch.randn(*batch, 3, generator=g, dtype=dtype))
-    t = 3 * torch.randn(*batch, 3, 1, generator=g, dtype=dtype)
-    return to_homogeneous_pose(torch.cat([R, t], dim=-1))
+PROPERTY = property_settings(60)
 
 
 def random_K(

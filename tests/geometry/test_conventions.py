@@ -15,8 +15,7 @@ import numpy as np
 import pycolmap
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given
 
 from selfgeom.errors import ShapeError
 from selfgeom.geometry.camera import (
@@ -26,7 +25,6 @@ from selfgeom.geometry.camera import (
     pixel_grid,
     project_points,
     scale_intrinsics,
-    to_homogeneous_pose,
     transform_points,
 )
 from selfgeom.geometry.conventions import (
@@ -50,17 +48,10 @@ from selfgeom.geometry.conventions import (
 )
 from selfgeom.geometry.epipolar import fundamental_from_poses, sampson_distance
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, rotmat_to_quat_xyzw
+from tests.geometry._helpers import F64, SEEDS, property_settings, random_pose
 
-SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
-PROPERTY = settings(max_examples=50, deadline=None)
-F64 = torch.float64
+PROPERTY = property_settings(50)
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
-
-
-def random_pose(g: torch.Generator, batch: tuple[int, ...] = ()) -> torch.Tensor:
-    R = axis_angle_to_rotmat(torch.randn(*batch, 3, generator=g, dtype=F64))
-    t = 2 * torch.randn(*batch, 3, 1, generator=g, dtype=F64)
-    return to_homogeneous_pose(torch.cat([R, t], dim=-1))
 
 
 def scalar(v: float) -> torch.Tensor:

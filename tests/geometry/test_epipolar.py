@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from selfgeom.errors import ShapeError
@@ -23,10 +23,9 @@ from selfgeom.geometry.epipolar import (
 )
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.selfcheck import make_two_view_scene
+from tests.geometry._helpers import F64, SEEDS, property_settings
 
-SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
-PROPERTY = settings(max_examples=50, deadline=None)
-F64 = torch.float64
+PROPERTY = property_settings(50)
 
 
 def scene(seed: int, n: int = 32, dtype: torch.dtype = F64):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -24,10 +24,9 @@ from selfgeom.geometry.so3 import (
     rotmat_to_quat_xyzw,
     rotmat_to_rotation_6d,
 )
+from tests.geometry._helpers import F64, SEEDS, property_settings
 
-SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
-PROPERTY = settings(max_examples=80, deadline=None)
-F64 = torch.float64
+PROPERTY = property_settings(80)
 COMPONENT = st.floats(-1.0, 1.0, allow_nan=False)
 QUATS = st.tuples(COMPONENT, COMPONENT, COMPONENT, COMPONENT).filter(
     lambda q: sum(c * c for c in q) > 1e-4
