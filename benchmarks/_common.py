@@ -145,6 +145,16 @@ def write_json(name: str, payload: Mapping[str, Any], out: Path | None = None) -
     return path
 
 
+def write_result(
+    name: str, head: Mapping[str, Any], data: Mapping[str, Any], *, wall_s: float, out: Path | None = None
+) -> int:
+    """Write a benchmark's record (``head``, then ``wall_s`` and :func:`machine_record`, then ``data``)
+    with :func:`write_json`, say where, and return the exit status 0."""
+    path = write_json(name, {**head, "wall_s": wall_s, "machine": machine_record(), **data}, out)
+    print(f"wrote {path} ({wall_s:.0f} s)")
+    return 0
+
+
 def _clean(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None

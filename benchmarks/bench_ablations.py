@@ -391,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     print_summary(summary, iterations, len(scenes))
     from selfgeom.tta.config import TTAConfig
 
-    result = {
+    head = {
         "benchmark": "bench_ablations",
         "small": args.small,
         "seeds": [s["seed"] for s in specs],
@@ -411,14 +411,8 @@ def main(argv: list[str] | None = None) -> int:
         "paper_reference": "VGGT on ETH3D (paper ablation tables)",
         "paper_columns": [k for k, _ in PAPER_COLUMNS],
         "paper_baseline": list(PAPER_BASELINE),
-        "wall_s": wall,
-        "machine": C.machine_record(),
-        "scenes": scenes,
-        "summary": summary,
     }
-    path = C.write_json("bench_ablations", result, args.out)
-    print(f"wrote {path} ({wall:.0f} s)")
-    return 0
+    return C.write_result("bench_ablations", head, {"scenes": scenes, "summary": summary}, wall_s=wall, out=args.out)
 
 
 if __name__ == "__main__":

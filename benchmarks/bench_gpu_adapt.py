@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if skipped:
         print(f"skipped: {skipped}")
-    result = {
+    head = {
         "benchmark": "bench_gpu_adapt",
         "ran": True,
         "seeds": [C.BENCH_SEED0],
@@ -316,14 +316,9 @@ def main(argv: list[str] | None = None) -> int:
         "device": device_name,
         "models_skipped": skipped,
         "cpu_prepare_s": prep_s,
-        "wall_s": time.perf_counter() - t0,
-        "machine": C.machine_record(),
-        "paper": _paper(),
-        "cases": cases,
     }
-    path = C.write_json("bench_gpu_adapt", result, args.out)
-    print(f"wrote {path}")
-    return 0
+    data = {"paper": _paper(), "cases": cases}
+    return C.write_result("bench_gpu_adapt", head, data, wall_s=time.perf_counter() - t0, out=args.out)
 
 
 if __name__ == "__main__":

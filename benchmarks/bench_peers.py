@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     C.print_table(
         f"Peers on {len(scenes)} held-out synthetic scenes (mean)", headers, table_rows(summary, list(methods))
     )
-    result = {
+    head = {
         "benchmark": "bench_peers",
         "small": args.small,
         "seeds": {"scenes": [s["seed"] for s in specs]},
@@ -124,14 +124,9 @@ def main(argv: list[str] | None = None) -> int:
             "torch_threads": threads,
             "guard": False,
         },
-        "wall_s": time.perf_counter() - t0,
-        "machine": C.machine_record(),
-        "scenes": scenes,
-        "summary": summary,
     }
-    path = C.write_json("bench_peers", result, args.out)
-    print(f"wrote {path}")
-    return 0
+    data = {"scenes": scenes, "summary": summary}
+    return C.write_result("bench_peers", head, data, wall_s=time.perf_counter() - t0, out=args.out)
 
 
 if __name__ == "__main__":

@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         headers,
         rows,
     )
-    result = {
+    head = {
         "benchmark": "bench_tta_cost",
         "small": args.small,
         "seeds": {"scene": "data/sample_scene (SyntheticSceneConfig preset demo, seed 2)", "tta_seed": 0},
@@ -298,13 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             "torch_threads": threads,
             "target_ratio": TARGET_RATIO,
         },
-        "wall_s": wall,
-        "machine": C.machine_record(),
-        "cases": cases,
     }
-    path = C.write_json("bench_tta_cost", result, args.out)
-    print(f"wrote {path} ({wall:.0f} s)")
-    return 0
+    return C.write_result("bench_tta_cost", head, {"cases": cases}, wall_s=wall, out=args.out)
 
 
 if __name__ == "__main__":
