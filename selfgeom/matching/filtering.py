@@ -62,13 +62,12 @@ __all__ = [
     "FilterOutput",
     "FilterResult",
     "ThresholdRule",
-    "ec_filter",
     "ec_residuals",
     "filter_matches",
-    "mvc_filter",
     "mvc_residuals",
     "robust_threshold",
     "sample_depth",
+    "threshold_filter",
 ]
 
 MAD_TO_SIGMA = 1.4826
@@ -237,54 +236,23 @@ def mvc_residuals(
     return torch.where(ok & (z > 1e-8), err, torch.full_like(err, float("inf")))
 
 
-def _apply(
-    residual: torch.Tensor, valid: torch.Tensor | None, rule: ThresholdRule, group: torch.Tensor | None
+def threshold_filter(
+    residual: torch.Tensor, rule: ThresholdRule, valid: torch.Tensor | None = None, group: torch.Tensor | None = None
 ) -> FilterResult:
+    """Keep the matches with ``residual <= t`` (``t`` by ``rule``, see the module docstring), e.g. the
+    EC filter on :func:`ec_residuals`, the MVC filter on :func:`mvc_residuals`.
+
+    Args:
+        residual: ``(*B, N)`` residuals in px.
+        rule: threshold rule.
+        valid: ``(*B, N)`` entries taking part (padding or earlier removals are ``False``).
+        group: ``(N,)`` ids for per-group thresholds of a flat list (see :func:`robust_threshold`).
+    """
     valid = torch.ones_like(residual, dtype=torch.bool) if valid is None else valid
     t = robust_threshold(residual, valid, rule, group)
     per_entry = t[..., None] if group is None else t[group.long()]
     keep = valid & torch.isfinite(residual) & (residual <= per_entry)
     return FilterResult(keep=keep, residual_px=residual, threshold_px=t)
-
-
-def ec_filter(
-    uv_i: torch.Tensor,
-    uv_j: torch.Tensor,
-    F_ij: torch.Tensor,
-    rule: ThresholdRule,
-    valid: torch.Tensor | None = None,
-    group: torch.Tensor | None = None,
-) -> FilterResult:
-    """EC filter: keep matches with ``sqrt(Sampson) <= t`` (rule in the module docstring).
-
-    Args:
-        uv_i, uv_j: ``(*B, N, 2)`` matched pixels in views ``i`` and ``j``.
-        F_ij: ``F_{i<-j}`` ``(*B, 3, 3)`` or ``(*B, N, 3, 3)``, from the current cameras
-            (:func:`selfgeom.geometry.epipolar.fundamental_from_poses`).
-        rule: threshold rule.
-        valid: ``(*B, N)`` entries taking part (padding or earlier removals are ``False``).
-        group: ``(N,)`` ids for per-group thresholds of a flat list (see :func:`robust_threshold`).
-    """
-    return _apply(ec_residuals(uv_i, uv_j, F_ij), valid, rule, group)
-
-
-def mvc_filter(
-    uv_src: torch.Tensor,
-    uv_tgt: torch.Tensor,
-    depth_src_at_uv: torch.Tensor,
-    K_src: torch.Tensor,
-    cam_from_world_src: torch.Tensor,
-    K_tgt: torch.Tensor,
-    cam_from_world_tgt: torch.Tensor,
-    rule: ThresholdRule,
-    valid: torch.Tensor | None = None,
-    group: torch.Tensor | None = None,
-) -> FilterResult:
-    """MVC filter: keep matches whose source pixel, lifted with the current source depth
-    ``depth_src_at_uv`` ``(*B, N)`` (e.g. :func:`sample_depth`) and reprojected with the current
-    cameras, lands within ``t`` px of the target pixel."""
-    r = mvc_residuals(uv_src, uv_tgt, depth_src_at_uv, K_src, cam_from_world_src, K_tgt, cam_from_world_tgt)
-    return _apply(r, valid, rule, group)
 
 
 def filter_matches(
@@ -320,12 +288,11 @@ def filter_matches(
     keep = torch.ones(uv_i.shape[:-1], dtype=torch.bool, device=uv_i.device) if valid is None else valid.clone()
     ec = mvc = None
     if config.use_ec:
-        ec = ec_filter(uv_i, uv_j, F_ij, config.ec, keep, group)
+        ec = threshold_filter(ec_residuals(uv_i, uv_j, F_ij), config.ec, keep, group)
         keep = ec.keep
     if config.use_mvc:
-        mvc = mvc_filter(
-            uv_j, uv_i, depth_j_at_uv, K_j, cam_from_world_j, K_i, cam_from_world_i, config.mvc, keep, group
-        )
+        r = mvc_residuals(uv_j, uv_i, depth_j_at_uv, K_j, cam_from_world_j, K_i, cam_from_world_i)
+        mvc = threshold_filter(r, config.mvc, keep, group)
         keep = mvc.keep
     return FilterOutput(keep=keep, ec=ec, mvc=mvc)
 

@@ -13,13 +13,12 @@ from selfgeom.geometry.epipolar import epipolar_lines, fundamental_from_poses, r
 from selfgeom.matching.filtering import (
     FilterConfig,
     ThresholdRule,
-    ec_filter,
     ec_residuals,
     filter_matches,
-    mvc_filter,
     mvc_residuals,
     robust_threshold,
     sample_depth,
+    threshold_filter,
 )
 from selfgeom.matching.quality import filter_quality
 
@@ -67,7 +66,7 @@ def _matches(n: int, outlier_frac: float, seed: int, *, epipolar_outliers: bool 
     return {"uv_i": uv_i, "uv_j": uv_j, "depth_j": d, "K": Kt, "T_i": Ti, "T_j": Tj, "F": F}, inlier
 
 
-def _run(data, cfg):
+def _run(data, cfg, valid=None):
     return filter_matches(
         data["uv_i"],
         data["uv_j"],
@@ -78,6 +77,7 @@ def _run(data, cfg):
         K_j=data["K"],
         cam_from_world_j=data["T_j"],
         config=cfg,
+        valid=valid,
     )
 
 
@@ -111,7 +111,7 @@ def test_residuals_are_zero_at_gt_and_invalid_depth_is_inf():
     depth[:3] = torch.tensor([0.0, -1.0, float("nan")], dtype=torch.float64)
     r = mvc_residuals(data["uv_j"], data["uv_i"], depth, data["K"], data["T_j"], data["K"], data["T_i"])
     assert torch.isinf(r[:3]).all() and r[3:].max() < 1e-6
-    res = mvc_filter(data["uv_j"], data["uv_i"], depth, data["K"], data["T_j"], data["K"], data["T_i"], ThresholdRule())
+    res = threshold_filter(r, ThresholdRule())
     assert not res.keep[:3].any() and res.keep[3:].all()
 
 
@@ -142,18 +142,7 @@ def test_float32_and_valid_mask():
     assert res.keep.dtype == torch.bool and filter_quality(inlier, res.keep)["precision"] >= 0.99
     valid = torch.ones(300, dtype=torch.bool)
     valid[:100] = False
-    res_v = filter_matches(
-        d32["uv_i"],
-        d32["uv_j"],
-        F_ij=d32["F"],
-        depth_j_at_uv=d32["depth_j"],
-        K_i=d32["K"],
-        cam_from_world_i=d32["T_i"],
-        K_j=d32["K"],
-        cam_from_world_j=d32["T_j"],
-        config=FilterConfig(),
-        valid=valid,
-    )
+    res_v = _run(d32, FilterConfig(), valid=valid)
     assert not res_v.keep[:100].any()
 
 
@@ -202,7 +191,7 @@ def test_sample_depth_centres_bilinear_and_outside():
 def test_shape_errors():
     data, _ = _matches(20, 0.0, seed=6)
     with pytest.raises(ShapeError):
-        ec_filter(data["uv_i"][:, :1], data["uv_j"], data["F"], ThresholdRule())
+        ec_residuals(data["uv_i"][:, :1], data["uv_j"], data["F"])
     with pytest.raises(ShapeError):
         mvc_residuals(data["uv_j"], data["uv_i"][:10], data["depth_j"], data["K"], data["T_j"], data["K"], data["T_i"])
 
