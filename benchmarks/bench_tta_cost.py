@@ -200,27 +200,11 @@ def measure_case(
     }
 
 
-def _child(args: tuple[str, str, str, int, int, int | None, str]) -> dict[str, Any]:
-    work, scene, model, reps, max_views, long_side, gd_scope = args
-    return measure_case(
-        Path(work), scene, model, reps=reps, max_views=max_views, long_side=long_side, gd_scope=gd_scope
-    )
-
-
-def measure_isolated(
-    work: Path,
-    scene: str,
-    model: str,
-    *,
-    reps: int,
-    max_views: int,
-    long_side: int | None = None,
-    gd_scope: str = "mvc",
-) -> dict[str, Any]:
-    """:func:`measure_case` in a fresh spawned process (its own peak RSS)."""
+def measure_isolated(work: Path, scene: str, model: str, **options: Any) -> dict[str, Any]:
+    """:func:`measure_case` (the same arguments) in a fresh spawned process (its own peak RSS)."""
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(1) as pool:
-        return pool.map(_child, [(str(work), scene, model, reps, max_views, long_side, gd_scope)])[0]
+        return pool.apply(measure_case, (work, scene, model), options)
 
 
 def table(cases: list[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
