@@ -21,6 +21,7 @@ from selfgeom.datasets.registry import list_scenes, load_scene
 from selfgeom.geometry.camera import scale_intrinsics
 from selfgeom.geometry.epipolar import fundamental_from_poses, sampson_distance
 from selfgeom.schemas.manifest import SceneManifest
+from tests.real_matches import sift_inliers
 
 MEDIAN_MAX_PX = 1.5
 MIN_INLIERS = 50
@@ -46,20 +47,6 @@ def _view_inputs(m: SceneManifest, k: int, reduce: int) -> tuple[np.ndarray, tor
     return img, K, torch.tensor(v.gt.cam_from_world, dtype=torch.float64)
 
 
-def _inlier_matches(img_i: np.ndarray, img_j: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    sift = cv2.SIFT_create(nfeatures=4000)
-    kp_i, des_i = sift.detectAndCompute(img_i, None)
-    kp_j, des_j = sift.detectAndCompute(img_j, None)
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_i, des_j, k=2)
-    good = [a for a, b in (p for p in pairs if len(p) == 2) if a.distance < 0.75 * b.distance]
-    uv_i = np.float64([kp_i[a.queryIdx].pt for a in good])
-    uv_j = np.float64([kp_j[a.trainIdx].pt for a in good])
-    cv2.setRNGSeed(0)
-    _, mask = cv2.findFundamentalMat(uv_i, uv_j, cv2.FM_RANSAC, 1.0, 0.999)
-    inl = mask.ravel().astype(bool)
-    return torch.from_numpy(uv_i[inl]), torch.from_numpy(uv_j[inl])
-
-
 def _rotate_about_baseline(T_j: torch.Tensor, T_i: torch.Tensor, angle_deg: float) -> torch.Tensor:
     """Camera ``j`` rotated in place about the baseline axis (towards camera ``i``): every ray of
     ``j`` leaves its epipolar plane, so matches move across, not along, their epipolar lines."""
@@ -76,7 +63,7 @@ def _rotate_about_baseline(T_j: torch.Tensor, T_i: torch.Tensor, angle_deg: floa
 def _check_pair(m: SceneManifest, i: int, j: int, reduce: int) -> None:
     img_i, K_i, T_i = _view_inputs(m, i, reduce)
     img_j, K_j, T_j = _view_inputs(m, j, reduce)
-    uv_i, uv_j = _inlier_matches(img_i, img_j)
+    uv_i, uv_j = sift_inliers(img_i, img_j, nfeatures=4000)
     assert len(uv_i) >= MIN_INLIERS
     err = sampson_distance(fundamental_from_poses(K_i, T_i, K_j, T_j), uv_i, uv_j).sqrt()
     median = float(err.median())

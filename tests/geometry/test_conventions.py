@@ -49,6 +49,7 @@ from selfgeom.geometry.conventions import (
 from selfgeom.geometry.epipolar import fundamental_from_poses, sampson_distance
 from selfgeom.geometry.so3 import axis_angle_to_rotmat, rotmat_to_quat_xyzw
 from tests.geometry._helpers import F64, SEEDS, property_settings, random_pose
+from tests.real_matches import sift_inliers
 
 PROPERTY = property_settings(50)
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
@@ -330,23 +331,6 @@ def test_middlebury_fact_known_answer() -> None:
     torch.testing.assert_close(transform_points(T, X), X @ R.T + t)
 
 
-def _sift_inliers(
-    img_a: np.ndarray, img_b: np.ndarray
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """SIFT + ratio test + OpenCV RANSAC F (1 px): matches selected without any GT."""
-    sift = cv2.SIFT_create(nfeatures=2000)
-    ka, da = sift.detectAndCompute(img_a, None)
-    kb, db = sift.detectAndCompute(img_b, None)
-    knn = cv2.BFMatcher().knnMatch(da, db, k=2)
-    good = [m for m, n in knn if m.distance < 0.75 * n.distance]
-    pa = np.float64([ka[m.queryIdx].pt for m in good])
-    pb = np.float64([kb[m.trainIdx].pt for m in good])
-    cv2.setRNGSeed(0)
-    _, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
-    keep = mask.ravel().astype(bool)
-    return torch.from_numpy(pa[keep]), torch.from_numpy(pb[keep])
-
-
 def _read_strecha(name: str) -> tuple[torch.Tensor, torch.Tensor]:
     rows = (
         (REAL / "fountain-P11" / "gt_dense_cameras" / f"{name}.camera")
@@ -378,7 +362,7 @@ def test_strecha_fountain_gt_explains_real_matches() -> None:
     ]
     hw = imgs[0].shape[:2]
     assert hw == (512, 768)
-    uv_a, uv_b = _sift_inliers(*imgs)
+    uv_a, uv_b = sift_inliers(*imgs, nfeatures=2000)
     assert len(uv_a) > 100
     (K_a, T_a), (K_b, T_b) = _read_strecha("0000.jpg"), _read_strecha("0001.jpg")
     K_a, K_b = (
@@ -438,7 +422,7 @@ def test_middlebury_temple_gt_explains_real_matches() -> None:
         cv2.imread(str(REAL / "templeSparseRing" / n), cv2.IMREAD_GRAYSCALE)
         for n in (name_a, name_b)
     ]
-    uv_a, uv_b = _sift_inliers(*imgs)
+    uv_a, uv_b = sift_inliers(*imgs, nfeatures=2000)
     assert len(uv_a) > 50
     d = sampson_distance(fundamental_from_poses(K_a, T_a, K_b, T_b), uv_a, uv_b).sqrt()
     assert float(d.median()) < 0.5 and float(torch.quantile(d, 0.9)) < 1.5
