@@ -63,7 +63,6 @@ __all__ = [
     "read_marker",
     "read_stage_warnings",
     "run_stage",
-    "stage_key",
     "upstream_key",
     "write_stage_warnings",
 ]
@@ -155,17 +154,6 @@ def make_stage_key(
         upstream_keys=ups,
         raw_inputs=fingerprint_inputs(raw_inputs),
     )
-
-
-def stage_key(
-    stage: StageName,
-    code_version: str,
-    config: StageConfig | Mapping[str, Any] | None,
-    upstream_keys: Iterable[str] = (),
-    raw_inputs: Iterable[str | Path] = (),
-) -> str:
-    """The sha256 content key of a stage run (see :func:`make_stage_key`)."""
-    return make_stage_key(stage, code_version, config, upstream_keys, raw_inputs).digest
 
 
 # --------------------------------------------------------------------------------------------

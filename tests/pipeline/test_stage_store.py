@@ -7,6 +7,7 @@ import json
 import os
 import threading
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -39,49 +40,53 @@ def test_key_changes_iff_its_inputs_change(tmp_path: Path) -> None:
         "upstream_keys": [UP_A, UP_B],
         "raw_inputs": [raw],
     }
-    k0 = store.stage_key(**base)
+
+    def key(**inputs: Any) -> str:
+        return store.make_stage_key(**inputs).digest
+
+    k0 = key(**base)
     # Same inputs, other spellings: same key.
-    assert store.stage_key(**{**base, "upstream_keys": [UP_B, UP_A, UP_A]}) == k0
-    assert store.stage_key(**{**base, "config": MatchConfig.from_dict({"matcher": "lightglue"})}) == k0
-    assert store.stage_key(**{**base, "raw_inputs": [str(raw)]}) == k0
+    assert key(**{**base, "upstream_keys": [UP_B, UP_A, UP_A]}) == k0
+    assert key(**{**base, "config": MatchConfig.from_dict({"matcher": "lightglue"})}) == k0
+    assert key(**{**base, "raw_inputs": [str(raw)]}) == k0
     # Each input changes it.
     changed = [
-        store.stage_key(**{**base, "stage": "filter"}),
-        store.stage_key(**{**base, "code_version": "4"}),
-        store.stage_key(**{**base, "config": MatchConfig(max_keypoints=1024)}),
-        store.stage_key(**{**base, "upstream_keys": [UP_A]}),
-        store.stage_key(**{**base, "upstream_keys": [UP_A, "c" * 64]}),
-        store.stage_key(**{**base, "raw_inputs": []}),
+        key(**{**base, "stage": "filter"}),
+        key(**{**base, "code_version": "4"}),
+        key(**{**base, "config": MatchConfig(max_keypoints=1024)}),
+        key(**{**base, "upstream_keys": [UP_A]}),
+        key(**{**base, "upstream_keys": [UP_A, "c" * 64]}),
+        key(**{**base, "raw_inputs": []}),
     ]
     raw.write_bytes(b"pixels!")  # size (and mtime) change
-    changed.append(store.stage_key(**base))
+    changed.append(key(**base))
     raw.write_bytes(b"pixelz!")  # content alone: same size
     os.utime(raw, ns=(2, 2))
-    changed.append(store.stage_key(**base))
+    changed.append(key(**base))
     assert len({k0, *changed}) == len(changed) + 1
     # The key covers content, not the time stamp: the same bytes copied back keep the key.
     raw.write_bytes(b"pixels")
-    assert store.stage_key(**base) == k0
+    assert key(**base) == k0
     os.utime(raw, ns=(1, 1))  # mtime alone
-    assert store.stage_key(**base) == k0
+    assert key(**base) == k0
 
 
 def test_mapping_configs_are_canonical() -> None:
-    a = store.stage_key("filter", "1", {"b": 1, "a": [1.5, "x"]})
-    b = store.stage_key("filter", "1", {"a": [1.5, "x"], "b": 1})
+    a = store.make_stage_key("filter", "1", {"b": 1, "a": [1.5, "x"]}).digest
+    b = store.make_stage_key("filter", "1", {"a": [1.5, "x"], "b": 1}).digest
     assert a == b and len(a) == 64
-    assert store.stage_key("filter", "1", None) == store.stage_key("filter", "1", {})
+    assert store.make_stage_key("filter", "1", None).digest == store.make_stage_key("filter", "1", {}).digest
 
 
 def test_key_argument_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown stage"):
-        store.stage_key("matching", "1", {})  # type: ignore[arg-type]
+        store.make_stage_key("matching", "1", {})  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="code_version"):
-        store.stage_key("match", "", {})
+        store.make_stage_key("match", "", {})
     with pytest.raises(ConfigError, match="sha256"):
-        store.stage_key("match", "1", {}, upstream_keys=["short"])
+        store.make_stage_key("match", "1", {}, upstream_keys=["short"])
     with pytest.raises(BadInputError, match="does not exist"):
-        store.stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "absent"])
+        store.make_stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "absent"])
 
 
 def test_directory_inputs_fingerprint_every_file(tmp_path: Path) -> None:
@@ -90,9 +95,9 @@ def test_directory_inputs_fingerprint_every_file(tmp_path: Path) -> None:
     (tmp_path / "d" / "sub" / "b.png").write_bytes(b"2")
     fp = store.fingerprint_inputs([tmp_path / "d"])
     assert [Path(p).name for p, _, _ in fp] == ["a.png", "b.png"]
-    k0 = store.stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "d"])
+    k0 = store.make_stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "d"]).digest
     (tmp_path / "d" / "sub" / "c.png").write_bytes(b"3")
-    assert store.stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "d"]) != k0
+    assert store.make_stage_key("ingest", "1", {}, raw_inputs=[tmp_path / "d"]).digest != k0
 
 
 # ---- run_stage ----------------------------------------------------------------------------
