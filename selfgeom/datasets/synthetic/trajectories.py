@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -102,7 +103,14 @@ def rotation_bins(cam_from_world: torch.Tensor) -> torch.Tensor:
     return torch.bincount(idx, minlength=ROTATION_N_BINS)
 
 
-def _best_by_coverage(draws: list[torch.Tensor]) -> torch.Tensor:
+def _best_draw(draw: Callable[[], list[torch.Tensor]], n_views: int) -> torch.Tensor:
+    """Up to ``_ATTEMPTS`` trajectories from ``draw``, stopping at one that fills every rotation
+    bin (at once for fewer than 6 views); the one filling the most bins (the first on ties)."""
+    draws = []
+    for _ in range(_ATTEMPTS):
+        draws.append(torch.stack(draw()))
+        if bool((rotation_bins(draws[-1]) > 0).all()) or n_views < 6:
+            break
     scores = [int((rotation_bins(T) > 0).sum()) for T in draws]
     best = int(np.argmax(scores))
     logger.debug("trajectory bin coverage %s, kept draw %d", scores, best)
@@ -123,8 +131,8 @@ def orbit(
 
     Azimuths are evenly spaced plus up to +-45% of a step of jitter; radii vary by +-10%.
     """
-    draws = []
-    for _ in range(_ATTEMPTS):
+
+    def draw() -> list[torch.Tensor]:
         yaw0 = rng.uniform(0.0, 2 * math.pi)
         step = 2 * math.pi / n_views
         phase, cycles = rng.uniform(0, 2 * math.pi), int(rng.integers(1, 4))
@@ -138,10 +146,9 @@ def orbit(
             tgt = tuple(c + rng.normal(0.0, 0.08 * radius_m) for c in centre)
             T = look_at(eye, tgt, roll_rad=math.radians(rng.normal(0.0, 3.0)))  # type: ignore[arg-type]
             poses.append(_jitter(T, rng, rot_jitter_deg, pos_jitter_m))
-        draws.append(torch.stack(poses))
-        if bool((rotation_bins(draws[-1]) > 0).all()) or n_views < 6:
-            break
-    return _best_by_coverage(draws)
+        return poses
+
+    return _best_draw(draw, n_views)
 
 
 def look_around(
@@ -158,8 +165,8 @@ def look_around(
     The centre wobbles by ``pos_jitter_m`` (a hand-held camera, a few centimetres), so views share
     almost no baseline.
     """
-    draws = []
-    for _ in range(_ATTEMPTS):
+
+    def draw() -> list[torch.Tensor]:
         yaw0 = rng.uniform(0.0, 2 * math.pi)
         step = 2 * math.pi / n_views
         poses = []
@@ -171,10 +178,9 @@ def look_around(
             tgt = (eye[0] + d[0], eye[1] + d[1], eye[2] + d[2])
             T = look_at(eye, tgt, roll_rad=math.radians(rng.normal(0.0, 3.0)))  # type: ignore[arg-type]
             poses.append(_jitter(T, rng, rot_jitter_deg, 0.0))
-        draws.append(torch.stack(poses))
-        if bool((rotation_bins(draws[-1]) > 0).all()) or n_views < 6:
-            break
-    return _best_by_coverage(draws)
+        return poses
+
+    return _best_draw(draw, n_views)
 
 
 def walk(
