@@ -212,13 +212,18 @@ def _ball(b: _Builder) -> Maker:
     return make
 
 
-def _barrel(b: _Builder) -> Maker:
-    r, hh = b.rng.uniform(0.12, 0.35), b.rng.uniform(0.2, 0.6)
+def _upright_cylinder(b: _Builder, radius: tuple[float, float], half_height: tuple[float, float]) -> Maker:
+    """A cylinder standing on the ground, its radius and half height drawn from the two ranges."""
+    r, hh = b.rng.uniform(*radius), b.rng.uniform(*half_height)
 
     def make(x: float, y: float, yaw: float, obj: int) -> tuple[list[PrimitiveSpec], float]:
         return [b.spec("cylinder", (x, y, hh), _tup(_rot_z(yaw)), (r, r, hh), obj, 0)], r
 
     return make
+
+
+def _barrel(b: _Builder) -> Maker:
+    return _upright_cylinder(b, (0.12, 0.35), (0.2, 0.6))
 
 
 def _log(b: _Builder) -> Maker:
@@ -407,12 +412,7 @@ def _tree(b: _Builder) -> Maker:
 
 
 def _tower(b: _Builder) -> Maker:
-    r, hh = b.rng.uniform(1.5, 3.0), b.rng.uniform(3.0, 8.0)
-
-    def make(x: float, y: float, yaw: float, obj: int) -> tuple[list[PrimitiveSpec], float]:
-        return [b.spec("cylinder", (x, y, hh), _tup(_rot_z(yaw)), (r, r, hh), obj, 0)], r
-
-    return make
+    return _upright_cylinder(b, (1.5, 3.0), (3.0, 8.0))
 
 
 def _dome(b: _Builder) -> Maker:
