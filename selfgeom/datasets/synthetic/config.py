@@ -110,22 +110,14 @@ class SyntheticSceneConfig(StageConfig):
         )
         need(0 <= self.seed < 2**63, f"seed must be in [0, 2**63), got {self.seed}")
         need(0 <= self.n_objects <= 64, f"n_objects must be in [0, 64], got {self.n_objects}")
-        need(
-            math.isfinite(self.noise_sigma) and 0.0 <= self.noise_sigma <= 64.0,
-            f"noise_sigma must be in [0, 64] grey levels, got {self.noise_sigma}",
-        )
-        need(
-            math.isfinite(self.texture_scale) and 0.1 <= self.texture_scale <= 10.0,
-            f"texture_scale must be in [0.1, 10], got {self.texture_scale}",
-        )
-        need(
-            math.isfinite(self.rot_jitter_deg) and 0.0 <= self.rot_jitter_deg <= 10.0,
-            f"rot_jitter_deg must be in [0, 10], got {self.rot_jitter_deg}",
-        )
-        need(
-            math.isfinite(self.pos_jitter_m) and 0.0 <= self.pos_jitter_m <= 0.1,
-            f"pos_jitter_m must be in [0, 0.1], got {self.pos_jitter_m}",
-        )
+        for name, lo, hi, unit in (
+            ("noise_sigma", 0.0, 64.0, " grey levels"),
+            ("texture_scale", 0.1, 10.0, ""),
+            ("rot_jitter_deg", 0.0, 10.0, ""),
+            ("pos_jitter_m", 0.0, 0.1, ""),
+        ):
+            value = getattr(self, name)
+            need(math.isfinite(value) and lo <= value <= hi, f"{name} must be in [{lo:g}, {hi:g}]{unit}, got {value}")
         need(0 <= self.gt_points <= 10_000_000, f"gt_points must be in [0, 1e7], got {self.gt_points}")
 
     @property
