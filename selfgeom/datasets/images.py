@@ -86,17 +86,6 @@ def _check_size(size: tuple[int, int], expected: tuple[int, int] | None, path: P
         )
 
 
-def image_size(
-    path: str | Path, *, scene: str | None = None, expected_size: tuple[int, int] | None = None
-) -> tuple[int, int]:
-    """``(width, height)`` from the file header only (fast; does not detect truncation)."""
-    p = Path(path)
-    with _open(p, scene) as im:
-        size = (int(im.width), int(im.height))
-    _check_size(size, expected_size, p, scene)
-    return size
-
-
 def _decode(p: Path, scene: str | None) -> Image.Image:
     im = _open(p, scene)
     try:
@@ -109,15 +98,28 @@ def _decode(p: Path, scene: str | None) -> Image.Image:
     return im
 
 
+def _size(
+    path: str | Path, scene: str | None, expected_size: tuple[int, int] | None, *, decode: bool
+) -> tuple[int, int]:
+    p = Path(path)
+    with (_decode if decode else _open)(p, scene) as im:
+        size = (int(im.width), int(im.height))
+    _check_size(size, expected_size, p, scene)
+    return size
+
+
+def image_size(
+    path: str | Path, *, scene: str | None = None, expected_size: tuple[int, int] | None = None
+) -> tuple[int, int]:
+    """``(width, height)`` from the file header only (fast; does not detect truncation)."""
+    return _size(path, scene, expected_size, decode=False)
+
+
 def validate_image(
     path: str | Path, *, scene: str | None = None, expected_size: tuple[int, int] | None = None
 ) -> tuple[int, int]:
     """Fully decode the image (detects truncated and corrupt files) and return ``(width, height)``."""
-    p = Path(path)
-    with _decode(p, scene) as im:
-        size = (int(im.width), int(im.height))
-    _check_size(size, expected_size, p, scene)
-    return size
+    return _size(path, scene, expected_size, decode=True)
 
 
 def read_image_rgb(
