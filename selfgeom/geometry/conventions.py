@@ -302,6 +302,13 @@ def da3_extrinsics_to_cam_from_world(extrinsics: torch.Tensor) -> torch.Tensor:
     return to_homogeneous_pose(check_pose("extrinsics", extrinsics))
 
 
+def _rt(R: torch.Tensor, t: torch.Tensor, names: tuple[str, str]) -> torch.Tensor:
+    """``[R | t]`` ``(*B, 3, 4)`` of ``R`` ``(*B, 3, 3)`` and ``t`` ``(*B, 3)``, their batch dims
+    broadcast (``names``: the caller's argument names, for the error)."""
+    batch = broadcast_batch(**{names[0]: R.shape[:-2], names[1]: t.shape[:-1]})
+    return torch.cat([R.expand(*batch, 3, 3), t.expand(*batch, 3)[..., None]], dim=-1)
+
+
 def colmap_to_cam_from_world(
     qvec_wxyz: torch.Tensor, tvec: torch.Tensor
 ) -> torch.Tensor:
@@ -317,10 +324,7 @@ def colmap_to_cam_from_world(
     check_tensor("qvec_wxyz", qvec_wxyz, (4,))
     check_tensor("tvec", tvec, (3,))
     check_same_dtype(qvec_wxyz=qvec_wxyz, tvec=tvec)
-    R = quat_wxyz_to_rotmat(qvec_wxyz)
-    batch = broadcast_batch(qvec_wxyz=R.shape[:-2], tvec=tvec.shape[:-1])
-    T = torch.cat([R.expand(*batch, 3, 3), tvec.expand(*batch, 3)[..., None]], dim=-1)
-    return to_homogeneous_pose(T)
+    return to_homogeneous_pose(_rt(quat_wxyz_to_rotmat(qvec_wxyz), tvec, ("qvec_wxyz", "tvec")))
 
 
 def cam_from_world_to_colmap(
@@ -462,18 +466,7 @@ def strecha_to_cam_from_world(
     check_tensor("R_world_from_cam", R_world_from_cam, (3, 3))
     check_tensor("center_world", center_world, (3,))
     check_same_dtype(R_world_from_cam=R_world_from_cam, center_world=center_world)
-    batch = broadcast_batch(
-        R_world_from_cam=R_world_from_cam.shape[:-2],
-        center_world=center_world.shape[:-1],
-    )
-    world_from_cam = torch.cat(
-        [
-            R_world_from_cam.expand(*batch, 3, 3),
-            center_world.expand(*batch, 3)[..., None],
-        ],
-        dim=-1,
-    )
-    return invert_pose(world_from_cam)
+    return invert_pose(_rt(R_world_from_cam, center_world, ("R_world_from_cam", "center_world")))
 
 
 def middlebury_to_cam_from_world(
@@ -493,15 +486,4 @@ def middlebury_to_cam_from_world(
     check_same_dtype(
         R_cam_from_world=R_cam_from_world, t_cam_from_world=t_cam_from_world
     )
-    batch = broadcast_batch(
-        R_cam_from_world=R_cam_from_world.shape[:-2],
-        t_cam_from_world=t_cam_from_world.shape[:-1],
-    )
-    T = torch.cat(
-        [
-            R_cam_from_world.expand(*batch, 3, 3),
-            t_cam_from_world.expand(*batch, 3)[..., None],
-        ],
-        dim=-1,
-    )
-    return to_homogeneous_pose(T)
+    return to_homogeneous_pose(_rt(R_cam_from_world, t_cam_from_world, ("R_cam_from_world", "t_cam_from_world")))
