@@ -10,6 +10,7 @@ its numbers were made. Timings pin torch to one intra-op thread (:func:`pin_thre
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import math
@@ -143,6 +144,19 @@ def write_json(name: str, payload: Mapping[str, Any], out: Path | None = None) -
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_clean(payload), indent=1, sort_keys=False) + "\n", encoding="utf-8")
     return path
+
+
+def suite_parser(doc: str, small: str, *, views: int, work: str) -> argparse.ArgumentParser:
+    """The arguments of a benchmark on the synthetic suite: ``--small`` (``small``: what it runs),
+    ``--scenes``, ``--views``, ``--num-sample-points``, ``--work`` (``CACHE / work``) and ``--out``."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
+    parser.add_argument("--small", action="store_true", help=small)
+    parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--views", type=int, default=views)
+    parser.add_argument("--num-sample-points", type=int, default=100_000)
+    parser.add_argument("--work", type=Path, default=CACHE / work)
+    parser.add_argument("--out", type=Path, default=None)
+    return parser
 
 
 def write_result(

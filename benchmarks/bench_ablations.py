@@ -39,7 +39,6 @@ Prints the tables and writes ``benchmarks/results/bench_ablations.json``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -362,15 +361,9 @@ def print_summary(summary: Mapping[str, Any], iterations: int, n_scenes: int) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--small", action="store_true", help="2 scenes, 6 iterations, one variant per block")
-    parser.add_argument("--scenes", type=int, default=4)
-    parser.add_argument("--views", type=int, default=12)
+    parser = C.suite_parser(__doc__, "2 scenes, 6 iterations, one variant per block", views=12, work="ablations")
     parser.add_argument("--iterations", type=int, default=10)
-    parser.add_argument("--num-sample-points", type=int, default=100_000)
     parser.add_argument("--recon", action="store_true", help="also F1 (TSDF fusion: minutes per variant on 2 cores)")
-    parser.add_argument("--work", type=Path, default=C.CACHE / "ablations")
-    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     threads = C.pin_threads(1)
     n_scenes, iterations, names = args.scenes, args.iterations, None

@@ -26,7 +26,6 @@ Usage: ``python benchmarks/bench_peers.py [--small] [--scenes 4]``. Prints the t
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -91,13 +90,7 @@ def table_rows(summary: dict[str, Any], methods: list[str]) -> list[list[str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--small", action="store_true", help="1 scene, the methods' smoke presets")
-    parser.add_argument("--scenes", type=int, default=4)
-    parser.add_argument("--views", type=int, default=10)
-    parser.add_argument("--num-sample-points", type=int, default=100_000)
-    parser.add_argument("--work", type=Path, default=C.CACHE / "peers")
-    parser.add_argument("--out", type=Path, default=None)
+    parser = C.suite_parser(__doc__, "1 scene, the methods' smoke presets", views=10, work="peers")
     args = parser.parse_args(argv)
     threads = C.pin_threads(1)
     n_scenes, methods = (1, SMALL_METHODS) if args.small else (args.scenes, METHODS)
