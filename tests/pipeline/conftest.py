@@ -12,6 +12,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -76,3 +77,23 @@ def make_dataset(tiny_scene_dir: Path):
         return root
 
     return make
+
+
+@pytest.fixture
+def fail_once(monkeypatch: pytest.MonkeyPatch):
+    """``fail_once(module, name, error)`` makes the stage runner ``module.name`` raise ``error`` on
+    its first call and run normally after; returns the list that gets one entry per call."""
+
+    def patch(module: Any, name: str, error: BaseException) -> list[int]:
+        real, calls = getattr(module, name), []
+
+        def flaky(config, layout, scene):
+            calls.append(1)
+            if len(calls) == 1:
+                raise error
+            return real(config, layout, scene)
+
+        monkeypatch.setattr(module, name, flaky)
+        return calls
+
+    return patch

@@ -28,21 +28,16 @@ def smoke(work: Path, dataset: Path, **changes) -> RunConfig:
     )  # fmt: skip
 
 
-def test_scene_flow_retries_transient_errors_and_equals_the_plain_runner(tmp_path, make_dataset, monkeypatch) -> None:
+def test_scene_flow_retries_transient_errors_and_equals_the_plain_runner(
+    tmp_path, make_dataset, monkeypatch, fail_once
+) -> None:
     import selfgeom.stages.baseline as baseline_module
     from selfgeom.pipeline.flows import scene_flow
 
     data = make_dataset(tmp_path / "data", ["a"])
     cfg = smoke(tmp_path / "flow", data, stages=("filter",))
-    real, calls = baseline_module.run_baseline, []
-
-    def flaky(config, layout, scene):
-        calls.append(1)
-        if len(calls) == 1:
-            raise RuntimeError("CUDA out of memory. Tried to allocate 20.00 MiB")
-        return real(config, layout, scene)
-
-    monkeypatch.setattr(baseline_module, "run_baseline", flaky)
+    real = baseline_module.run_baseline
+    calls = fail_once(baseline_module, "run_baseline", RuntimeError("CUDA out of memory. Tried to allocate 20.00 MiB"))
     report = scene_flow(cfg.to_dict(), "a")
     states = {k: v["state"] for k, v in report["stages"].items()}
     assert states == {s: "done" for s in FILTER_PLAN}

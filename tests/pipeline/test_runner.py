@@ -175,22 +175,14 @@ def test_failed_stage_blocks_only_its_dependents(full_run, tmp_path, monkeypatch
     assert [s.scene for s in work_dir_status(layout)] == [scene]
 
 
-def test_transient_error_is_retried(full_run, tmp_path, monkeypatch) -> None:
+def test_transient_error_is_retried(full_run, tmp_path, monkeypatch, fail_once) -> None:
     import selfgeom.stages.select_views as sv
 
     cfg = _clone(full_run[0], tmp_path / "work").replace(retries=2)
     layout = cfg.layout()
     (scene,) = layout.scene_ids()
     shutil.rmtree(layout.stage_dir(scene, "select_views"))
-    real, calls = sv.run_select_views, []
-
-    def flaky(config, layout, scene):
-        calls.append(1)
-        if len(calls) == 1:
-            raise OSError("stale NFS handle")
-        return real(config, layout, scene)
-
-    monkeypatch.setattr(sv, "run_select_views", flaky)
+    calls = fail_once(sv, "run_select_views", OSError("stale NFS handle"))
     report = run_batch(cfg.replace(stages=("select_views",))).scenes[0]
     assert report.states() == {"ingest": "skipped", "baseline": "skipped", "select_views": "done"}
     assert report.stages["select_views"].attempts == 2 and len(calls) == 2
