@@ -38,13 +38,11 @@ CODE_VERSION = "select_views-1"
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SelectViewsConfig(StageConfig):
-    """The FAN settings that decide the target (the same fields as :class:`~selfgeom.tta.fan.FANConfig`)."""
+    """The FAN settings that decide the target (the same fields as :class:`~selfgeom.tta.fan.FANConfig`, and
+    its presets of them)."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        "paper": {},
-        "bin30": {"bin_width_deg": 30.0},
-        "bin45": {"bin_width_deg": 45.0},
-        "fixed-target": {"target": "fixed0"},
+        name: FANConfig.PRESETS[name] for name in ("paper", "bin30", "bin45", "fixed-target")
     }
 
     bin_width_deg: float = dataclasses.field(default=15.0, metadata={"help": "SO(3) angle bin width, deg"})
