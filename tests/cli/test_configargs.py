@@ -19,12 +19,7 @@ from selfgeom.cli.configargs import (
 )
 from selfgeom.errors import ConfigError
 from selfgeom.schemas.config import StageConfig
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Inner(StageConfig):
-    lr: float = 1e-3
-    steps: int = 10
+from tests.schemas.toy_configs import Inner
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

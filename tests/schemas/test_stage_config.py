@@ -16,12 +16,7 @@ from hypothesis import strategies as st
 
 from selfgeom.errors import ConfigError
 from selfgeom.schemas.config import StageConfig, canonical_json, config_hash
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Inner(StageConfig):
-    lr: float = 1e-3
-    steps: int = 10
+from tests.schemas.toy_configs import Inner
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
