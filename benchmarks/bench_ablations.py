@@ -41,7 +41,6 @@ Prints the tables and writes ``benchmarks/results/bench_ablations.json``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -365,15 +364,9 @@ def print_summary(summary: Mapping[str, Any], iterations: int, n_scenes: int) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--small", action="store_true", help="2 scenes, 6 iterations, one variant per block")
-    parser.add_argument("--scenes", type=int, default=4)
-    parser.add_argument("--views", type=int, default=12)
+    parser = C.suite_parser(__doc__, "2 scenes, 6 iterations, one variant per block", views=12, work="ablations")
     parser.add_argument("--iterations", type=int, default=10)
-    parser.add_argument("--num-sample-points", type=int, default=100_000)
     parser.add_argument("--recon", action="store_true", help="also F1 (TSDF fusion: minutes per variant on 2 cores)")
-    parser.add_argument("--work", type=Path, default=C.CACHE / "ablations")
-    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     threads = C.pin_threads(1)
     n_scenes, iterations, names = args.scenes, args.iterations, None
@@ -394,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     print_summary(summary, iterations, len(scenes))
     from selfgeom.tta.config import TTAConfig
 
-    result = {
+    head = {
         "benchmark": "bench_ablations",
         "small": args.small,
         "seeds": [s["seed"] for s in specs],
@@ -414,14 +407,8 @@ def main(argv: list[str] | None = None) -> int:
         "paper_reference": "VGGT on ETH3D (paper ablation tables)",
         "paper_columns": [k for k, _ in PAPER_COLUMNS],
         "paper_baseline": list(PAPER_BASELINE),
-        "wall_s": wall,
-        "machine": C.machine_record(),
-        "scenes": scenes,
-        "summary": summary,
     }
-    path = C.write_json("bench_ablations", result, args.out)
-    print(f"wrote {path} ({wall:.0f} s)")
-    return 0
+    return C.write_result("bench_ablations", head, {"scenes": scenes, "summary": summary}, wall_s=wall, out=args.out)
 
 
 if __name__ == "__main__":

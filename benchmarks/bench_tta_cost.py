@@ -200,27 +200,11 @@ def measure_case(
     }
 
 
-def _child(args: tuple[str, str, str, int, int, int | None, str]) -> dict[str, Any]:
-    work, scene, model, reps, max_views, long_side, gd_scope = args
-    return measure_case(
-        Path(work), scene, model, reps=reps, max_views=max_views, long_side=long_side, gd_scope=gd_scope
-    )
-
-
-def measure_isolated(
-    work: Path,
-    scene: str,
-    model: str,
-    *,
-    reps: int,
-    max_views: int,
-    long_side: int | None = None,
-    gd_scope: str = "mvc",
-) -> dict[str, Any]:
-    """:func:`measure_case` in a fresh spawned process (its own peak RSS)."""
+def measure_isolated(work: Path, scene: str, model: str, **options: Any) -> dict[str, Any]:
+    """:func:`measure_case` (the same arguments) in a fresh spawned process (its own peak RSS)."""
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(1) as pool:
-        return pool.map(_child, [(str(work), scene, model, reps, max_views, long_side, gd_scope)])[0]
+        return pool.apply(measure_case, (work, scene, model), options)
 
 
 def table(cases: list[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
@@ -286,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         headers,
         rows,
     )
-    result = {
+    head = {
         "benchmark": "bench_tta_cost",
         "small": args.small,
         "seeds": {"scene": "data/sample_scene (SyntheticSceneConfig preset demo, seed 2)", "tta_seed": 0},
@@ -298,13 +282,8 @@ def main(argv: list[str] | None = None) -> int:
             "torch_threads": threads,
             "target_ratio": TARGET_RATIO,
         },
-        "wall_s": wall,
-        "machine": C.machine_record(),
-        "cases": cases,
     }
-    path = C.write_json("bench_tta_cost", result, args.out)
-    print(f"wrote {path} ({wall:.0f} s)")
-    return 0
+    return C.write_result("bench_tta_cost", head, {"cases": cases}, wall_s=wall, out=args.out)
 
 
 if __name__ == "__main__":
