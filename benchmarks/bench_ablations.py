@@ -14,10 +14,10 @@ preset on top (``no-mvc``, ``no-ec``, ``gd-none``, ``gd-mvc-preserving``, ``gd-b
 ``bin30``, ``bin45``, ``fixed-target``, ``dynamic-target``, ``order-asc``, ``order-desc``); the
 FAN blocks sample one source view per SO(3) bin per iteration (:data:`FAN_VARIANTS`; the preset
 shows every view every iteration, where bins and orders do not matter); ``bin30``/``bin45``/``fixed-target`` also set the select_views stage's
-preset of that name (the target is chosen with the same bins / rule); the filtering variants set both the filter stage (``FilterStageConfig`` presets ``raw``/``ec``/``mvc``/``paper``,
-all without the model-free verification, as in the paper) and the per-iteration re-filter
-(``FilterConfig`` presets of the same name); ``ours`` adds the verification (beyond the paper, no
-paper figure: the paper's D row is ``filter-paper``). The baseline is
+preset of that name (the target is chosen with the same bins / rule); the filtering variants set both the filter stage (``FilterStageConfig`` presets ``raw``/``ec``/``mvc``)
+and the per-iteration re-filter (``FilterConfig`` presets of the same name); ``filter-verified``
+adds the model-free verification (``FilterStageConfig`` preset ``verified``, beyond the paper, no
+paper figure; the re-filter is the default's). The baseline is
 evaluated once per scene; variants evaluate only their adapted predictions.
 
 Filtering quality: precision / recall / F1 of the filter stage's ``keep`` (the first filtering
@@ -83,8 +83,8 @@ VARIANTS: tuple[tuple[str, str, str, str | None, str | None, tuple[float, ...] |
     ("filtering", "filter-raw", "A: raw", None, "raw", (0.01, 0.04, 0.37, 0.17, 0.17)),
     ("filtering", "filter-ec", "B: EC filter", None, "ec", (0.03, 0.14, 0.54, 0.31, 0.32)),
     ("filtering", "filter-mvc", "C: MVC filter", None, "mvc", (0.06, 0.24, 0.79, 0.46, 0.54)),
-    ("filtering", "filter-paper", "D: EC + MVC (paper's Ours)", None, "paper", (0.07, 0.27, 0.83, 0.47, 0.60)),
-    ("filtering", "ours", "E: verified + EC + MVC (ours, beyond the paper)", None, None, None),
+    ("filtering", "ours", "D: EC + MVC (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
+    ("filtering", "filter-verified", "E: verified + EC + MVC (beyond the paper)", None, "verified", None),
     ("fan-bins", "fan-ours", "A: 15 deg (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-bins", "bin30", "B: 30 deg", "bin30", None, (0.04, 0.24, 0.83, 0.48, 0.62)),
     ("fan-bins", "bin45", "C: 45 deg", "bin45", None, (0.06, 0.24, 0.81, 0.46, 0.62)),
@@ -99,7 +99,7 @@ PAPER_FILTER_QUALITY = {
     "filter-raw": (0.39, 1.00, 0.73),
     "filter-ec": (0.56, 0.93, 0.74),
     "filter-mvc": (0.62, 0.93, 0.76),
-    "filter-paper": (0.63, 0.88, 0.75),
+    "ours": (0.63, 0.88, 0.75),
 }
 """Paper's filtering table, Precision / Recall / F1 (its Raw F1 0.73 is as printed)."""
 FAN_VARIANTS = frozenset({"fan-ours", "bin30", "bin45", "fixed-target", "dynamic-target", "order-asc", "order-desc"})
@@ -138,7 +138,8 @@ def variant_config(
     if tta_preset in SelectViewsConfig.PRESETS:  # the target view is chosen with the same FAN bins / rule
         changes["select_views"] = SelectViewsConfig.preset(tta_preset).to_dict()
     if filter_preset is not None:
-        tta = tta.replace(filter=FilterConfig.preset(filter_preset).to_dict())
+        if filter_preset in FilterConfig.PRESETS:
+            tta = tta.replace(filter=FilterConfig.preset(filter_preset).to_dict())
         changes["filter"] = FilterStageConfig.preset(filter_preset).to_dict()
     changes["adapt"] = {"tta": tta.to_dict()}
     return base.replace(**changes)

@@ -29,7 +29,7 @@ import io
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +137,16 @@ def run(
     }
 
 
+def stage_rows(res: Mapping[str, Any]) -> list[list[Any]]:
+    """Per stage: first run's state and seconds, second run's state and seconds."""
+    second = res["stages_second"]
+    return [
+        [k, v["state"], C.fmt(v["seconds"], 2), second.get(k, {}).get("state", "-"),
+         C.fmt(second.get(k, {}).get("seconds"), 2)]  # fmt: skip
+        for k, v in res["stages_first"].items()
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--small", action="store_true", help="5 TTA iterations, 20,000 evaluation points")
@@ -151,16 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.small:
         iterations, points = iterations or 5, points or 20_000
     res = run(args.work, iterations=iterations, num_sample_points=points, quiet=not args.verbose)
-    rows = [
-        [
-            k,
-            v["state"],
-            C.fmt(v["seconds"], 2),
-            res["stages_second"].get(k, {}).get("state", "-"),
-            C.fmt(res["stages_second"].get(k, {}).get("seconds"), 2),
-        ]
-        for k, v in res["stages_first"].items()
-    ]
+    rows = stage_rows(res)
     C.print_table(
         "bench_pipeline: demo per-stage seconds (first run | cached re-run)",
         ["stage", "state", "s", "re-run state", "re-run s"],

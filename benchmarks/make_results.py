@@ -405,18 +405,9 @@ def peers_section(d: Mapping[str, Any]) -> list[str]:
 
 
 def pipeline_section(d: Mapping[str, Any]) -> list[str]:
-    from bench_pipeline import PAPER_COMPLEXITY_MIN
+    from bench_pipeline import PAPER_COMPLEXITY_MIN, stage_rows
 
-    rows = [
-        [
-            k,
-            v["state"],
-            C.fmt(v["seconds"], 2),
-            d["stages_second"].get(k, {}).get("state", "-"),
-            C.fmt(d["stages_second"].get(k, {}).get("seconds"), 2),
-        ]
-        for k, v in d["stages_first"].items()
-    ]
+    rows = stage_rows(d)
     cx = d["complexity_s"]
     crow = [
         ["sg-tiny, this CPU, sample scene", *(C.fmt(cx[k] / 60.0, 3) for k in ("init_s", "fan_s", "gdo_s", "total_s"))]

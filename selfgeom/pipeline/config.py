@@ -19,8 +19,7 @@ Presets:
   leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
-- ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``) and filter (EC + MVC only, no
-  model-free verification: ``FilterStageConfig`` preset ``paper``), full protocol evaluation.
+- ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
 - ``fast``: like ``demo`` with 10 TTA iterations and 20,000 evaluation points.
 - ``smoke``: for tests: 512 SIFT keypoints, the TTA ``smoke`` preset, pose + depth metrics only.
 """
@@ -107,7 +106,7 @@ class RunConfig(StageConfig):
 
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "demo": _DEMO,
-        "paper": {"adapt": {"tta": _tta("paper")}, "filter": FilterStageConfig.PRESETS["paper"]},
+        "paper": {"adapt": {"tta": _tta("paper")}},
         "fast": _FAST,
         "smoke": _SMOKE,
     }

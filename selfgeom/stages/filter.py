@@ -4,11 +4,13 @@ baseline predictions, once at scene initialisation (Algorithm 1, line 2).
 Input: the match stage's matches (original-image pixels) and the baseline predictions (model-input
 resolution). Each usable pair ``(i, j)``, ``i < j``, is filtered with view ``i`` as the target and
 ``j`` as the source (:func:`selfgeom.matching.filtering.filter_matches`: EC, then MVC on the EC
-survivors). Beyond the paper, ``verify="fundamental"`` (default; the ``paper`` preset turns it off)
-also requires each kept match to fit a robust fundamental matrix of its pair's matches alone
+survivors). Beyond the paper, ``verify="fundamental"`` (preset ``verified``; off by default) also
+requires each kept match to fit a robust fundamental matrix of its pair's matches alone
 (:mod:`selfgeom.matching.verification`), which does not depend on the baseline: the EC / MVC
 thresholds come from the baseline's residuals and cannot reject outliers a weak baseline explains
-as badly as the inliers. The EC / MVC thresholds are computed on all matches, as without it. Pixels are moved to the model input with the centre-origin rule
+as badly as the inliers. The EC / MVC thresholds are computed on all matches, as without it. It
+raises the kept matches' GT precision but lowered sg-tiny's TTA gains on the held-out synthetic
+suite (benchmarks/RESULTS.md, "model-free verification"), hence off by default. Pixels are moved to the model input with the centre-origin rule
 ``u' = (u + 0.5) * s - 0.5``, ``s = model size / original size`` per axis and view (the models
 resize without cropping, :mod:`selfgeom.models.preprocess`), so residuals are in model-input px.
 
@@ -63,10 +65,11 @@ class FilterStageConfig(StageConfig):
     """EC + MVC filtering of the stored matches under the baseline, and the usability rules."""
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
-        "paper": {"verify": "none"},
-        "raw": {"filter": FilterConfig.PRESETS["raw"], "verify": "none"},
-        "ec": {"filter": FilterConfig.PRESETS["ec"], "verify": "none"},
-        "mvc": {"filter": FilterConfig.PRESETS["mvc"], "verify": "none"},
+        "paper": {},
+        "raw": {"filter": FilterConfig.PRESETS["raw"]},
+        "ec": {"filter": FilterConfig.PRESETS["ec"]},
+        "mvc": {"filter": FilterConfig.PRESETS["mvc"]},
+        "verified": {"verify": "fundamental"},
         "scene-threshold": {"threshold_scope": "scene"},
     }
 
@@ -74,9 +77,9 @@ class FilterStageConfig(StageConfig):
     """Which filters and their threshold rules."""
     threshold_scope: Literal["pair", "scene"] = "pair"
     """Robust thresholds per pair or one over the whole scene."""
-    verify: Literal["none", "fundamental"] = "fundamental"
-    """``fundamental`` (beyond the paper; ``none`` in the ``paper`` preset): a kept match must also
-    fit its pair's robust fundamental matrix (MAGSAC++ on the pair's raw matches, model-free)."""
+    verify: Literal["none", "fundamental"] = "none"
+    """``fundamental`` (beyond the paper; preset ``verified``): a kept match must also fit its pair's
+    robust fundamental matrix (MAGSAC++ on the pair's raw matches, model-free)."""
     verify_threshold: float = 0.004
     """The verification's inlier threshold as a fraction of the pair's longer original image side
     (1 px at 256 px, 4 px at 1024 px: COLMAP's 4 px on photographs)."""

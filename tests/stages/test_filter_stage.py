@@ -153,12 +153,12 @@ def test_filter_beats_raw_precision_against_gt(run: tuple[RunLayout, str]) -> No
 
 def test_verification_rejects_what_a_wrong_baseline_cannot(run: tuple[RunLayout, str]) -> None:
     """The model-free verification keeps (nearly) every GT-correct match and removes wrong ones whatever
-    the baseline predicts: under cameras far from GT it still lifts precision; the paper preset skips it."""
+    the baseline predicts: under cameras far from GT it still lifts precision; the default skips it."""
     layout, scene = run
     matches, pred = read_matches(layout, scene), read_predictions(layout, scene)
     labels = _gt_labels(layout, scene, matches)
-    on, _ = filter_scene(matches, pred, FilterStageConfig())
-    off, _ = filter_scene(matches, pred, FilterStageConfig.preset("paper"))
+    on, _ = filter_scene(matches, pred, FilterStageConfig.preset("verified"))
+    off, _ = filter_scene(matches, pred, FilterStageConfig())
     assert all(p.verified.all() for p in off)
     correct = np.concatenate([labels[p.pair][0] for p in on])
     known = np.concatenate([labels[p.pair][1] for p in on])
