@@ -3,8 +3,8 @@
 The model, weights and adapter options are the adapt stage's (its ``result.json``); its best LoRA is loaded from
 ``adapt/lora`` and :func:`selfgeom.tta.loop.predict_all_views` runs all views (chunks of
 ``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
-compares baseline and adapted predictions on the adapt stage's held-out pairs (all their matches
-in model px); when it rejects, the baseline predictions are written instead. With the guard off in
+compares baseline and adapted predictions on the adapt stage's held-out pairs (all their verified
+matches in model px) by ``guard_rule``; when it rejects, the baseline predictions are written instead. With the guard off in
 this config, or no held-out pairs (a scene with too few usable pairs), the adapted predictions are
 written and ``guard.json`` says why nothing was checked.
 
