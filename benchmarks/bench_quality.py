@@ -281,6 +281,16 @@ def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str,
     return {"checked": True, "accepted": accepted, "rule": rule}
 
 
+def with_reference_signal(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``scenes`` with ``guard_signal_reference``: what ``predict.guard_signal="reference"`` decides, the
+    COLMAP-agreement verdict where the reference registered enough views, else the held-out one."""
+    out = []
+    for s in scenes:
+        ref = s.get("guard_reference") or {}
+        out.append({**s, "guard_signal_reference": ref if ref.get("checked") else s.get("guard")})
+    return out
+
+
 def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
     """The COLMAP-agreement guard signal (:func:`selfgeom.tta.guard.reference_decision`) on the
     baseline and the unguarded adapted predictions, where the reference registered enough views."""
@@ -376,6 +386,7 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["guard_vs_gt"] = guard_vs_gt(scenes)
     out["guard_reference_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_reference")
     out["guard_both_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_both")
+    out["guard_signal_reference_vs_gt"] = guard_vs_gt(with_reference_signal(scenes), guard_key="guard_signal_reference")
     out["bound_recovered"] = bound_recovered(out)
     return out
 
@@ -595,6 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  guard kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} checked scenes")
         print(f"  {guard_vs_gt_line(s['guard_vs_gt'])}")
         print(f"  COLMAP-agreement signal: {guard_vs_gt_line(s['guard_reference_vs_gt'])}")
+        print(f"  guard_signal=reference: {guard_vs_gt_line(s['guard_signal_reference_vs_gt'])}")
         print(f"  share of the free-parameter bound's AUC@30 gain reached: {s['bound_recovered']}")
     result = {
         "benchmark": "bench_quality",

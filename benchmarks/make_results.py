@@ -159,7 +159,22 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         )
         out.append("")
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
-        both = bench_quality.guard_vs_gt(suite["scenes"], guard_key="guard_both")
+        auto = bench_quality.guard_vs_gt(
+            bench_quality.with_reference_signal(suite["scenes"]), guard_key="guard_signal_reference"
+        )
+        if auto["n_scenes"]:
+            out += [
+                "`predict.guard_signal = reference` (the COLMAP-agreement verdict where the reference registered "
+                f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views, the held-out one elsewhere): "
+                + bench_quality.guard_vs_gt_line(auto).removeprefix("guard vs GT ")
+                + ".",
+                "",
+            ]
+        both = bench_quality.guard_vs_gt(
+            [{**sc, "guard_both": sc.get("guard_both") or bench_quality.other_rule_decision(sc.get("guard"), "both")}
+             for sc in suite["scenes"]],
+            guard_key="guard_both",
+        )  # fmt: skip
         if both["n_scenes"]:
             out += [
                 "The `both` rule (neither held-out median may rise; the default before the `combined` rule) "

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from typing import Any
 
 from selfgeom.errors import ConfigError
@@ -26,7 +26,9 @@ __all__ = ["StageSpec"]
 class StageSpec:
     """One stage. ``upstream``: stages it reads (a failed or missing one blocks it);
     ``optional_upstream``: read when present (``evaluate`` scores the adapted, exported and COLMAP
-    predictions only when those stages succeeded; see :func:`selfgeom.pipeline.stages.narrow_config`)."""
+    predictions only when those stages succeeded; ``predict``'s reference guard reads the COLMAP
+    reference); ``narrow`` restricts a config to the optional upstreams that are usable
+    (:func:`selfgeom.pipeline.stages.narrow_config`)."""
 
     name: StageName
     config_field: str
@@ -35,6 +37,8 @@ class StageSpec:
     config_type: type[StageConfig]
     upstream: tuple[StageName, ...] = ()
     optional_upstream: tuple[StageName, ...] = ()
+    narrow: Callable[[Any, Collection[str]], Any] | None = None
+    """``(config, usable stage names) -> config`` reading only usable optional upstreams."""
     source_field: str | None = None
     """Config field naming one more upstream stage (export's ``source``: ``predict`` or ``baseline``)."""
     takes_manifest: bool = False

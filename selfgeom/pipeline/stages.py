@@ -39,9 +39,9 @@ _SPECS: tuple[StageSpec, ...] = (
     filter_stage.SPEC,
     select_views.SPEC,
     adapt.SPEC,
+    colmap_reference.SPEC,
     predict.SPEC,
     export.SPEC,
-    colmap_reference.SPEC,
     evaluate.SPEC,
 )
 _BY_NAME = {s.name: s for s in _SPECS}
@@ -87,20 +87,13 @@ def plan_stages(
 
 
 def narrow_config(spec: StageSpec, config: StageConfig, usable: Collection[str]) -> StageConfig:
-    """``config`` restricted to the optional upstreams that are ``usable`` (done in this run or current).
-
-    Only ``evaluate`` has optional upstreams: its ``sources`` (prediction sets to score) drop
-    ``predict`` / ``export`` / ``colmap_reference`` when those stages failed or were not run.
-    """
-    if not spec.optional_upstream:
+    """``config`` restricted to the optional upstreams that are ``usable`` (done in this run or current),
+    by the spec's ``narrow`` (``evaluate`` drops unavailable ``sources``; ``predict`` guards on the
+    held-out residuals without a COLMAP reference)."""
+    if not spec.optional_upstream or spec.narrow is None:
         return config
-    sources = getattr(config, "sources", None)
-    if sources is None:
-        raise ConfigError(f"stage {spec.name!r} has optional upstreams but its config has no 'sources'")
-    kept = tuple(s for s in sources if s not in spec.optional_upstream or s in usable)
-    if not kept:
-        raise ConfigError(f"stage {spec.name!r}: none of the sources {list(sources)} is available")
-    return config if kept == tuple(sources) else config.replace(sources=kept)
+    narrowed: StageConfig = spec.narrow(config, usable)
+    return narrowed
 
 
 def call_stage(

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Literal
 
@@ -310,6 +310,14 @@ def evaluate(config: EvaluateConfig, layout: RunLayout, scene: str) -> StageResu
     return run_stage(layout, scene, "evaluate", key, write)
 
 
+def _narrow(config: EvaluateConfig, usable: Collection[str]) -> EvaluateConfig:
+    """``sources`` without the optional upstreams that failed or were not run."""
+    kept = tuple(s for s in config.sources if s not in SPEC.optional_upstream or s in usable)
+    if not kept:
+        raise ConfigError(f"stage 'evaluate': none of the sources {list(config.sources)} is available")
+    return config if kept == tuple(config.sources) else config.replace(sources=kept)
+
+
 SPEC = StageSpec(
     "evaluate",
     "evaluate",
@@ -317,4 +325,5 @@ SPEC = StageSpec(
     EvaluateConfig,
     ("ingest", "baseline"),
     optional_upstream=("predict", "export", "colmap_reference"),
+    narrow=_narrow,
 )

@@ -4,7 +4,12 @@ The model, weights and adapter options are the adapt stage's (its ``result.json`
 ``adapt/lora`` and :func:`selfgeom.tta.loop.predict_all_views` runs all views (chunks of
 ``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
 compares baseline and adapted predictions on the adapt stage's held-out pairs (all their verified
-matches in model px) by ``guard_rule``; when it rejects, the baseline predictions are written instead. With the guard off in
+matches in model px) by ``guard_rule``; when it rejects, the baseline predictions are written instead.
+With ``guard_signal="reference"`` the colmap_reference stage's poses decide instead where COLMAP
+registered at least ``guard_min_registered`` of the views (pose agreement, AUC@30, of baseline vs
+adapted; :func:`~selfgeom.tta.guard.reference_decision`), the held-out residuals elsewhere; the
+stage then reads that stage's output (an optional upstream: the runner falls back to ``holdout``
+when colmap_reference failed or was not run, and the stage key says which). With the guard off in
 this config, or no held-out pairs (a scene with too few usable pairs), the adapted predictions are
 written and ``guard.json`` says why nothing was checked.
 
@@ -18,13 +23,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Collection
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from selfgeom.artifacts.adapt import read_adapt_result
 from selfgeom.artifacts.filter import read_filtered
 from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
+from selfgeom.models.base import VFMOutput
 from selfgeom.models.runtime import Precision, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
@@ -32,7 +39,7 @@ from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import StageConfig, canonical_json
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
-from selfgeom.tta.guard import GuardRule, guard_decision
+from selfgeom.tta.guard import GuardDecision, GuardRule, guard_decision, reference_decision
 from selfgeom.tta.loop import predict_all_views
 
 logger = logging.getLogger(__name__)
@@ -56,6 +63,13 @@ class PredictConfig(StageConfig):
         default="combined",
         metadata={"help": "combined: sqrt(MVC * EC) of the held-out medians must drop; both: neither may rise"},
     )
+    guard_signal: Literal["holdout", "reference"] = dataclasses.field(
+        default="holdout",
+        metadata={"help": "reference: agreement with the COLMAP reference decides where it registered enough views"},
+    )
+    guard_min_registered: float = dataclasses.field(
+        default=0.8, metadata={"help": "reference signal: the share of views COLMAP must register"}
+    )
     device: str = dataclasses.field(
         default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
     )
@@ -66,6 +80,8 @@ class PredictConfig(StageConfig):
     def validate(self) -> None:
         if self.chunk_size < 2:
             raise ConfigError(f"PredictConfig.chunk_size must be >= 2, got {self.chunk_size}")
+        if not 0.0 < self.guard_min_registered <= 1.0:
+            raise ConfigError(f"PredictConfig.guard_min_registered must be in (0, 1], got {self.guard_min_registered}")
 
 
 def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageResult:
@@ -73,7 +89,9 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     from selfgeom.models.lora import load_lora
     from selfgeom.models.registry import get_adapter
 
-    upstream = SPEC.upstream_keys(layout, scene)
+    use_reference = config.guard and config.guard_signal == "reference"
+    stages = (*SPEC.upstream, "colmap_reference") if use_reference else SPEC.upstream
+    upstream = SPEC.upstream_keys(layout, scene, stages=stages)
     record = read_adapt_result(layout, scene)
     key = make_stage_key("predict", CODE_VERSION, keyed_config(config, record.model), upstream_keys=upstream)
 
@@ -93,15 +111,18 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         info: dict[str, Any]
         if not config.guard:
             use, info = adapted, {"checked": False, "accepted": True, "reason": "guard disabled by config"}
-        elif not holdout:
-            use, info = (
-                adapted,
-                {"checked": False, "accepted": True, "reason": f"no held-out pairs ({record.guard_note})"},
-            )
         else:
-            decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule)
-            use = adapted if decision.accepted else baseline
-            info = {"checked": True, **decision.to_dict()}
+            decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule) if holdout else None
+            if use_reference:
+                decision = _reference_decision(config, layout, scene, names, baseline, adapted, decision)
+            if decision is None:
+                use, info = (
+                    adapted,
+                    {"checked": False, "accepted": True, "reason": f"no held-out pairs ({record.guard_note})"},
+                )
+            else:
+                use = adapted if decision.accepted else baseline
+                info = {"checked": True, **decision.to_dict()}
         source = "adapted" if use is adapted else "baseline"
         info.update(source=source, holdout_pairs=[list(p) for p in sorted(hold_ids)], stage_key=key.digest)
         write_predictions(
@@ -115,7 +136,50 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     return run_stage(layout, scene, "predict", key, write)
 
 
-SPEC = StageSpec("predict", "predict", run_predict, PredictConfig, ("adapt", "baseline", "filter"))
+def _reference_decision(
+    config: PredictConfig,
+    layout: RunLayout,
+    scene: str,
+    names: tuple[str, ...],
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    holdout: GuardDecision | None,
+) -> GuardDecision | None:
+    """The COLMAP-agreement verdict where the reference registered enough views, else ``holdout``'s
+    (its reason then says why the reference did not decide)."""
+    import torch
+
+    from selfgeom.artifacts.colmap_reference import read_colmap_reference
+    from selfgeom.eval.reference import predictions_from_reconstruction
+
+    poses = predictions_from_reconstruction(read_colmap_reference(layout, scene).reconstruction, names)
+    if poses.registration_ratio >= config.guard_min_registered:
+        with torch.no_grad():
+            return reference_decision(poses.cam_from_world, poses.indices, baseline, adapted, holdout=holdout)
+    note = (
+        f"the COLMAP reference registered {poses.num_registered} of {len(names)} views "
+        f"(< {config.guard_min_registered:.0%}): held-out residuals decide"
+    )
+    logger.info("scene %s: %s", scene, note)
+    return None if holdout is None else dataclasses.replace(holdout, reason=f"{holdout.reason}; {note}")
+
+
+def _narrow(config: PredictConfig, usable: Collection[str]) -> PredictConfig:
+    """The held-out signal where the COLMAP reference is not available."""
+    if config.guard_signal == "reference" and "colmap_reference" not in usable:
+        return config.replace(guard_signal="holdout")
+    return config
+
+
+SPEC = StageSpec(
+    "predict",
+    "predict",
+    run_predict,
+    PredictConfig,
+    ("adapt", "baseline", "filter"),
+    optional_upstream=("colmap_reference",),
+    narrow=_narrow,
+)
 
 
 def _json_ready(info: dict[str, Any]) -> dict[str, Any]:

@@ -13,6 +13,7 @@ import torch
 import selfgeom.stages.predict as predict_module
 from selfgeom.artifacts.adapt import read_adapt_result
 from selfgeom.artifacts.predictions import read_predictions
+from selfgeom.errors import ConfigError
 from selfgeom.models.lora import load_lora
 from selfgeom.models.registry import get_adapter
 from selfgeom.pipeline.layout import RunLayout
@@ -101,18 +102,21 @@ def test_guard_decides_between_adapted_and_baseline(adapted, tmp_path, monkeypat
             assert np.array_equal(getattr(pred, name), getattr(base, name).astype(getattr(pred, name).dtype)), name
 
 
-def test_real_guard_records_its_medians(adapted, tmp_path) -> None:
+@pytest.mark.parametrize("rule", ["combined", "both"])
+def test_real_guard_records_its_medians(adapted, tmp_path, rule) -> None:
     layout, scene = _copy(adapted, tmp_path / "run")
-    run_predict(PredictConfig(), layout, scene)
+    run_predict(PredictConfig(guard_rule=rule), layout, scene)
     info = _guard(layout, scene)
     assert info["checked"] and info["n_pairs"] == len(read_adapt_result(layout, scene).holdout_pairs)
     assert info["n_matches"] > 0 and all(
         isinstance(info[k], float) for k in ("mvc_base", "mvc_adapted", "ec_base", "ec_adapted")
     )
-    better = info["mvc_adapted"] <= info["mvc_base"] and info["ec_adapted"] <= info["ec_base"]
-    strictly = info["mvc_adapted"] < info["mvc_base"] or info["ec_adapted"] < info["ec_base"]
-    assert info["accepted"] == (better and strictly)
-    assert info["source"] == ("adapted" if info["accepted"] else "baseline")
+    m_b, m_a, e_b, e_a = (info[k] for k in ("mvc_base", "mvc_adapted", "ec_base", "ec_adapted"))
+    if rule == "both":
+        assert info["accepted"] == (m_a <= m_b and e_a <= e_b and (m_a < m_b or e_a < e_b))
+    else:
+        assert info["accepted"] == (m_a * e_a < m_b * e_b)
+    assert info["rule"] == rule and info["source"] == ("adapted" if info["accepted"] else "baseline")
 
 
 def test_guard_file_values_that_are_not_finite_become_null() -> None:
@@ -123,3 +127,33 @@ def test_guard_file_values_that_are_not_finite_become_null() -> None:
     assert canonical_json(_json_ready(info)) == (
         '{"accepted":false,"ec_adapted_px":null,"mvc_baseline_px":null,"n_pairs":1}'
     )
+
+
+def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwise(adapted, tmp_path) -> None:
+    """``guard_signal="reference"``: the COLMAP reference's poses decide where it registered enough views,
+    the held-out residuals where it did not; the reference's key enters the stage key; without the
+    reference the runner narrows the config back to the held-out signal."""
+    from selfgeom.pipeline.stages import get_spec, narrow_config
+    from selfgeom.stages.colmap_reference import ColmapReferenceConfig, run_colmap_reference
+
+    layout, scene = _copy(adapted, tmp_path / "run")
+    run_colmap_reference(ColmapReferenceConfig.preset("small-images"), layout, scene)
+    low = run_predict(PredictConfig(guard_signal="reference", guard_min_registered=0.01), layout, scene)
+    info = _guard(layout, scene)
+    assert info["checked"] and info["signal"] == "reference" and info["ref_registered"] >= 1
+    assert "COLMAP reference" in info["reason"] and info["accepted"] == (info["source"] == "adapted")
+    assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
+    holdout = run_predict(PredictConfig(), layout, scene)
+    assert holdout.key != low.key and _guard(layout, scene)["signal"] == "holdout"
+    strict = PredictConfig(guard_signal="reference", guard_min_registered=1.0)
+    registered = info["ref_registered"] == len(read_predictions(layout, scene, "baseline").image_names)
+    run_predict(strict, layout, scene)
+    info = _guard(layout, scene)
+    assert info["signal"] == ("reference" if registered else "holdout")
+    if not registered:
+        assert "held-out residuals decide" in info["reason"]
+    spec = get_spec("predict")
+    assert narrow_config(spec, strict, {"adapt", "baseline", "filter"}).guard_signal == "holdout"
+    assert narrow_config(spec, strict, {"adapt", "colmap_reference"}) is strict
+    with pytest.raises(ConfigError, match="guard_min_registered"):
+        PredictConfig(guard_min_registered=0.0)
