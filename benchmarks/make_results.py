@@ -270,6 +270,14 @@ def _matcher_label(d: Mapping[str, Any]) -> str:
     return names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
 
 
+def _guard_rule(scenes: Any) -> str:
+    """The held-out rule the scenes' guard records name (runs before the rule was recorded used ``both``)."""
+    rules = sorted(
+        {(sc.get("guard") or {}).get("rule") or "both" for sc in scenes if (sc.get("guard") or {}).get("checked")}
+    )
+    return " / ".join(f"`{r}`" for r in rules) or "-"
+
+
 def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, Any], name: str) -> list[str]:
     """The synthetic suite's TTA rows with the default matcher beside a comparison run's (``bench_quality
     --matcher-backend``), on the scenes both runs have."""
@@ -298,7 +306,8 @@ def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, A
         (
             f"Same scenes, model and TTA preset; only the match stage differs ({_machine_line(other)}). "
             "The pseudo-correspondences decide what TTA can reach: their kept-match precision against GT is "
-            "in the ablations' filter-quality table."
+            "in the ablations' filter-quality table. Guard rule: "
+            f"{_guard_rule(a.values())} for {own}, {_guard_rule(b.values())} for {backend} (the rule of its run)."
         ),
         "",
         C.markdown_table(HEADERS_Q, rows),
