@@ -159,37 +159,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         )
         out.append("")
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
-        auto = bench_quality.guard_vs_gt(
-            bench_quality.with_reference_signal(suite["scenes"]), guard_key="guard_signal_reference"
-        )
-        if auto["n_scenes"]:
-            out += [
-                "`predict.guard_signal = reference` (the COLMAP-agreement verdict where the reference registered "
-                f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views, the held-out one elsewhere): "
-                + bench_quality.guard_vs_gt_line(auto).removeprefix("guard vs GT ")
-                + ".",
-                "",
-            ]
-        both = bench_quality.guard_vs_gt(
-            [{**sc, "guard_both": sc.get("guard_both") or bench_quality.other_rule_decision(sc.get("guard"), "both")}
-             for sc in suite["scenes"]],
-            guard_key="guard_both",
-        )  # fmt: skip
-        if both["n_scenes"]:
-            out += [
-                "The `both` rule (neither held-out median may rise; the default before the `combined` rule) "
-                "on the same medians: " + bench_quality.guard_vs_gt_line(both).removeprefix("guard vs GT ") + ".",
-                "",
-            ]
-        ref = bench_quality.guard_vs_gt(suite["scenes"], guard_key="guard_reference")
-        if ref["n_scenes"]:
-            out += [
-                "COLMAP-agreement signal (scored only where the reference registered "
-                f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views): "
-                + bench_quality.guard_vs_gt_line(ref).removeprefix("guard vs GT ")
-                + ".",
-                "",
-            ]
+        out += other_guard_lines(suite["scenes"])
         out += acceptance_lines(s, suite["scenes"])
         per = []
         for sc in suite["scenes"]:
@@ -268,6 +238,28 @@ def _matcher_label(d: Mapping[str, Any]) -> str:
     demo preset's ALIKED + LightGlue of that time)."""
     names = {"sift": "SIFT", "lightglue": "ALIKED + LightGlue"}
     return names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
+
+
+def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The other guard signals and rules scored against GT on the same adapted models."""
+    share = f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views"
+    scored = [
+        {**sc, "guard_both": sc.get("guard_both") or bench_quality.other_rule_decision(sc.get("guard"), "both")}
+        for sc in bench_quality.with_reference_signal(scenes)
+    ]
+    signals = (
+        ("guard_signal_reference", f"`predict.guard_signal = reference` (the COLMAP-agreement verdict where the "
+         f"reference registered {share}, the held-out one elsewhere)"),
+        ("guard_both", "The `both` rule (neither held-out median may rise; the default before `combined`) on the "
+         "same medians"),
+        ("guard_reference", f"COLMAP-agreement signal (scored only where the reference registered {share})"),
+    )  # fmt: skip
+    out = []
+    for key, label in signals:
+        v = bench_quality.guard_vs_gt(scored, guard_key=key)
+        if v["n_scenes"]:
+            out += [f"{label}: " + bench_quality.guard_vs_gt_line(v).removeprefix("guard vs GT ") + ".", ""]
+    return out
 
 
 def _guard_rule(scenes: Any) -> str:
