@@ -759,6 +759,21 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
         for k in best:
             b = blocks[k]
             out.append(f"  - {k}: ours best `{b['order_ours'][0]}`, paper best `{b['order_paper'][0]}`.")
+        means = a["summary"]["means"]
+        b30, o30 = (means.get(k, {}).get("pose/auc30") for k in ("baseline", "ours"))
+        it, preset = a["config"]["iterations"], a["config"].get("preset_iterations")
+        if diff and b30 is not None and o30 is not None and it != preset:
+            q = (data.get("bench_quality") or {}).get("suites", {}).get("synthetic", {}).get("summary")
+            full = ""
+            if q:
+                qb, qs = (q[r]["metrics"].get("pose/auc30") for r in ("baseline", "self-geometry"))
+                full = f"; with the preset's {preset} iterations bench_quality's `ours` reaches {C.fmt_delta(qs, qb)}"
+            out.append(
+                f"  - why: at {it} iterations (the preset has {preset}; {len(means) - 1} variants x "
+                f"{len(a['scenes'])} scenes at {preset} would not fit the CPU budget) `ours` moves AUC@30 "
+                f"{C.fmt(b30)} -> {C.fmt(o30)}{full}: the blocks rank variants by their first steps, far from "
+                "the converged runs the paper compares."
+            )
     c = data.get("bench_tta_cost")
     if c:
         for case in c["cases"]:

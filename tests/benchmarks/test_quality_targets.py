@@ -77,3 +77,20 @@ def test_recorded_commands_carry_no_machine_directory(tmp_path):
     cmd = C.python_cmd("bench_export.py", "--work-dir", str(tmp_path), "--real", str(shared), "--n", "3")
     assert cmd.endswith("benchmarks/bench_export.py --work-dir DIR --real ../shared/data/real --n 3")
     assert str(tmp_path) not in cmd
+
+
+def test_other_guard_rules_and_signals_are_scored_on_the_recorded_medians():
+    a = _scene("a", 0.2, 0.4, True, 0.5)  # MVC much better, EC slightly worse: combined keeps, both drops
+    a["guard"].update(mvc_base=8.0, mvc_adapted=4.0, ec_base=1.0, ec_adapted=1.2, rule="combined")
+    b = _scene("b", 0.3, 0.2, True, 0.4)  # both better, GT worse; the COLMAP reference rejects it
+    b["guard"].update(mvc_base=3.0, mvc_adapted=1.0, ec_base=1.0, ec_adapted=0.5, rule="combined")
+    b["guard_reference"] = {"checked": True, "accepted": False}
+    assert bench_quality.other_rule_decision(a["guard"], "both")["accepted"] is False
+    assert bench_quality.other_rule_decision(a["guard"], "combined")["accepted"] is True
+    assert bench_quality.other_rule_decision({"checked": False}, "both") is None
+    lines = [x for x in make_results.other_guard_lines([a, b]) if x]
+    assert lines[0].startswith("`predict.guard_signal = reference`")
+    assert "right on 2 (kept 1 gains, dropped 1 losses)" in lines[0]
+    assert "right on 0 (kept 0 gains, dropped 0 losses)" in lines[1]  # both: drops a's gain, keeps b's loss
+    assert "on 1 checked scenes: right on 1" in lines[2]
+    assert make_results._guard_rule([a, b]) == "`combined`"
