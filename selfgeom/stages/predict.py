@@ -5,11 +5,13 @@ The model, weights and adapter options are the adapt stage's (its ``result.json`
 ``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
 compares baseline and adapted predictions on the adapt stage's held-out pairs (all their verified
 matches in model px) by ``guard_rule``; when it rejects, the baseline predictions are written instead.
-With ``guard_signal="reference"`` the colmap_reference stage's poses decide instead where COLMAP
-registered at least ``guard_min_registered`` of the views (pose agreement, AUC@30, of baseline vs
-adapted; :func:`~selfgeom.tta.guard.reference_decision`), the held-out residuals elsewhere; the
-stage then reads that stage's output (an optional upstream: the runner falls back to ``holdout``
-when colmap_reference failed or was not run, and the stage key says which). With the guard off in
+With ``guard_signal="reference"`` (default) the colmap_reference stage's poses decide instead where
+COLMAP registered at least ``guard_min_registered`` of the views (pose agreement, AUC@30, of
+baseline vs adapted; :func:`~selfgeom.tta.guard.reference_decision`), the held-out residuals
+elsewhere. colmap_reference is an optional upstream: without its output (failed, not run, or the
+stage called on its own) the held-out signal decides, and the stage key says which was read.
+On the held-out synthetic suite the reference signal was right more often than the held-out one
+alone (benchmarks/RESULTS.md, "guard vs GT"). With the guard off in
 this config, or no held-out pairs (a scene with too few usable pairs), the adapted predictions are
 written and ``guard.json`` says why nothing was checked.
 
@@ -64,7 +66,7 @@ class PredictConfig(StageConfig):
         metadata={"help": "combined: sqrt(MVC * EC) of the held-out medians must drop; both: neither may rise"},
     )
     guard_signal: Literal["holdout", "reference"] = dataclasses.field(
-        default="holdout",
+        default="reference",
         metadata={"help": "reference: agreement with the COLMAP reference decides where it registered enough views"},
     )
     guard_min_registered: float = dataclasses.field(
@@ -89,7 +91,9 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     from selfgeom.models.lora import load_lora
     from selfgeom.models.registry import get_adapter
 
-    use_reference = config.guard and config.guard_signal == "reference"
+    use_reference = (
+        config.guard and config.guard_signal == "reference" and layout.marker(scene, "colmap_reference").is_file()
+    )
     stages = (*SPEC.upstream, "colmap_reference") if use_reference else SPEC.upstream
     upstream = SPEC.upstream_keys(layout, scene, stages=stages)
     record = read_adapt_result(layout, scene)

@@ -130,20 +130,23 @@ def test_guard_file_values_that_are_not_finite_become_null() -> None:
 
 
 def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwise(adapted, tmp_path) -> None:
-    """``guard_signal="reference"``: the COLMAP reference's poses decide where it registered enough views,
-    the held-out residuals where it did not; the reference's key enters the stage key; without the
-    reference the runner narrows the config back to the held-out signal."""
+    """``guard_signal="reference"`` (default): the COLMAP reference's poses decide where it registered
+    enough views, the held-out residuals where it did not or where there is no reference; the
+    reference's key enters the stage key; the runner narrows the config when the reference failed."""
     from selfgeom.pipeline.stages import get_spec, narrow_config
     from selfgeom.stages.colmap_reference import ColmapReferenceConfig, run_colmap_reference
 
     layout, scene = _copy(adapted, tmp_path / "run")
+    alone = run_predict(PredictConfig(), layout, scene)  # the default signal, no reference on disk yet
+    assert _guard(layout, scene)["signal"] == "holdout"
     run_colmap_reference(ColmapReferenceConfig.preset("small-images"), layout, scene)
-    low = run_predict(PredictConfig(guard_signal="reference", guard_min_registered=0.01), layout, scene)
+    low = run_predict(PredictConfig(guard_min_registered=0.01), layout, scene)
+    assert low.key != alone.key
     info = _guard(layout, scene)
     assert info["checked"] and info["signal"] == "reference" and info["ref_registered"] >= 1
     assert "COLMAP reference" in info["reason"] and info["accepted"] == (info["source"] == "adapted")
     assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
-    holdout = run_predict(PredictConfig(), layout, scene)
+    holdout = run_predict(PredictConfig(guard_signal="holdout"), layout, scene)
     assert holdout.key != low.key and _guard(layout, scene)["signal"] == "holdout"
     strict = PredictConfig(guard_signal="reference", guard_min_registered=1.0)
     registered = info["ref_registered"] == len(read_predictions(layout, scene, "baseline").image_names)
