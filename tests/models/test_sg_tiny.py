@@ -551,3 +551,16 @@ def test_camera_head_trains_alone_on_cached_features(tmp_path: Path, pool_dir: P
     assert float(ckpt["model.camera_head.out.2.weight"].abs().sum()) > 0
     with pytest.raises(ConfigError, match="head_feature_clips"):
         _smoke(tmp_path / "x", pool_dir, head_feature_clips=4)
+
+
+def test_a_rewritten_model_card_keeps_its_release_history(tmp_path) -> None:
+    from selfgeom.models.sg_tiny import train
+
+    md = tmp_path / "model_card.md"
+    assert train._kept_sections(md) == ""
+    md.write_text("# sg-tiny\n\nold numbers\n\n## Releases\n\n1. first\n2. second\n", encoding="utf-8")
+    assert train._kept_sections(md) == "## Releases\n\n1. first\n2. second\n"
+    md.write_text("# sg-tiny\n\nno history\n", encoding="utf-8")
+    assert train._kept_sections(md) == ""
+    shipped = train._kept_sections(Path(train.__file__).parents[3] / "data" / "sg_tiny" / "model_card.md")
+    assert shipped.startswith(train.KEPT_SECTION) and "fifth release" in shipped

@@ -1052,6 +1052,19 @@ def _markdown(card: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+KEPT_SECTION = "## Releases"
+"""The model card's hand-written section (the release history), carried over when a card is rewritten."""
+
+
+def _kept_sections(md: Path) -> str:
+    """The existing card's text from :data:`KEPT_SECTION` on (``""`` without a card or that section)."""
+    if not md.is_file():
+        return ""
+    text = md.read_text(encoding="utf-8")
+    at = text.find(f"\n{KEPT_SECTION}\n")
+    return "" if at < 0 else text[at + 1 :]
+
+
 def write_model_card(
     cfg: TrainTinyConfig,
     meta: dict[str, Any],
@@ -1157,6 +1170,8 @@ def write_model_card(
     card["training"]["card_s"] = time.monotonic() - t0
     card["training"]["elapsed_s_this_invocation"] = elapsed_s + card["training"]["card_s"]
     (out_dir / "model_card.json").write_text(json.dumps(card, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    (out_dir / "model_card.md").write_text(_markdown(card), encoding="utf-8")
+    md = out_dir / "model_card.md"
+    kept = _kept_sections(md)
+    md.write_text(_markdown(card).rstrip("\n") + "\n" + (f"\n{kept}" if kept else ""), encoding="utf-8")
     logger.info("sg-tiny exported to %s (held-out auc30 %.3f)", weights, mean.get("auc30", float("nan")))
     return weights
