@@ -155,7 +155,8 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         out += [f"### {name} ({len(suite['scenes'])} scenes)", "", C.markdown_table(HEADERS_Q, rows), ""]
         out.append(
             f"No-regression guard: kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} "
-            "scenes it checked (else the baseline's predictions are the output)."
+            "scenes it checked (else the baseline's predictions are the output); its signal in this run: "
+            f"{_guard_signal(suite['scenes'])}."
         )
         out.append("")
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
@@ -260,6 +261,17 @@ def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
         if v["n_scenes"]:
             out += [f"{label}: " + bench_quality.guard_vs_gt_line(v).removeprefix("guard vs GT ") + ".", ""]
     return out
+
+
+def _guard_signal(scenes: Any) -> str:
+    """The guard signals (and held-out rules) the scenes' guard records name."""
+    kinds = set()
+    for sc in scenes:
+        g = sc.get("guard") or {}
+        if g.get("checked"):
+            sig = g.get("signal", "holdout")
+            kinds.add(sig if sig != "holdout" else f"held-out residuals, rule `{g.get('rule') or 'both'}`")
+    return " / ".join(sorted(kinds)) or "-"
 
 
 def _guard_rule(scenes: Any) -> str:
