@@ -7,9 +7,11 @@ baseline (large, spread residuals) cannot tell a wrong match from a right one. A
 estimated from the matches does not depend on the model: matches off its epipolar lines are wrong
 whatever the baseline predicts.
 
-Estimator: OpenCV's USAC MAGSAC++ (``cv2.USAC_MAGSAC``), which falls back to ``cv2.FM_RANSAC`` where
-USAC's estimator fails on degenerate input (OpenCV 5 raises instead of returning no model). Both
-are seeded: the same matches give the same mask. Pixels are centre-origin, original-image px.
+Estimator: OpenCV's USAC MAGSAC++ (``cv2.USAC_MAGSAC``, its default parameters: a fixed random
+state), which falls back to seeded ``cv2.FM_RANSAC`` where USAC's estimator fails on degenerate
+input (OpenCV 5 raises instead of returning no model): the same matches give the same mask. A
+match is verified when its Sampson distance to the fitted F is within the threshold (MAGSAC++'s
+own labels are stricter). Pixels are centre-origin, original-image px.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import logging
 
 import cv2
 import numpy as np
+import torch
 
 from selfgeom.errors import ShapeError
+from selfgeom.geometry.epipolar import sampson_distance
 
 logger = logging.getLogger(__name__)
 
@@ -40,7 +44,8 @@ def verify_fundamental(
     seed: int = 0,
 ) -> np.ndarray:
     """``(M,)`` bool: the matches ``uv_i[m] <-> uv_j[m]`` (``(M, 2)`` px) consistent with one robust
-    fundamental matrix within ``threshold_px``; all False for fewer than :data:`MIN_VERIFY_MATCHES`."""
+    fundamental matrix within ``threshold_px``; all False for fewer than :data:`MIN_VERIFY_MATCHES`.
+    ``seed`` seeds the RANSAC fallback (MAGSAC++ runs from OpenCV's fixed random state)."""
     a = np.ascontiguousarray(uv_i, dtype=np.float64)
     b = np.ascontiguousarray(uv_j, dtype=np.float64)
     if a.ndim != 2 or a.shape[-1] != 2 or a.shape != b.shape:
@@ -48,20 +53,17 @@ def verify_fundamental(
     m = a.shape[0]
     if m < MIN_VERIFY_MATCHES:
         return np.zeros(m, bool)
-    params = cv2.UsacParams()
-    params.sampler = cv2.SAMPLING_UNIFORM
-    params.score = cv2.SCORE_METHOD_MAGSAC
-    params.threshold = float(threshold_px)
-    params.confidence = float(confidence)
-    params.maxIterations = int(max_iters)
-    params.loMethod = cv2.LOCAL_OPTIM_SIGMA
-    params.randomGeneratorState = int(seed)
     try:
-        _, mask = cv2.findFundamentalMat(a, b, params)
+        F, _ = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, float(threshold_px), float(confidence), int(max_iters))
     except cv2.error as exc:
         logger.debug("USAC MAGSAC failed on %d matches (%s); using RANSAC", m, str(exc).strip().splitlines()[-1])
         cv2.setRNGSeed(int(seed))
-        _, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, float(threshold_px), float(confidence), int(max_iters))
-    if mask is None:
+        F, _ = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, float(threshold_px), float(confidence), int(max_iters))
+    if F is None or F.shape[0] < 3:
         return np.zeros(m, bool)
-    return mask.ravel().astype(bool)
+    # MAGSAC++ labels its inliers by its own sigma weighting, stricter than ``threshold_px``; the
+    # threshold's meaning is kept by labelling with the Sampson distance to the fitted F instead.
+    # OpenCV's F maps uv_i to lines in j (uv_j^T F uv_i = 0): F_{i<-j} is its transpose.
+    F_ij = torch.from_numpy(np.ascontiguousarray(F[:3].T))
+    d = sampson_distance(F_ij, torch.from_numpy(a), torch.from_numpy(b)).sqrt().numpy()
+    return d <= threshold_px

@@ -57,7 +57,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["CODE_VERSION", "SPEC", "FilterStageConfig", "filter_scene", "run_filter"]
 
-CODE_VERSION = "filter-2"
+CODE_VERSION = "filter-3"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -21,7 +21,8 @@ def _two_view(seed: int, n: int = 200, outlier_share: float = 0.3) -> tuple[np.n
     axis = axis / np.linalg.norm(axis) * angle
     A = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     R = np.eye(3) + np.sin(angle) / angle * A + (1 - np.cos(angle)) / angle**2 * A @ A
-    t = rng.normal(size=3) * np.array([0.6, 0.2, 0.1])
+    t = rng.normal(size=3) * np.array([1.0, 0.3, 0.2])
+    t *= rng.uniform(0.4, 0.8) / np.linalg.norm(t)  # enough baseline for a well-conditioned F
 
     def project(X: np.ndarray) -> np.ndarray:
         p = X @ K.T
