@@ -152,6 +152,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     )
     # while the predict stage holds the unguarded adapted predictions
     reference_guard = reference_guard_decision(layout, scene)
+    adapted = unguarded_predictions(layout, scene)
     guarded = config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]})
     run2 = C.run_pipeline(guarded, manifest, ("predict", "evaluate"))
     m2 = (
@@ -171,7 +172,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     except OSError:
         adapt_info = None
     try:
-        bound = free_parameter_bound(config, layout, scene, manifest)
+        bound = free_parameter_bound(config, layout, scene, manifest, adapted=adapted)
     except Exception as exc:  # noqa: BLE001 - the scene's other rows are kept; the error is recorded
         bound = {"error": f"{type(exc).__name__}: {exc}"}
     m3: dict[str, Any] = {}
@@ -198,7 +199,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "self-geometry": m1.get("self-geometry"),
             "self-geometry+guard": m2.get("self-geometry"),
             "self-geometry-paper-hp": m3.get("self-geometry"),
-            "free-bound": bound["metrics"] if bound else None,
+            "free-bound": (bound or {}).get("metrics"),
             "colmap": m1.get("colmap"),
         },
         "time_s": {
@@ -208,13 +209,14 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "self-geometry-paper-hp": (
                 float(sum(paper_s.values())) if paper_hp and None not in paper_s.values() else None
             ),
-            "free-bound": bound["seconds"] if bound else None,
+            "free-bound": (bound or {}).get("seconds"),
             "colmap": secs(["colmap_reference"]),
             "evaluate": secs(["evaluate"]),
         },
         "guard": guard,
         "guard_both": other_rule_decision(guard, "both"),
         "guard_reference": reference_guard,
+        "bound": {k: v for k, v in (bound or {}).items() if k != "metrics"} or None,
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
         "stages": {"pass1": run1["stages"], "pass2": run2["stages"], "pass3": run3["stages"]},
@@ -223,10 +225,25 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     }
 
 
-def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) -> dict[str, Any] | None:
-    """The objective's ceiling on one scene (:func:`selfgeom.tta.bound.optimise_free_parameters`:
-    the adapt stage's TTA terms over free per-view pose, focal and depth, L-BFGS, every usable
-    pair), scored like the other rows (the evaluate stage's preset and modes, less the recon ones)."""
+def unguarded_predictions(layout: Any, scene: str) -> Any:
+    """The predict stage's output (all views; the adapted model's after the unguarded pass), or None."""
+    from selfgeom.artifacts.predictions import read_predictions
+    from selfgeom.errors import ArtifactError
+
+    try:
+        return read_predictions(layout, scene, "predict").to_output()
+    except (ArtifactError, OSError):
+        return None
+
+
+def free_parameter_bound(
+    config: Any, layout: Any, scene: str, manifest: Any, *, adapted: Any = None
+) -> dict[str, Any] | None:
+    """The objective's ceiling on one scene (:func:`selfgeom.tta.bound.best_of_starts`: the adapt
+    stage's TTA terms over free per-view pose, focal and depth, L-BFGS, every usable pair, from the
+    baseline and, where given, from the adapted model's predictions; the start kept by the matches'
+    consistency, not by GT), scored like the other rows (the evaluate stage's preset and modes, less
+    the recon ones); each start's consistency and pose AUC@30 are recorded."""
     import torch
 
     from selfgeom.artifacts.filter import read_filtered
@@ -235,7 +252,7 @@ def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) ->
     from selfgeom.eval.scene import PredictedScene, evaluate_scene
     from selfgeom.models.registry import get_adapter, weights_path
     from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
-    from selfgeom.tta.bound import FreeParameterConfig, optimise_free_parameters
+    from selfgeom.tta.bound import FreeParameterConfig, best_of_starts
     from selfgeom.tta.objectives import TTAScene
 
     try:
@@ -247,22 +264,43 @@ def free_parameter_bound(config: Any, layout: Any, scene: str, manifest: Any) ->
         return {"error": f"{type(exc).__name__}: {exc}"}
     t0 = time.perf_counter()
     tta_scene = TTAScene(scene=scene, view_names=names, pairs=tuple(pairs), images=images)
+    starts = {"baseline": baseline} | ({} if adapted is None else {"adapted": adapted})
     with torch.random.fork_rng(devices=[]):
-        res = optimise_free_parameters(inputs, tta_scene, baseline, config.adapt.tta, FreeParameterConfig())
+        found = best_of_starts(inputs, tta_scene, baseline, config.adapt.tta, FreeParameterConfig(), starts)
     seconds = time.perf_counter() - t0
     modes = [m for m in config.evaluate.modes if not m.startswith("recon")]
     gt = ground_truth_from_manifest(manifest, with_geometry=False, with_depth="depth" in modes)
-    p = res.prediction
-    evaluation = evaluate_scene(
-        PredictedScene(
-            cam_from_world=p.cam_from_world.double().numpy(), K=p.K.double().numpy(), depth=p.depth.double().numpy()
-        ),
-        gt,
-        config.evaluate.preset or (manifest.gt.eval_preset if manifest.gt else None) or "synthetic",
-        modes=modes,
-    )
-    metrics = {f"{mode}/{k}": float(v) for mode, vals in evaluation.metrics.items() for k, v in vals.items()}
-    return {"metrics": metrics, "seconds": seconds, "metric_start": res.metric_start, "metric_end": res.metric_end}
+    preset = config.evaluate.preset or (manifest.gt.eval_preset if manifest.gt else None) or "synthetic"
+
+    def score(p: Any, modes: Sequence[str]) -> dict[str, float]:
+        ev = evaluate_scene(
+            PredictedScene(
+                cam_from_world=p.cam_from_world.double().numpy(), K=p.K.double().numpy(), depth=p.depth.double().numpy()
+            ),
+            gt,
+            preset,
+            modes=modes,
+        )
+        return {f"{mode}/{k}": float(v) for mode, vals in ev.metrics.items() for k, v in vals.items()}
+
+    res = found.best
+    per_start = {
+        name: {
+            "consistency_px": found.consistency_px[name],
+            "pose/auc30": score(r.prediction, ["pose"])["pose/auc30"],
+            "metric_start": r.metric_start,
+            "metric_end": r.metric_end,
+        }
+        for name, r in found.results.items()
+    }
+    return {
+        "metrics": score(res.prediction, modes),
+        "seconds": seconds,
+        "metric_start": res.metric_start,
+        "metric_end": res.metric_end,
+        "start": found.chosen,
+        "starts": per_start,
+    }
 
 
 def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str, Any] | None:
@@ -291,6 +329,17 @@ def with_reference_signal(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str,
     return out
 
 
+def with_reference_any(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``scenes`` with ``guard_reference_any``: the COLMAP-agreement verdict wherever the reference
+    registered 3 or more views, also below :data:`REFERENCE_MIN_REGISTERED` (to measure that threshold)."""
+    out = []
+    for s in scenes:
+        ref = s.get("guard_reference") or {}
+        verdict = ref if ref.get("checked") else ref.get("below_threshold")
+        out.append({**s, "guard_reference_any": {"checked": True, **verdict} if verdict else None})
+    return out
+
+
 def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
     """The COLMAP-agreement guard signal (:func:`selfgeom.tta.guard.reference_decision`) on the
     baseline and the unguarded adapted predictions, where the reference registered enough views."""
@@ -311,12 +360,16 @@ def reference_guard_decision(layout: Any, scene: str) -> dict[str, Any] | None:
         return None
     names = read_manifest(layout, scene).view_names
     poses = predictions_from_reconstruction(reference.reconstruction, names)
-    if poses.registration_ratio < REFERENCE_MIN_REGISTERED:
-        return {"checked": False, "registered": poses.num_registered, "views": len(names)}
+    out: dict[str, Any] = {"registered": poses.num_registered, "views": len(names)}
+    if poses.num_registered < 3:
+        return {"checked": False, **out}
     with torch.no_grad():
         d = reference_decision(poses.cam_from_world, poses.indices, base, adapted)
-    return {"checked": True, "accepted": d.accepted, "registered": poses.num_registered, "views": len(names),
-            "reason": d.reason}  # fmt: skip
+    verdict = {"accepted": d.accepted, "reason": d.reason}
+    if poses.registration_ratio < REFERENCE_MIN_REGISTERED:
+        # what the agreement would decide with fewer views registered: recorded to measure the threshold
+        return {"checked": False, **out, "below_threshold": verdict}
+    return {"checked": True, **out, **verdict}
 
 
 def da3_timing(
@@ -387,6 +440,7 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["guard_reference_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_reference")
     out["guard_both_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_both")
     out["guard_signal_reference_vs_gt"] = guard_vs_gt(with_reference_signal(scenes), guard_key="guard_signal_reference")
+    out["guard_reference_any_vs_gt"] = guard_vs_gt(with_reference_any(scenes), guard_key="guard_reference_any")
     out["bound_recovered"] = bound_recovered(out)
     return out
 
@@ -606,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  guard kept the adapted model on {s['guard_accepted']} of {s['guard_checked']} checked scenes")
         print(f"  {guard_vs_gt_line(s['guard_vs_gt'])}")
         print(f"  COLMAP-agreement signal: {guard_vs_gt_line(s['guard_reference_vs_gt'])}")
+        print(f"  COLMAP agreement, any >= 3 registered: {guard_vs_gt_line(s['guard_reference_any_vs_gt'])}")
         print(f"  guard_signal=reference: {guard_vs_gt_line(s['guard_signal_reference_vs_gt'])}")
         print(f"  share of the free-parameter bound's AUC@30 gain reached: {s['bound_recovered']}")
     result = {

@@ -116,8 +116,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             f"at {cfg['synthetic_hw']} (HxW), TTA preset {cfg['tta_preset']} with {cfg['iterations']} iterations, "
             f"evaluation modes {cfg.get('eval_modes')}, {cfg['num_sample_points']:,} sampled points; real scenes "
             f"with the default matcher at image scale {cfg['real_image_scale']}. Change vs the baseline in "
-            "parentheses; the free-parameter bound optimises the same objective over per-view pose, focal "
-            "and per-pixel depth directly (the ceiling of what TTA can reach)."
+            f"parentheses; {_bound_sentence(d)}"
         ),
         "",
     ]
@@ -241,12 +240,27 @@ def _matcher_label(d: Mapping[str, Any]) -> str:
     return names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
 
 
+def _bound_sentence(d: Mapping[str, Any]) -> str:
+    """What the run's free-parameter bound row is: single-start (older runs) or best of its starts."""
+    scenes = [sc for suite in d["suites"].values() for sc in suite["scenes"]]
+    chosen = [(sc.get("bound") or {}).get("start") for sc in scenes]
+    text = ("the free-parameter bound optimises the same objective over per-view pose, focal and per-pixel "
+            "depth directly (L-BFGS")  # fmt: skip
+    if not any(chosen):
+        return text + ", from the baseline)."
+    kept = ", ".join(f"{name} on {chosen.count(name)}" for name in sorted({c for c in chosen if c}))
+    return (
+        text + ", from the baseline and from the adapted predictions; the start with the lower median "
+        f"MVC x EC of the training matches is kept, not chosen by GT: {kept} scenes)."
+    )
+
+
 def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
     """The other guard signals and rules scored against GT on the same adapted models."""
     share = f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views"
     scored = [
         {**sc, "guard_both": sc.get("guard_both") or bench_quality.other_rule_decision(sc.get("guard"), "both")}
-        for sc in bench_quality.with_reference_signal(scenes)
+        for sc in bench_quality.with_reference_any(bench_quality.with_reference_signal(scenes))
     ]
     signals = (
         ("guard_signal_reference", f"`predict.guard_signal = reference` (the COLMAP-agreement verdict where the "
@@ -254,9 +268,14 @@ def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
         ("guard_both", "The `both` rule (neither held-out median may rise; the default before `combined`) on the "
          "same medians"),
         ("guard_reference", f"COLMAP-agreement signal (scored only where the reference registered {share})"),
+        ("guard_reference_any", "COLMAP-agreement signal wherever the reference registered 3 or more views "
+         f"(a measurement of the {share} threshold, not a guard setting)"),
     )  # fmt: skip
+    below = any((sc.get("guard_reference") or {}).get("below_threshold") for sc in scenes)
     out = []
     for key, label in signals:
+        if key == "guard_reference_any" and not below:  # runs that did not record it
+            continue
         v = bench_quality.guard_vs_gt(scored, guard_key=key)
         if v["n_scenes"]:
             out += [f"{label}: " + bench_quality.guard_vs_gt_line(v).removeprefix("guard vs GT ") + ".", ""]

@@ -9,8 +9,9 @@ requires each kept match to fit a robust fundamental matrix of its pair's matche
 (:mod:`selfgeom.matching.verification`), which does not depend on the baseline: the EC / MVC
 thresholds come from the baseline's residuals and cannot reject outliers a weak baseline explains
 as badly as the inliers. The EC / MVC thresholds are computed on all matches, as without it. It
-raises the kept matches' GT precision but lowered sg-tiny's TTA gains on held-out synthetic scenes
-(benchmarks/RESULTS.md, the ablations' filtering block, row ``filter-verified``), hence off by default. Pixels are moved to the model input with the centre-origin rule
+raises the kept matches' GT precision but has not raised sg-tiny's TTA gains on held-out synthetic
+scenes (benchmarks/RESULTS.md, the ablations' filtering block, row ``filter-verified``), hence off
+by default. Pixels are moved to the model input with the centre-origin rule
 ``u' = (u + 0.5) * s - 0.5``, ``s = model size / original size`` per axis and view (the models
 resize without cropping, :mod:`selfgeom.models.preprocess`), so residuals are in model-input px.
 

@@ -6,8 +6,14 @@ correction (axis-angle and translation, left-multiplied: ``cam_from_world = exp(
 view 0 stays fixed, which fixes the gauge), a log focal correction (``fx``, ``fy`` scaled alike,
 principal point fixed) and a per-pixel log-depth correction, with the same terms, Huber deltas,
 DWA and Gradient Disentanglement as :class:`~selfgeom.tta.objectives.SelfGeometry`, on every
-training pair of all views at once, with Adam. What it reaches is how much the objective itself can
-improve on the baseline (the "free-parameter bound" row of ``benchmarks/bench_quality.py``).
+training pair of all views at once. What it reaches is how much the objective itself can improve
+on the baseline (the "free-parameter bound" row of ``benchmarks/bench_quality.py``).
+
+A local optimiser started at the baseline stays in the baseline's basin when its poses are tens of
+degrees off, while a model whose cameras are solved from its own features (sg-tiny) can leave it.
+:func:`best_of_starts` therefore refines every candidate start (the baseline, the adapted model's
+prediction, ...) and keeps the one the objective prefers, chosen without GT by the geometric mean
+of the median MVC and EC residuals of all training matches.
 """
 
 from __future__ import annotations
@@ -28,11 +34,20 @@ from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.dwa import DynamicWeightAveraging
 from selfgeom.tta.gd import per_loss_gradients, unflatten
+from selfgeom.tta.guard import holdout_residuals
 from selfgeom.tta.objectives import Batch, BatchPair, MatchPair, SelfGeometry, TTAContext, TTAScene
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FreeParameterConfig", "FreeParameterResult", "FreeParameters", "optimise_free_parameters"]
+__all__ = [
+    "FreeParameterConfig",
+    "FreeParameterResult",
+    "FreeParameters",
+    "StartsResult",
+    "best_of_starts",
+    "match_consistency_px",
+    "optimise_free_parameters",
+]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -120,12 +135,15 @@ def optimise_free_parameters(
     config: FreeParameterConfig,
     *,
     pairs: Sequence[MatchPair] | None = None,
+    start: VFMOutput | None = None,
 ) -> FreeParameterResult:
     """Optimise :class:`FreeParameters` with ``tta``'s Self-Geometry terms on ``pairs`` (default:
     every usable pair of ``scene``) of all views; the photometric, smoothness and baseline-depth
-    terms act on view 0 (the batch's target), as in the TTA loop."""
+    terms act on view 0 (the batch's target), as in the TTA loop. The corrections apply to
+    ``start`` (default: ``baseline``); the terms' baseline (Huber deltas, baseline-depth term) stays
+    ``baseline``."""
     train = [p for p in (scene.pairs if pairs is None else pairs) if bool(p.keep.any())]
-    model = FreeParameters(baseline)
+    model = FreeParameters(baseline if start is None else start)
     params = [
         p
         for p, on in ((model.xi, config.optimise_pose), (model.log_focal, config.optimise_focal),
@@ -224,3 +242,49 @@ def _adam(
         opt.zero_grad(set_to_none=True)
         dwa.update({k: float(v.detach()) for k, v in terms.values.items()})
         history.append({"step": step, "metric": metric, **terms.logs, **logs})
+
+
+def match_consistency_px(pairs: Sequence[MatchPair], pred: VFMOutput) -> float:
+    """``sqrt(median MVC * median EC)`` (px) of the kept matches of ``pairs`` under ``pred``: the
+    GT-free score by which :func:`best_of_starts` compares refined starts (lower is better)."""
+    mvc, ec = holdout_residuals(pairs, pred)
+    keep = torch.cat([p.keep.to(torch.bool).cpu() for p in pairs]) if pairs else torch.zeros(0, dtype=torch.bool)
+    if not bool(keep.any()):
+        return math.inf
+    return math.sqrt(float(mvc[keep].median()) * float(ec[keep].median()))
+
+
+@dataclasses.dataclass
+class StartsResult:
+    """Each start's refined result and consistency; ``chosen`` names the kept one."""
+
+    chosen: str
+    results: dict[str, FreeParameterResult]
+    consistency_px: dict[str, float]
+
+    @property
+    def best(self) -> FreeParameterResult:
+        return self.results[self.chosen]
+
+
+def best_of_starts(
+    inputs: ModelInput,
+    scene: TTAScene,
+    baseline: VFMOutput,
+    tta: TTAConfig,
+    config: FreeParameterConfig,
+    starts: dict[str, VFMOutput],
+) -> StartsResult:
+    """Refine every start of ``starts`` (name -> prediction of all views) with
+    :func:`optimise_free_parameters` and keep the one with the lowest :func:`match_consistency_px`
+    on the usable pairs (ties: the first)."""
+    if not starts:
+        raise ConfigError("best_of_starts: give at least one start")
+    train = [p for p in scene.pairs if bool(p.keep.any())]
+    results, scores = {}, {}
+    for name, start in starts.items():
+        results[name] = optimise_free_parameters(inputs, scene, baseline, tta, config, pairs=train, start=start)
+        scores[name] = match_consistency_px(train, results[name].prediction)
+    chosen = min(scores, key=lambda k: scores[k])
+    logger.info("free-parameter bound: start %s kept (%s)", chosen, {k: round(v, 3) for k, v in scores.items()})
+    return StartsResult(chosen=chosen, results=results, consistency_px=scores)

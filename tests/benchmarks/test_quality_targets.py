@@ -94,3 +94,27 @@ def test_other_guard_rules_and_signals_are_scored_on_the_recorded_medians():
     assert "right on 0 (kept 0 gains, dropped 0 losses)" in lines[1]  # both: drops a's gain, keeps b's loss
     assert "on 1 checked scenes: right on 1" in lines[2]
     assert make_results._guard_rule([a, b]) == "`combined`"
+
+
+def test_reference_agreement_below_the_registration_threshold_is_scored_apart():
+    a = _scene("a", 0.2, 0.4, True, 0.5)  # 8 of 12 registered: recorded, not used by the guard
+    a["guard_reference"] = {"checked": False, "registered": 8, "views": 12, "below_threshold": {"accepted": False}}
+    b = _scene("b", 0.3, 0.2, True, 0.4)
+    b["guard_reference"] = {"checked": True, "accepted": False, "registered": 12, "views": 12}
+    c = _scene("c", 0.3, 0.5, True, 0.4)
+    c["guard_reference"] = {"checked": False, "registered": 2, "views": 12}  # too few: no verdict at all
+    signal = bench_quality.with_reference_signal([a, b, c])
+    assert [s["guard_signal_reference"]["accepted"] for s in signal] == [True, False, True]  # a, c: held-out
+    v = bench_quality.guard_vs_gt(bench_quality.with_reference_any([a, b, c]), guard_key="guard_reference_any")
+    assert (v["n_scenes"], v["rejected_gain"], v["rejected_loss"]) == (2, 1, 1)
+    lines = [x for x in make_results.other_guard_lines([a, b, c]) if x]
+    assert lines[-1].startswith("COLMAP-agreement signal wherever the reference registered 3 or more views")
+
+
+def test_bound_sentence_names_the_kept_starts():
+    a, b = _scene("a", 0.2, 0.4, True, 0.5), _scene("b", 0.3, 0.2, True, 0.4)
+    d = {"suites": {"synthetic": {"scenes": [a, b]}}}
+    assert make_results._bound_sentence(d).endswith("(L-BFGS, from the baseline).")
+    a["bound"], b["bound"] = {"start": "adapted"}, {"start": "baseline"}
+    text = make_results._bound_sentence(d)
+    assert "from the adapted predictions" in text and text.endswith("adapted on 1, baseline on 1 scenes).")

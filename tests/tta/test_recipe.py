@@ -15,7 +15,13 @@ import torch
 from selfgeom.eval.pose import evaluate_poses
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.base import VFMOutput
-from selfgeom.tta.bound import FreeParameterConfig, FreeParameters, optimise_free_parameters
+from selfgeom.tta.bound import (
+    FreeParameterConfig,
+    FreeParameters,
+    best_of_starts,
+    match_consistency_px,
+    optimise_free_parameters,
+)
 from selfgeom.tta.guard import reference_decision, split_holdout_pairs
 from selfgeom.tta.loop import _batch, consistency_metric
 from selfgeom.tta.objectives import SelfGeometry, TTAContext
@@ -143,6 +149,29 @@ def test_free_parameter_bound_recovers_perturbed_cameras(synth) -> None:
     assert res.metric_end < res.metric_start
     focal_err = (res.prediction.K[:, 0, 0] / gt.K[:, 0, 0] - 1).abs().max()
     assert float(focal_err) < 0.03
+
+
+def test_best_of_starts_keeps_the_start_the_matches_prefer(synth) -> None:
+    """A baseline far off (rotations of ~35 deg) and a start near GT: the refined near-GT start is
+    kept by the matches' consistency, without GT, and stays near GT; the terms' baseline is the far one."""
+    sc, _ = _scene(synth)
+    gt = _gt_output(synth)
+    far = gt.cam_from_world.clone()
+    far[1:, :3, :3] = axis_angle_to_rotmat(torch.tensor([0.0, 0.6, 0.0])) @ far[1:, :3, :3]
+    baseline = VFMOutput(cam_from_world=far, K=gt.K, depth=gt.depth, depth_conf=gt.depth_conf)
+    near = gt.cam_from_world.clone()
+    near[1:, :3, :3] = axis_angle_to_rotmat(torch.tensor([0.02, 0.0, 0.0])) @ near[1:, :3, :3]
+    adapted = VFMOutput(cam_from_world=near, K=gt.K, depth=gt.depth, depth_conf=gt.depth_conf)
+    pairs = [p for p in sc.pairs if bool(p.keep.any())]
+    assert match_consistency_px(pairs, adapted) < match_consistency_px(pairs, baseline)
+    inputs = _micro().preprocess([v.rgb.numpy() for v in synth.views])
+    tta = _config(losses={"use_pc": False, "use_eds": False, "use_bdc": False, "min_matches": 4})
+    cfg = FreeParameterConfig(steps=20, optimise_depth=False)
+    res = best_of_starts(inputs, sc, baseline, tta, cfg, {"baseline": baseline, "adapted": adapted})
+    assert res.chosen == "adapted" and set(res.results) == {"baseline", "adapted"}
+    assert res.consistency_px["adapted"] < res.consistency_px["baseline"]
+    err = evaluate_poses(res.best.prediction.cam_from_world.double(), gt.cam_from_world.double()).errors.rotation_deg
+    assert float(err.max()) < 2.0
 
 
 def test_free_parameters_start_at_the_baseline(synth) -> None:

@@ -120,15 +120,7 @@ class TrainTinyConfig(StageConfig):
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "full": {},
         "smoke": {
-            "model": {
-                "dim": 32,
-                "depth": 1,
-                "heads": 2,
-                "n_registers": 1,
-                "stem_channels": (8, 16, 16),
-                "decoder_out": 8,
-                "fine_dim": 8,
-            },
+            "model": SGTinyConfig.PRESETS["micro"],
             "run_dir": "runs/train-tiny-smoke",
             "out_dir": "runs/train-tiny-smoke/export",
             "real_data_dir": "",
