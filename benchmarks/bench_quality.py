@@ -70,6 +70,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
 
+from selfgeom.stages.predict import PredictConfig
+
 ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "free-bound", "colmap")
 ROW_LABELS = {
     "baseline": "sg-tiny (baseline)",
@@ -79,8 +81,9 @@ ROW_LABELS = {
     "free-bound": "free-parameter bound",
     "colmap": "COLMAP",
 }
-REFERENCE_MIN_REGISTERED = 0.8
-"""The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the views."""
+REFERENCE_MIN_REGISTERED: float = PredictConfig().guard_min_registered
+"""The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the
+views (the predict stage's default)."""
 PAPER_HP = {"lora": {"r": 64, "alpha": 64.0}, "optim": {"lr": 5e-5}}
 """The paper's LoRA rank and learning rate, which the ``sg-tiny`` TTA preset replaces (pass 3's row)."""
 SG_STAGES = ("match", "filter", "select_views", "adapt", "predict")
@@ -306,17 +309,13 @@ def free_parameter_bound(
 def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str, Any] | None:
     """What held-out rule ``rule`` (:data:`selfgeom.tta.guard.GuardRule`) decides on the medians the
     guard recorded, for scoring the rules side by side on the same adapted model."""
-    import math
+    from selfgeom.tta.guard import rule_accepts
 
     keys = ("mvc_base", "mvc_adapted", "ec_base", "ec_adapted")
     if not guard or not guard.get("checked") or any(guard.get(k) is None for k in keys):
         return None
     m_b, m_a, e_b, e_a = (float(guard[k]) for k in keys)
-    if rule == "both":
-        accepted = m_a <= m_b and e_a <= e_b and (m_a < m_b or e_a < e_b)
-    else:
-        accepted = math.sqrt(m_a * e_a) < math.sqrt(m_b * e_b)
-    return {"checked": True, "accepted": accepted, "rule": rule}
+    return {"checked": True, "accepted": rule_accepts(rule, m_b, m_a, e_b, e_a), "rule": rule}
 
 
 def with_reference_signal(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:

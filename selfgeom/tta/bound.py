@@ -34,7 +34,7 @@ from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.dwa import DynamicWeightAveraging
 from selfgeom.tta.gd import per_loss_gradients, unflatten
-from selfgeom.tta.guard import holdout_residuals
+from selfgeom.tta.guard import combined_px, holdout_residuals
 from selfgeom.tta.objectives import Batch, BatchPair, MatchPair, SelfGeometry, TTAContext, TTAScene
 
 logger = logging.getLogger(__name__)
@@ -251,7 +251,7 @@ def match_consistency_px(pairs: Sequence[MatchPair], pred: VFMOutput) -> float:
     keep = torch.cat([p.keep.to(torch.bool).cpu() for p in pairs]) if pairs else torch.zeros(0, dtype=torch.bool)
     if not bool(keep.any()):
         return math.inf
-    return math.sqrt(float(mvc[keep].median()) * float(ec[keep].median()))
+    return combined_px(float(mvc[keep].median()), float(ec[keep].median()))
 
 
 @dataclasses.dataclass

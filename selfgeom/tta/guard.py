@@ -41,10 +41,12 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "GuardDecision",
     "GuardRule",
+    "combined_px",
     "guard_decision",
     "holdout_residuals",
     "reference_agreement",
     "reference_decision",
+    "rule_accepts",
     "split_holdout_pairs",
 ]
 
@@ -133,6 +135,19 @@ def _median(x: torch.Tensor) -> float:
     return float("nan") if x.numel() == 0 else float(x.median())
 
 
+def combined_px(mvc_px: float, ec_px: float) -> float:
+    """``sqrt(MVC * EC)`` of two residual medians (px): the ``combined`` rule's quantity."""
+    return math.sqrt(mvc_px * ec_px)
+
+
+def rule_accepts(rule: GuardRule, mvc_base: float, mvc_adapted: float, ec_base: float, ec_adapted: float) -> bool:
+    """Whether ``rule`` accepts the adapted medians over the baseline's (module docstring)."""
+    if rule == "combined":
+        return combined_px(mvc_adapted, ec_adapted) < combined_px(mvc_base, ec_base)
+    no_worse = mvc_adapted <= mvc_base and ec_adapted <= ec_base
+    return no_worse and (mvc_adapted < mvc_base or ec_adapted < ec_base)
+
+
 def guard_decision(
     holdout: Sequence[MatchPair], baseline: VFMOutput, adapted: VFMOutput, *, rule: GuardRule = "combined"
 ) -> GuardDecision:
@@ -146,13 +161,13 @@ def guard_decision(
     if n == 0 or any(np.isnan(v) for v in (m_b, m_a, e_b, e_a)):
         accepted, reason = False, "no held-out matches to compare on"
     elif rule == "combined":
-        c_b, c_a = math.sqrt(m_b * e_b), math.sqrt(m_a * e_a)
-        accepted = c_a < c_b
+        c_b, c_a = combined_px(m_b, e_b), combined_px(m_a, e_a)
+        accepted = rule_accepts(rule, m_b, m_a, e_b, e_a)
         verdict = "improved" if accepted else "did not improve"
         if worse and not accepted:
             verdict += f", {' and '.join(worse)} got worse"
         reason = f"held-out sqrt(MVC * EC) {c_b:.3f} -> {c_a:.3f} px {verdict} ({medians})"
-    elif not worse and (m_a < m_b or e_a < e_b):
+    elif rule_accepts(rule, m_b, m_a, e_b, e_a):
         accepted, reason = True, f"held-out median {medians}"
     else:
         accepted = False
