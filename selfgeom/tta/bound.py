@@ -60,7 +60,12 @@ class FreeParameterConfig(StageConfig):
     itself reaches. ``adam``: the TTA loop's update rule (DWA weights, Gradient Disentanglement,
     Adam with cosine decay to 1 % of ``lr``), for comparison with a first-order optimiser."""
     steps: int = 300
-    """L-BFGS iterations, or Adam steps."""
+    """L-BFGS iterations (over all rounds), or Adam steps."""
+    rounds: int = 4
+    """L-BFGS only: the MVC / EC Huber deltas stay fixed within a round (a line search needs one fixed
+    objective). With the TTA's ``delta_mode="reestimate"`` each round starts with deltas from the
+    current prediction's residuals (iteratively reweighted, so the deltas follow the residuals as in
+    the TTA loop); with ``"baseline"`` they are the baseline's throughout."""
     lr: float = 2e-3
     """Adam's step size of every parameter group: radians, scene units (view 0's median depth is
     about 1), log focal and log depth alike (L-BFGS starts at 1 and searches along its lines)."""
@@ -69,8 +74,11 @@ class FreeParameterConfig(StageConfig):
     optimise_depth: bool = True
 
     def validate(self) -> None:
-        if self.steps < 1 or self.lr <= 0:
-            raise ConfigError(f"FreeParameterConfig: need steps >= 1 and lr > 0, got {self.steps}, {self.lr}")
+        if self.steps < 1 or self.lr <= 0 or not 1 <= self.rounds <= self.steps:
+            raise ConfigError(
+                f"FreeParameterConfig: need steps >= 1, lr > 0 and 1 <= rounds <= steps, got {self.steps}, "
+                f"{self.lr}, {self.rounds}"
+            )
         if not (self.optimise_pose or self.optimise_focal or self.optimise_depth):
             raise ConfigError("FreeParameterConfig: optimise at least one of pose, focal, depth")
 
@@ -153,7 +161,7 @@ def optimise_free_parameters(
     if config.optimizer == "lbfgs":
         # a line search needs one fixed objective: the filter stage's matches, not a re-filter per evaluation
         tta = tta.replace(refilter=False)
-    objective = SelfGeometry(tta)
+    objective = SelfGeometry(tta)  # scores the start and the end (and drives Adam)
     ctx = TTAContext(
         adapter=None,  # type: ignore[arg-type]  # the objective reads only the baseline and the pairs
         inputs=inputs,
@@ -173,7 +181,14 @@ def optimise_free_parameters(
     history: list[dict[str, Any]] = []
     metric_start = objective.metric(objective.losses(ctx, batch, model()))
     if config.optimizer == "lbfgs":
-        _lbfgs(objective, ctx, batch, model, params, config.steps, history)
+        fixed = SelfGeometry(tta.replace(losses={"delta_mode": "baseline"}))
+        fixed.setup(ctx)
+        for r in range(config.rounds):
+            if tta.losses.delta_mode == "reestimate":
+                with torch.no_grad():
+                    fixed.fix_deltas(train, model(), source=f"round {r} of the free-parameter bound")
+            steps = config.steps // config.rounds + (r < config.steps % config.rounds)
+            _lbfgs(fixed, ctx, batch, model, params, steps, history)
     else:
         _adam(objective, ctx, batch, model, params, config, dwa, history)
     with torch.no_grad():

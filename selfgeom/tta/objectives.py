@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -279,12 +279,18 @@ class SelfGeometry:
 
     def setup(self, ctx: TTAContext) -> None:
         """Fix the MVC/EC Huber deltas from the baseline residuals on the training matches."""
+        if self.config.losses.delta_mode == "baseline":
+            self.fix_deltas(ctx.train_pairs, ctx.baseline, source="the baseline")
+
+    def fix_deltas(self, pairs: Sequence[MatchPair], pred: VFMOutput, *, source: str) -> None:
+        """Fix the MVC/EC Huber deltas (used where ``delta_mode="baseline"``) from the residuals of
+        ``pred`` (named ``source`` in the log) on the kept matches of ``pairs``."""
         lc = self.config.losses
-        if not lc.huber or lc.delta_mode != "baseline" or not ctx.train_pairs:
+        if not lc.huber or not pairs:
             return
         mvc, ec = [], []
-        b = ctx.baseline
-        for p in ctx.train_pairs:
+        b = pred
+        for p in pairs:
             keep = p.keep
             if not bool(keep.any()):
                 continue
@@ -308,7 +314,7 @@ class SelfGeometry:
             self.delta_mvc = huber_delta(torch.cat(mvc), drop_top=lc.huber_drop_top)
             self.delta_ec = huber_delta(torch.cat(ec), drop_top=lc.huber_drop_top)
             logger.info(
-                "Huber deltas from the baseline: MVC %.4f px, EC %.4f px", float(self.delta_mvc), float(self.delta_ec)
+                "Huber deltas from %s: MVC %.4f px, EC %.4f px", source, float(self.delta_mvc), float(self.delta_ec)
             )
 
     def _select(

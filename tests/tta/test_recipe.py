@@ -12,6 +12,7 @@ import math
 import pytest
 import torch
 
+from selfgeom.errors import ConfigError
 from selfgeom.eval.pose import evaluate_poses
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.base import VFMOutput
@@ -149,6 +150,33 @@ def test_free_parameter_bound_recovers_perturbed_cameras(synth) -> None:
     assert res.metric_end < res.metric_start
     focal_err = (res.prediction.K[:, 0, 0] / gt.K[:, 0, 0] - 1).abs().max()
     assert float(focal_err) < 0.03
+
+
+def test_free_parameter_bound_reestimates_deltas_per_round(synth, caplog) -> None:
+    """With ``delta_mode="reestimate"`` L-BFGS holds the Huber deltas fixed within a round and takes
+    them from the current prediction at each round's start: they shrink as the poses recover."""
+    sc, _ = _scene(synth)
+    gt = _gt_output(synth)
+    noisy = gt.cam_from_world.clone()
+    noisy[1:, :3, :3] = axis_angle_to_rotmat(torch.tensor([0.0, 0.08, 0.0])) @ noisy[1:, :3, :3]
+    start = VFMOutput(cam_from_world=noisy, K=gt.K, depth=gt.depth, depth_conf=gt.depth_conf)
+    inputs = _micro().preprocess([v.rgb.numpy() for v in synth.views])
+    tta = _config(
+        losses={"use_pc": False, "use_eds": False, "use_bdc": False, "min_matches": 4, "delta_mode": "reestimate"}
+    )
+    with caplog.at_level("INFO", logger="selfgeom.tta.objectives"):
+        res = optimise_free_parameters(
+            inputs, sc, start, tta, FreeParameterConfig(steps=60, rounds=3, optimise_depth=False)
+        )
+    deltas = [
+        float(r.getMessage().split("EC ")[1].split(" px")[0]) for r in caplog.records if "round" in r.getMessage()
+    ]
+    assert len(deltas) == 3 and deltas[-1] < 0.5 * deltas[0]
+    assert res.metric_end < res.metric_start
+    err = evaluate_poses(res.prediction.cam_from_world.double(), gt.cam_from_world.double()).errors.rotation_deg
+    assert float(err.max()) < 1.0
+    with pytest.raises(ConfigError):
+        FreeParameterConfig(steps=2, rounds=3)
 
 
 def test_best_of_starts_keeps_the_start_the_matches_prefer(synth) -> None:
