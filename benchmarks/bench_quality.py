@@ -71,6 +71,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C
 
 from selfgeom.stages.predict import PredictConfig
+from selfgeom.tta.bound import FreeParameterConfig
 
 ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "free-bound", "colmap")
 ROW_LABELS = {
@@ -255,7 +256,7 @@ def free_parameter_bound(
     from selfgeom.eval.scene import PredictedScene, evaluate_scene
     from selfgeom.models.registry import get_adapter, weights_path
     from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
-    from selfgeom.tta.bound import FreeParameterConfig, best_of_starts
+    from selfgeom.tta.bound import best_of_starts
     from selfgeom.tta.objectives import TTAScene
 
     try:
@@ -680,6 +681,7 @@ def main(argv: list[str] | None = None) -> int:
             "matcher_backend": base_config(args.work, matcher_backend=args.matcher_backend).matcher.backend,
             "torch_threads": threads,
             "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
+            "free_parameter_bound": FreeParameterConfig().to_dict(),
             "real_scenes": [C.record_path(p) for p in real],
             "datasets": [C.record_path(p) for p in args.dataset],
         },

@@ -161,6 +161,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         out += [bench_quality.guard_vs_gt_line(bench_quality.guard_vs_gt(suite["scenes"])) + ".", ""]
         out += other_guard_lines(suite["scenes"])
         out += acceptance_lines(s, suite["scenes"])
+        out += bound_vs_tta_lines(suite["scenes"])
         per = []
         for sc in suite["scenes"]:
             m = sc["metrics"]
@@ -199,6 +200,27 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             "",
         ]
     return out
+
+
+def bound_vs_tta_lines(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") -> list[str]:
+    """Per scene, where the free-parameter bound lies above or below +Self-Geometry (unguarded) in ``key``."""
+    above, below = [], []
+    for sc in scenes:
+        m = sc["metrics"]
+        bound, tta = (m.get("free-bound") or {}).get(key), (m.get("self-geometry") or {}).get(key)
+        if bound is None or tta is None or C.fmt(bound) == C.fmt(tta):  # equal at the printed precision
+            continue
+        (above if bound > tta else below).append(f"{sc['scene']} {C.fmt(bound)} vs {C.fmt(tta)}")
+    if not above and not below:
+        return []
+    def side(names: list[str]) -> str:
+        return f"{len(names)} ({'; '.join(names)})" if names else "0"
+
+    return [
+        f"Free-parameter bound vs +Self-Geometry (unguarded), {key} per scene: the bound is above on {side(above)}, "
+        f"below on {side(below)}.",
+        "",
+    ]
 
 
 def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -246,6 +268,10 @@ def _bound_sentence(d: Mapping[str, Any]) -> str:
     chosen = [(sc.get("bound") or {}).get("start") for sc in scenes]
     text = ("the free-parameter bound optimises the same objective over per-view pose, focal and per-pixel "
             "depth directly (L-BFGS")  # fmt: skip
+    rounds = (d.get("config", {}).get("free_parameter_bound") or {}).get("rounds")
+    if rounds:
+        text += (f", {(d['config']['free_parameter_bound'])['steps']} iterations in {rounds} rounds with the Huber "
+                 "deltas fixed per round and re-estimated between rounds")  # fmt: skip
     if not any(chosen):
         return text + ", from the baseline)."
     kept = ", ".join(f"{name} on {chosen.count(name)}" for name in sorted({c for c in chosen if c}))

@@ -118,3 +118,13 @@ def test_bound_sentence_names_the_kept_starts():
     a["bound"], b["bound"] = {"start": "adapted"}, {"start": "baseline"}
     text = make_results._bound_sentence(d)
     assert "from the adapted predictions" in text and text.endswith("adapted on 1, baseline on 1 scenes).")
+    d["config"] = {"free_parameter_bound": {"steps": 300, "rounds": 4}}
+    assert "(L-BFGS, 300 iterations in 4 rounds" in make_results._bound_sentence(d)
+
+
+def test_bound_vs_tta_lines_split_the_scenes():
+    a, b, c = _scene("a", 0.2, 0.4, True, 0.5), _scene("b", 0.3, 0.2, True, 0.1), _scene("c", 0.3, 0.3, True, 0.3)
+    for sc, bound in ((a, 0.5), (b, 0.1), (c, 0.3001)):
+        sc["metrics"]["free-bound"] = {"pose/auc30": bound}
+    (line, _) = make_results.bound_vs_tta_lines([a, b, c])
+    assert "above on 1 (a 0.500 vs 0.400)" in line and "below on 1 (b 0.100 vs 0.200)" in line
