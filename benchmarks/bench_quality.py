@@ -288,17 +288,20 @@ def free_parameter_bound(
         return {f"{mode}/{k}": float(v) for mode, vals in ev.metrics.items() for k, v in vals.items()}
 
     res = found.best
+    metrics = score(res.prediction, modes)
     per_start = {
         name: {
             "consistency_px": found.consistency_px[name],
-            "pose/auc30": score(r.prediction, ["pose"])["pose/auc30"],
+            "pose/auc30": metrics["pose/auc30"]
+            if name == found.chosen and "pose/auc30" in metrics
+            else score(r.prediction, ["pose"])["pose/auc30"],
             "metric_start": r.metric_start,
             "metric_end": r.metric_end,
         }
         for name, r in found.results.items()
     }
     return {
-        "metrics": score(res.prediction, modes),
+        "metrics": metrics,
         "seconds": seconds,
         "metric_start": res.metric_start,
         "metric_end": res.metric_end,

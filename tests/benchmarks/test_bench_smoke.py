@@ -72,6 +72,9 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     assert rows[0][0] == bench_quality.ROW_LABELS["baseline"] and len(rows[0]) == len(bench_quality.HEADERS)
     assert bench_quality.ROW_LABELS["self-geometry-paper-hp"] in [r[0] for r in rows]
     assert summary["baseline"]["time_s"] > 0
+    bound = scene["bound"]  # refined from both starts; the kept one's record is the row's
+    assert set(bound["starts"]) == {"baseline", "adapted"}
+    assert bound["starts"][bound["start"]]["pose/auc30"] == scene["metrics"]["free-bound"]["pose/auc30"]
 
 
 def _guard_scene(base: float | None, adapted: float | None, accepted: bool, checked: bool = True) -> dict[str, Any]:
