@@ -213,6 +213,7 @@ def bound_vs_tta_lines(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc
         (above if bound > tta else below).append(f"{sc['scene']} {C.fmt(bound)} vs {C.fmt(tta)}")
     if not above and not below:
         return []
+
     def side(names: list[str]) -> str:
         return f"{len(names)} ({'; '.join(names)})" if names else "0"
 
@@ -268,10 +269,10 @@ def _bound_sentence(d: Mapping[str, Any]) -> str:
     chosen = [(sc.get("bound") or {}).get("start") for sc in scenes]
     text = ("the free-parameter bound optimises the same objective over per-view pose, focal and per-pixel "
             "depth directly (L-BFGS")  # fmt: skip
-    rounds = (d.get("config", {}).get("free_parameter_bound") or {}).get("rounds")
-    if rounds:
-        text += (f", {(d['config']['free_parameter_bound'])['steps']} iterations in {rounds} rounds with the Huber "
-                 "deltas fixed per round and re-estimated between rounds")  # fmt: skip
+    bound = d.get("config", {}).get("free_parameter_bound") or {}
+    if bound.get("rounds"):
+        text += (f", {bound['steps']} iterations in {bound['rounds']} rounds with the Huber deltas fixed per round "
+                 "and re-estimated between rounds")  # fmt: skip
     if not any(chosen):
         return text + ", from the baseline)."
     kept = ", ".join(f"{name} on {chosen.count(name)}" for name in sorted({c for c in chosen if c}))

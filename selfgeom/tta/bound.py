@@ -130,9 +130,7 @@ def _all_pairs_batch(scene: TTAScene, inputs: ModelInput, pairs: Sequence[MatchP
     for p in pairs:
         bp.append(BatchPair(src=p.j, uv_tgt=p.uv_i, uv_src=p.uv_j, keep=p.keep, tgt=p.i))
         bp.append(BatchPair(src=p.i, uv_tgt=p.uv_j, uv_src=p.uv_i, keep=p.keep, tgt=p.j))
-    return Batch(
-        iteration=0, views=tuple(range(inputs.n_views)), inputs=inputs, images=scene.images, pairs=tuple(bp)
-    )
+    return Batch(iteration=0, views=tuple(range(inputs.n_views)), inputs=inputs, images=scene.images, pairs=tuple(bp))
 
 
 def optimise_free_parameters(
@@ -181,14 +179,15 @@ def optimise_free_parameters(
     history: list[dict[str, Any]] = []
     metric_start = objective.metric(objective.losses(ctx, batch, model()))
     if config.optimizer == "lbfgs":
-        fixed = SelfGeometry(tta.replace(losses={"delta_mode": "baseline"}))
-        fixed.setup(ctx)
+        reestimate = tta.losses.delta_mode == "reestimate"
+        # with fixed deltas the objective's own (the baseline's, from setup) serve every round
+        fixed = SelfGeometry(tta.replace(losses={"delta_mode": "baseline"})) if reestimate else objective
         for r in range(config.rounds):
-            if tta.losses.delta_mode == "reestimate":
+            if reestimate:
                 with torch.no_grad():
                     fixed.fix_deltas(train, model(), source=f"round {r} of the free-parameter bound")
             steps = config.steps // config.rounds + (r < config.steps % config.rounds)
-            _lbfgs(fixed, ctx, batch, model, params, steps, history)
+            _lbfgs(fixed, ctx, batch, model, params, steps, history, round_index=r)
     else:
         _adam(objective, ctx, batch, model, params, config, dwa, history)
     with torch.no_grad():
@@ -210,6 +209,8 @@ def _lbfgs(
     params: list[nn.Parameter],
     steps: int,
     history: list[dict[str, Any]],
+    *,
+    round_index: int,
 ) -> None:
     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=steps, history_size=50, line_search_fn="strong_wolfe")
 
@@ -220,7 +221,16 @@ def _lbfgs(
         if not bool(torch.isfinite(total)):
             raise FloatingPointError("non-finite objective")
         total.backward()
-        history.append({"step": len(history), "metric": objective.metric(terms), "total": float(total.detach())})
+        history.append(
+            {
+                "step": len(history),
+                "round": round_index,
+                "metric": objective.metric(terms),
+                "total": float(total.detach()),
+                "delta_mvc": terms.logs["delta_mvc"],
+                "delta_ec": terms.logs["delta_ec"],
+            }
+        )
         return total.detach()
 
     try:

@@ -152,7 +152,7 @@ def test_free_parameter_bound_recovers_perturbed_cameras(synth) -> None:
     assert float(focal_err) < 0.03
 
 
-def test_free_parameter_bound_reestimates_deltas_per_round(synth, caplog) -> None:
+def test_free_parameter_bound_reestimates_deltas_per_round(synth) -> None:
     """With ``delta_mode="reestimate"`` L-BFGS holds the Huber deltas fixed within a round and takes
     them from the current prediction at each round's start: they shrink as the poses recover."""
     sc, _ = _scene(synth)
@@ -164,14 +164,15 @@ def test_free_parameter_bound_reestimates_deltas_per_round(synth, caplog) -> Non
     tta = _config(
         losses={"use_pc": False, "use_eds": False, "use_bdc": False, "min_matches": 4, "delta_mode": "reestimate"}
     )
-    with caplog.at_level("INFO", logger="selfgeom.tta.objectives"):
-        res = optimise_free_parameters(
-            inputs, sc, start, tta, FreeParameterConfig(steps=60, rounds=3, optimise_depth=False)
-        )
-    deltas = [
-        float(r.getMessage().split("EC ")[1].split(" px")[0]) for r in caplog.records if "round" in r.getMessage()
-    ]
-    assert len(deltas) == 3 and deltas[-1] < 0.5 * deltas[0]
+    res = optimise_free_parameters(
+        inputs, sc, start, tta, FreeParameterConfig(steps=60, rounds=3, optimise_depth=False)
+    )
+    per_round: dict[int, set[float]] = {}
+    for h in res.history:
+        per_round.setdefault(h["round"], set()).add(h["delta_ec"])
+    assert sorted(per_round) == [0, 1, 2] and all(len(d) == 1 for d in per_round.values())  # fixed within a round
+    deltas = [next(iter(per_round[r])) for r in range(3)]
+    assert deltas[-1] < 0.5 * deltas[0]
     assert res.metric_end < res.metric_start
     err = evaluate_poses(res.prediction.cam_from_world.double(), gt.cam_from_world.double()).errors.rotation_deg
     assert float(err.max()) < 1.0
