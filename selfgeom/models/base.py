@@ -37,6 +37,7 @@ __all__ = [
     "NetworkAdapter",
     "VFMAdapter",
     "VFMOutput",
+    "checkpoint_frames_in_train_mode",
     "checkpoint_in_train_mode",
     "match_module_names",
     "resolve_target_modules",
@@ -209,6 +210,41 @@ def _checkpointed_class(cls: type[nn.Module]) -> type[nn.Module]:
 
         _CHECKPOINTED[cls] = type(cls.__name__, (cls,), {"forward": forward, "_selfgeom_checkpointed": True})
     return _CHECKPOINTED[cls]
+
+
+def checkpoint_frames_in_train_mode(head: nn.Module, chunk_keyword: str) -> None:
+    """Run a DPT-style head one frame at a time, each frame under non-reentrant activation
+    checkpointing, while it is in train mode and gradients are on.
+
+    ``head`` is a head whose ``forward`` splits the frames into chunks of ``chunk_keyword`` frames
+    and calls ``_forward_impl`` on each (VGGT's ``DPTHead``, DA3's ``DualDPT``). Its full-resolution
+    feature maps are the largest activations of a TTA step; checkpointed per frame, the graph keeps
+    none of them between forward and backward, and each backward recomputes one frame's at a time.
+    The head's class becomes a subclass (names, state dict and LoRA targets unchanged); eval mode and
+    ``no_grad`` run the official chunking. Frames are independent in these heads, so the outputs
+    are the official ones up to float rounding of the smaller convolution batches.
+    """
+    cls = type(head)
+    if getattr(cls, "_selfgeom_checkpointed", False):
+        return
+    from torch.utils.checkpoint import checkpoint
+
+    def _active(self: nn.Module) -> bool:
+        return self.training and torch.is_grad_enabled()
+
+    def forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+        if _active(self):
+            kwargs[chunk_keyword] = 1
+        return cls.forward(self, *args, **kwargs)
+
+    def forward_impl(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+        if _active(self):
+            return checkpoint(cls._forward_impl, self, *args, use_reentrant=False, **kwargs)
+        return cls._forward_impl(self, *args, **kwargs)
+
+    head.__class__ = type(
+        cls.__name__, (cls,), {"forward": forward, "_forward_impl": forward_impl, "_selfgeom_checkpointed": True}
+    )
 
 
 def _compile_anchored(pattern: str) -> re.Pattern[str]:

@@ -12,6 +12,12 @@ re-expressed in camera 0's frame (``cam_from_world[0] = I``; relative poses and 
 The official API runs under bf16 autocast on CUDA (``precision="auto"`` of
 :func:`selfgeom.models.registry.get_adapter`).
 
+Memory: DA3 has no activation checkpointing of its own. With ``checkpointing`` (default) its
+backbone blocks run under non-reentrant checkpointing in train mode
+(:func:`checkpoint_in_train_mode`) and its DPT head one frame at a time under checkpointing
+(:func:`checkpoint_frames_in_train_mode`): a TTA step keeps block boundaries instead of every
+block's and every frame's activations. Inference is unchanged.
+
 Outputs: DA3's world-to-camera ``extrinsics`` become ``cam_from_world`` through
 :func:`selfgeom.geometry.conventions.da3_extrinsics_to_cam_from_world`; its ``intrinsics``
 (principal point ``(w/2, h/2)``) are used verbatim, as the conventions module explains for the
@@ -42,7 +48,14 @@ from torch import nn
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.camera import camera_centers, invert_pose, to_homogeneous_pose
 from selfgeom.geometry.conventions import da3_extrinsics_to_cam_from_world, in_first_camera_frame
-from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
+from selfgeom.models.base import (
+    InputRule,
+    ModelInput,
+    NetworkAdapter,
+    VFMOutput,
+    checkpoint_frames_in_train_mode,
+    checkpoint_in_train_mode,
+)
 from selfgeom.models.loading import read_checkpoint
 from selfgeom.models.preprocess import validate_model_input
 
@@ -140,6 +153,7 @@ class DA3Adapter(NetworkAdapter):
         random_init: bool = False,
         long_side: int = 504,
         ref_view_strategy: str = DA3_REF_VIEW_STRATEGIES[0],
+        checkpointing: bool = True,
         seed: int = 0,
     ) -> None:
         if variant not in DA3_VARIANTS:
@@ -156,6 +170,9 @@ class DA3Adapter(NetworkAdapter):
             lambda: build_da3_network(variant), weights=weights, device=device, random_init=random_init, seed=seed,
             where=f"a local copy of {_HUB_IDS[variant]}: config.json + model.safetensors",
         )
+        if checkpointing:
+            checkpoint_in_train_mode(self._net.backbone.pretrained.blocks)
+            checkpoint_frames_in_train_mode(self._net.head, "chunk_size")
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load of a DA3 checkpoint (``model.``-prefixed keys, as the hub files store them)."""

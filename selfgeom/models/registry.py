@@ -26,7 +26,7 @@ _DA3 = ("da3-small", "da3-base", "da3-large", "da3-giant")
 _MODELS = (DEFAULT_MODEL, *_DA3, "vggt", "pi3", "pi3x")
 
 
-_CODE_VERSIONS = {DEFAULT_MODEL: "3", "vggt": "2", "pi3": "2", "pi3x": "2", **{m: "2" for m in _DA3}}
+_CODE_VERSIONS = {DEFAULT_MODEL: "3", "vggt": "3", "pi3": "2", "pi3x": "2", **{m: "3" for m in _DA3}}
 """Bumped when a model's forward gives other outputs for the same weights (sg-tiny 2: symmetric
 pair fits in its camera solver; 3: the local match refinement; VGGT, π3, DA3 2: the official
 loaders' resizing, DA3's official reference view, view 0 at the identity); others are at "1"."""

@@ -23,7 +23,10 @@ poses unchanged). Depth is exp-activated z-depth, ``depth_conf`` is ``1 + exp(·
 The point and track heads are not built (TTA needs camera and depth); their checkpoint keys
 are dropped by name when loading, everything else loads strictly. In train mode VGGT wraps its
 aggregator blocks in activation checkpointing (non-reentrant): the TTA loop keeps train mode
-through the backward. The official demo runs under bf16 autocast on CUDA (``precision="auto"``
+through the backward. Its DPT depth head is not checkpointed upstream and holds the largest
+activations of a TTA step (full-resolution feature maps of every frame); with ``checkpointing``
+(default) it runs one frame at a time under checkpointing in train mode
+(:func:`checkpoint_frames_in_train_mode`; inference is unchanged). The official demo runs under bf16 autocast on CUDA (``precision="auto"``
 of :func:`selfgeom.models.registry.get_adapter`).
 """
 
@@ -41,7 +44,7 @@ from torch import nn
 
 from selfgeom.errors import BadInputError, ConfigError, ShapeError
 from selfgeom.geometry.conventions import in_first_camera_frame, vggt_pose_encoding_to_cam_from_world
-from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput
+from selfgeom.models.base import InputRule, ModelInput, NetworkAdapter, VFMOutput, checkpoint_frames_in_train_mode
 from selfgeom.models.loading import read_checkpoint
 from selfgeom.models.preprocess import validate_model_input
 
@@ -130,6 +133,7 @@ class VGGTAdapter(NetworkAdapter):
         device: str | torch.device = "cpu",
         random_init: bool = False,
         long_side: int = 518,
+        checkpointing: bool = True,
         seed: int = 0,
     ) -> None:
         self.input_rule = vggt_input_rule(long_side)
@@ -137,6 +141,8 @@ class VGGTAdapter(NetworkAdapter):
             build_vggt_network, weights=weights, device=device, random_init=random_init, seed=seed,
             where="a local copy of facebook/VGGT-1B: model.safetensors, or model.pt",
         )
+        if checkpointing:
+            checkpoint_frames_in_train_mode(self._net.depth_head, "frames_chunk_size")
 
     def load_weights(self, path: str | Path) -> None:
         """Strict load; the point/track head keys of the full checkpoint are dropped by name."""

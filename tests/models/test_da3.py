@@ -22,7 +22,7 @@ from selfgeom.models.da3 import (
     DA3Adapter,
     normalise_da3_input_cameras,
 )
-from selfgeom.models.lora import LoRAConfig, inject_lora
+from selfgeom.models.lora import LoRAConfig, inject_lora, set_train_mode
 
 pytestmark = [
     pytest.mark.usefixtures("one_torch_thread"),
@@ -252,6 +252,38 @@ def test_lora_zero_init_equality_and_gradients_reach_every_lora_parameter(
         assert all(p.grad is None for n, p in params.items() if "lora_" not in n)
     finally:
         adapter.module.eval()
+
+
+def test_checkpointing_keeps_outputs_and_gradients_and_saves_less(inputs: ModelInput) -> None:
+    """Train-mode checkpointing of the backbone blocks and the head per frame (the default)."""
+    results = {}
+    for checkpointing in (False, True):
+        adapter = DA3Adapter("da3-small", random_init=True, long_side=LONG_SIDE, seed=0, checkpointing=checkpointing)
+        inject_lora(adapter.module, adapter.qkv_target_regex, LoRAConfig(dropout=0.1))
+        with torch.no_grad():
+            for n, p in adapter.module.named_parameters():
+                if "lora_B" in n:
+                    p.fill_(1e-3)
+        set_train_mode(adapter.module)
+        saved: dict[int, int] = {}
+
+        def pack(t: torch.Tensor, saved: dict[int, int] = saved) -> torch.Tensor:
+            if not isinstance(t, torch.nn.Parameter):
+                saved[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+            return t
+
+        torch.manual_seed(0)  # the LoRA dropout masks
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            out = adapter(inputs)
+        loss = out.depth.log().mean() + out.cam_from_world[:, :3, 3].square().sum()
+        params = [p for p in adapter.module.parameters() if p.requires_grad]
+        grads = torch.autograd.grad(loss, params)
+        results[checkpointing] = (out, torch.cat([g.flatten() for g in grads]), sum(saved.values()))
+    (out_a, g_a, saved_a), (out_b, g_b, saved_b) = results[False], results[True]
+    for k in ("cam_from_world", "K", "depth", "depth_conf"):
+        torch.testing.assert_close(getattr(out_b, k), getattr(out_a, k), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(g_b, g_a, rtol=1e-3, atol=1e-6)
+    assert saved_b < saved_a / 3
 
 
 @pytest.mark.parametrize(

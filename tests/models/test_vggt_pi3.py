@@ -198,7 +198,8 @@ def test_pi3_predictions_are_converted_to_selfgeom_conventions() -> None:
 def test_missing_package_names_the_install_command(
     monkeypatch: pytest.MonkeyPatch, module: str, build: object, needle: str
 ) -> None:
-    monkeypatch.setitem(sys.modules, module, None)  # import fails even where the package exists
+    for name in [module, *(m for m in sys.modules if m.startswith(f"{module}."))]:
+        monkeypatch.setitem(sys.modules, name, None)  # import fails even where the package is installed and loaded
     with pytest.raises(ConfigError, match="git-only") as info:
         build()  # type: ignore[operator]
     assert needle in str(info.value)
@@ -227,6 +228,16 @@ def test_vggt_real_module_tree_lora_count() -> None:
     report = inject_lora(adapter.module, adapter.qkv_target_regex, LoRAConfig(r=64))
     assert report.target_modules == tuple(VGGT_TARGETS)
     assert report.trainable_params == 18_874_368
+
+
+@pytest.mark.skipif(not _have("vggt"), reason="git-only package 'vggt' not installed; see selfgeom.models.vggt")
+def test_vggt_depth_head_is_checkpointed_per_frame_unless_switched_off() -> None:
+    checkpointed = VGGTAdapter(device="meta").module.depth_head
+    plain = VGGTAdapter(device="meta", checkpointing=False).module.depth_head
+    assert getattr(type(checkpointed), "_selfgeom_checkpointed", False)
+    assert not getattr(type(plain), "_selfgeom_checkpointed", False)
+    assert type(checkpointed).__mro__[1] is type(plain)  # the official class, subclassed
+    assert list(checkpointed.state_dict()) == list(plain.state_dict())
 
 
 @pytest.mark.skipif(not _have("pi3"), reason="git-only package 'pi3' not installed; see selfgeom.models.pi3")

@@ -228,3 +228,80 @@ def test_checkpoint_in_train_mode_keeps_names_and_gradients_and_frees_the_model(
         assert ref() is None  # freed by reference counting: no cycle through the wrapper
     finally:
         gc.enable()
+
+
+class _FrameHead(nn.Module):
+    """A DPT-like head: ``forward`` chunks the frames and ``_forward_impl`` runs per chunk."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv0 = nn.Conv2d(2, 16, 3, padding=1)
+        self.conv1 = nn.Conv2d(16, 1, 3, padding=1)
+        self.chunks: list[int] = []
+
+    def forward(self, x: torch.Tensor, *, scale: float = 1.0, chunk_size: int = 8) -> torch.Tensor:
+        if chunk_size >= x.shape[0]:
+            return self._forward_impl(x, scale)
+        return torch.cat([self._forward_impl(x[s : s + chunk_size], scale) for s in range(0, len(x), chunk_size)])
+
+    def _forward_impl(self, x: torch.Tensor, scale: float) -> torch.Tensor:
+        self.chunks.append(x.shape[0])
+        return scale * self.conv1(torch.relu(self.conv0(x)))
+
+
+def _saved_bytes(head: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """``head(x, scale=2)`` and the bytes of the non-parameter tensors its graph saves for the backward."""
+    seen: dict[int, int] = {}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        if not isinstance(t, nn.Parameter):
+            seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = head(x, scale=2.0)
+    return out, sum(seen.values())
+
+
+def test_checkpoint_frames_in_train_mode_runs_one_frame_at_a_time_with_the_same_gradients() -> None:
+    import gc
+    import weakref
+
+    from selfgeom.models.base import checkpoint_frames_in_train_mode
+
+    torch.manual_seed(0)
+    plain = _FrameHead()
+    wrapped = _FrameHead()
+    wrapped.load_state_dict(plain.state_dict())
+    checkpoint_frames_in_train_mode(wrapped, "chunk_size")
+    checkpoint_frames_in_train_mode(wrapped, "chunk_size")  # idempotent
+    assert list(wrapped.state_dict()) == list(plain.state_dict())
+    x = torch.randn(4, 2, 16, 12, requires_grad=True)
+    plain.train()
+    wrapped.train()
+    out_plain, saved_plain = _saved_bytes(plain, x)
+    out_wrapped, saved_wrapped = _saved_bytes(wrapped, x)
+    assert plain.chunks == [4] and wrapped.chunks == [1, 1, 1, 1]
+    # the graph keeps no per-frame feature maps: at most the frames themselves
+    assert saved_wrapped <= x.numel() * x.element_size()
+    assert saved_wrapped < saved_plain / 4
+    torch.testing.assert_close(out_wrapped, out_plain)
+    g_plain = torch.autograd.grad(out_plain.square().sum(), [x, *plain.parameters()])
+    g_wrapped = torch.autograd.grad(out_wrapped.square().sum(), [x, *wrapped.parameters()])
+    assert wrapped.chunks == [1] * 8  # each frame recomputed in the backward
+    for a, b in zip(g_plain, g_wrapped, strict=True):
+        torch.testing.assert_close(a, b)
+    # eval mode and no_grad: the head's own chunking, nothing recomputed
+    wrapped.chunks.clear()
+    with torch.no_grad():
+        wrapped(x, chunk_size=3)
+        wrapped.eval()
+        assert torch.equal(wrapped(x), plain.eval()(x))
+    assert wrapped.chunks == [3, 1, 4]
+    ref = weakref.ref(wrapped)
+    gc.disable()
+    try:
+        del wrapped
+        assert ref() is None  # no reference cycle through the subclass
+    finally:
+        gc.enable()
