@@ -191,25 +191,7 @@ def checkpoint_in_train_mode(blocks: Iterable[nn.Module]) -> None:
     mode and ``no_grad`` run the plain forward.
     """
     for block in blocks:
-        cls = type(block)
-        if not getattr(cls, "_selfgeom_checkpointed", False):
-            block.__class__ = _checkpointed_class(cls)
-
-
-_CHECKPOINTED: dict[type, type] = {}
-
-
-def _checkpointed_class(cls: type[nn.Module]) -> type[nn.Module]:
-    if cls not in _CHECKPOINTED:
-        from torch.utils.checkpoint import checkpoint
-
-        def forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
-            if self.training and torch.is_grad_enabled():
-                return checkpoint(cls.forward, self, *args, use_reentrant=False, **kwargs)
-            return cls.forward(self, *args, **kwargs)
-
-        _CHECKPOINTED[cls] = type(cls.__name__, (cls,), {"forward": forward, "_selfgeom_checkpointed": True})
-    return _CHECKPOINTED[cls]
+        _checkpoint_method(block, "forward")
 
 
 def checkpoint_frames_in_train_mode(head: nn.Module, chunk_keyword: str) -> None:
@@ -217,34 +199,54 @@ def checkpoint_frames_in_train_mode(head: nn.Module, chunk_keyword: str) -> None
     checkpointing, while it is in train mode and gradients are on.
 
     ``head`` is a head whose ``forward`` splits the frames into chunks of ``chunk_keyword`` frames
-    and calls ``_forward_impl`` on each (VGGT's ``DPTHead``, DA3's ``DualDPT``). Its full-resolution
-    feature maps are the largest activations of a TTA step; checkpointed per frame, the graph keeps
-    none of them between forward and backward, and each backward recomputes one frame's at a time.
-    The head's class becomes a subclass (names, state dict and LoRA targets unchanged); eval mode and
-    ``no_grad`` run the official chunking. Frames are independent in these heads, so the outputs
-    are the official ones up to float rounding of the smaller convolution batches.
+    and calls ``_forward_impl`` on each (VGGT's ``DPTHead``, DA3's ``DPT`` / ``DualDPT``). Its
+    full-resolution feature maps are most of what the graph saves outside checkpointed blocks;
+    checkpointed per frame, the graph keeps none of them between forward and backward, and each
+    backward recomputes one frame's at a time. The class swap is that of
+    :func:`checkpoint_in_train_mode`; eval mode and ``no_grad`` run the official chunking. Frames are
+    independent in these heads, so the outputs are the official ones up to float rounding of the
+    smaller convolution batches.
     """
-    cls = type(head)
+    _checkpoint_method(head, "_forward_impl", chunk_keyword=chunk_keyword)
+
+
+def _recomputes(module: nn.Module) -> bool:
+    """Whether a checkpointed ``module`` runs under checkpointing now: train mode with gradients."""
+    return module.training and torch.is_grad_enabled()
+
+
+_CHECKPOINTED: dict[tuple[type, str, str | None], type] = {}
+
+
+def _checkpoint_method(module: nn.Module, method: str, *, chunk_keyword: str | None = None) -> None:
+    """Give ``module`` a (cached) subclass of its class whose ``method`` runs under checkpointing
+    while :func:`_recomputes`; with ``chunk_keyword``, its ``forward`` then also passes
+    ``chunk_keyword=1``. A module already swapped stays as it is."""
+    cls = type(module)
     if getattr(cls, "_selfgeom_checkpointed", False):
         return
-    from torch.utils.checkpoint import checkpoint
+    key = (cls, method, chunk_keyword)
+    if key not in _CHECKPOINTED:
+        from torch.utils.checkpoint import checkpoint
 
-    def _active(self: nn.Module) -> bool:
-        return self.training and torch.is_grad_enabled()
+        plain = getattr(cls, method)
 
-    def forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
-        if _active(self):
-            kwargs[chunk_keyword] = 1
-        return cls.forward(self, *args, **kwargs)
+        def checkpointed(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+            if _recomputes(self):
+                return checkpoint(plain, self, *args, use_reentrant=False, **kwargs)
+            return plain(self, *args, **kwargs)
 
-    def forward_impl(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
-        if _active(self):
-            return checkpoint(cls._forward_impl, self, *args, use_reentrant=False, **kwargs)
-        return cls._forward_impl(self, *args, **kwargs)
+        members: dict[str, Any] = {method: checkpointed, "_selfgeom_checkpointed": True}
+        if chunk_keyword is not None:
 
-    head.__class__ = type(
-        cls.__name__, (cls,), {"forward": forward, "_forward_impl": forward_impl, "_selfgeom_checkpointed": True}
-    )
+            def forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:
+                if _recomputes(self):
+                    kwargs[chunk_keyword] = 1
+                return cls.forward(self, *args, **kwargs)
+
+            members["forward"] = forward
+        _CHECKPOINTED[key] = type(cls.__name__, (cls,), members)
+    module.__class__ = _CHECKPOINTED[key]
 
 
 def _compile_anchored(pattern: str) -> re.Pattern[str]:
