@@ -29,7 +29,9 @@ _MODELS = (DEFAULT_MODEL, *_DA3, "vggt", "pi3", "pi3x")
 _CODE_VERSIONS = {DEFAULT_MODEL: "3", "vggt": "3", "pi3": "2", "pi3x": "2", **{m: "3" for m in _DA3}}
 """Bumped when a model's forward gives other outputs for the same weights (sg-tiny 2: symmetric
 pair fits in its camera solver; 3: the local match refinement; VGGT, π3, DA3 2: the official
-loaders' resizing, DA3's official reference view, view 0 at the identity); others are at "1"."""
+loaders' resizing, DA3's official reference view, view 0 at the identity; VGGT, DA3 3: in train
+mode the DPT head runs one frame at a time, which changes TTA outputs in the last bits); others are
+at "1"."""
 
 
 def list_models() -> tuple[str, ...]:

@@ -23,11 +23,11 @@ poses unchanged). Depth is exp-activated z-depth, ``depth_conf`` is ``1 + exp(·
 The point and track heads are not built (TTA needs camera and depth); their checkpoint keys
 are dropped by name when loading, everything else loads strictly. In train mode VGGT wraps its
 aggregator blocks in activation checkpointing (non-reentrant): the TTA loop keeps train mode
-through the backward. Its DPT depth head is not checkpointed upstream and holds the largest
-activations of a TTA step (full-resolution feature maps of every frame); with ``checkpointing``
-(default) it runs one frame at a time under checkpointing in train mode
-(:func:`checkpoint_frames_in_train_mode`; inference is unchanged). The official demo runs under bf16 autocast on CUDA (``precision="auto"``
-of :func:`selfgeom.models.registry.get_adapter`).
+through the backward. Its DPT depth head is not checkpointed upstream and holds most of what the
+graph saves outside the checkpointed blocks (full-resolution feature maps of every frame); with
+``checkpointing`` (default) it runs one frame at a time under checkpointing in train mode
+(:func:`checkpoint_frames_in_train_mode`; inference is unchanged). The official demo runs under
+bf16 autocast on CUDA (``precision="auto"`` of :func:`selfgeom.models.registry.get_adapter`).
 """
 
 from __future__ import annotations
