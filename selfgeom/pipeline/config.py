@@ -9,7 +9,7 @@ and ``--device cpu`` share artifacts on a machine without a GPU.
 
 The nested stage configs are the stage functions' own config types (re-exported here for the
 layers above the pipeline, the CLI and the demo), so a run's keys are exactly those of calling
-the stages by hand. Execution fields (engine, Dask, retries, threads) do not
+the stages by hand. Execution fields (engine, Dask, retries, threads, CPU allocator) do not
 enter any stage key: changing them never recomputes anything.
 
 Presets:
@@ -35,6 +35,7 @@ from selfgeom.datasets.registry import DETECT_ORDER, MANIFEST_FILE, DatasetConfi
 from selfgeom.errors import BadInputError, ConfigError
 from selfgeom.matching.base import MatcherConfig
 from selfgeom.models.runtime import Precision, canonical_model_options, resolve_device
+from selfgeom.pipeline.allocator import CpuAllocator
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.stages import STAGE_ORDER
 from selfgeom.schemas.config import StageConfig
@@ -189,6 +190,14 @@ class RunConfig(StageConfig):
     )
     torch_threads: int | None = dataclasses.field(
         default=None, metadata={"help": "torch.set_num_threads per scene run (None: leave torch's default)"}
+    )
+    cpu_allocator: CpuAllocator = dataclasses.field(
+        default="auto",
+        metadata={
+            "help": "glibc malloc settings of the process: compact returns freed blocks above 1 MiB to the OS "
+            "(the large models' CPU peak: VGGT's train-mode forward at 518 px 16.1 -> 7.2 GB, slower), default "
+            "leaves glibc's; auto: compact when baseline or adapt runs a model other than sg-tiny on the CPU"
+        },
     )
 
     def validate(self) -> None:

@@ -6,8 +6,9 @@ records what happened in ``<root>/<scene>/_logs/run.json``: per stage its second
 (current), ``failed`` (error type, message, fix, the file at fault), ``blocked`` (an upstream
 failed, or has no output: a stage that stops with :class:`~selfgeom.errors.MissingUpstreamError`
 is blocked, not failed) or ``running`` (written before the call, so a killed run shows where it
-stopped). A failed stage blocks only the stages that read it; published outputs of earlier stages
-are never touched. Transient errors (:func:`is_transient`) are retried with the config's delays; a
+stopped); ``last_run`` holds the process's CPU allocator settings (:mod:`selfgeom.pipeline.allocator`).
+A failed stage blocks only the stages that read it; published outputs of earlier stages are never
+touched. Transient errors (:func:`is_transient`) are retried with the config's delays; a
 full disk or a read-only work directory becomes a typed error (:mod:`selfgeom.pipeline.faults`)
 and is not retried.
 
@@ -29,7 +30,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
-from selfgeom.errors import LockedError, MissingUpstreamError, SelfGeomError
+from selfgeom.errors import ConfigError, LockedError, MissingUpstreamError, SelfGeomError
+from selfgeom.models.registry import DEFAULT_MODEL
+from selfgeom.models.runtime import ModelRunConfig, resolve_device
+from selfgeom.pipeline.allocator import apply_cpu_allocator
 from selfgeom.pipeline.config import RunConfig
 from selfgeom.pipeline.faults import check_work_dir_writable, typed_storage_error
 from selfgeom.pipeline.layout import RunLayout
@@ -143,6 +147,8 @@ class SceneRunReport:
     host: str = dataclasses.field(default_factory=socket.gethostname)
     cuda_visible_devices: str | None = dataclasses.field(default_factory=lambda: os.environ.get("CUDA_VISIBLE_DEVICES"))
     """The GPUs the process that ran the scene could see (a Dask worker's pinned device)."""
+    allocator: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The process's malloc settings while the scene ran (:func:`selfgeom.pipeline.allocator.apply_cpu_allocator`)."""
 
     @property
     def ok(self) -> bool:
@@ -162,6 +168,7 @@ class SceneRunReport:
             "pid": self.pid,
             "host": self.host,
             "cuda_visible_devices": self.cuda_visible_devices,
+            "allocator": dict(self.allocator),
             "stages": {k: r.to_dict() for k, r in self.stages.items()},
         }
 
@@ -174,6 +181,7 @@ class SceneRunReport:
             pid=d.get("pid", 0),
             host=d.get("host", ""),
             cuda_visible_devices=d.get("cuda_visible_devices"),
+            allocator=dict(d.get("allocator") or {}),
             stages={k: StageRecord.from_dict(v) for k, v in d["stages"].items()},
         )
 
@@ -329,12 +337,30 @@ class SceneRun:
         self._write()
         return self.report
 
+    def allocator_mode(self) -> Literal["compact", "default"]:
+        """``config.cpu_allocator`` resolved: ``auto`` is compact when a planned baseline or adapt stage
+        runs a model other than sg-tiny on the CPU."""
+        if self.config.cpu_allocator != "auto":
+            return self.config.cpu_allocator
+        for spec in self.plan:
+            cfg = self._configs[spec.name]
+            if spec.name in ("baseline", "adapt") and isinstance(cfg, ModelRunConfig) and cfg.model != DEFAULT_MODEL:
+                try:
+                    on_cpu = resolve_device(cfg.device).type == "cpu"
+                except ConfigError:
+                    continue  # the stage itself reports the bad device
+                if on_cpu:
+                    return "compact"
+        return "default"
+
     def execute(self, call: StageCall) -> SceneRunReport:
-        """Run the plan with ``call`` (under ``config.torch_threads``) and close the run.
+        """Run the plan with ``call`` (under ``config.torch_threads`` and the resolved CPU allocator
+        mode) and close the run.
 
         A stage with a failed or blocked upstream is blocked; any error of a stage (its config
         included) is recorded and the scene goes on. Both engines run scenes through this loop.
         """
+        self.report.allocator = apply_cpu_allocator(self.allocator_mode())
         with torch_threads(self.config.torch_threads):
             for spec in self.plan:
                 by = self.blocked_by(spec)

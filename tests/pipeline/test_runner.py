@@ -115,6 +115,8 @@ def test_runs_then_caches_then_recomputes_only_what_is_missing(full_run, tmp_pat
     assert scene == "alpha"
     record = read_run_record(layout, scene)
     assert record is not None and record["scene"] == scene
+    # sg-tiny: auto leaves glibc's settings (unless an earlier test in this process or the environment set them)
+    assert record["last_run"]["allocator"]["source"] in ("glibc default", "selfgeom", "environment", "not glibc")
     assert {k: v["state"] for k, v in record["stages"].items()} == {s: "done" for s in NO_TTA_PLAN}
     for stage in NO_TTA_PLAN:
         assert record["stages"][stage]["key"] == json.loads(layout.marker(scene, stage).read_text())["key"]
