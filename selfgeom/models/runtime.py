@@ -32,8 +32,10 @@ from selfgeom.schemas.config import StageConfig
 
 __all__ = [
     "OFFICIAL_AUTOCAST_MODELS",
+    "AllViewsConfig",
     "ModelRunConfig",
     "Precision",
+    "RuntimeConfig",
     "autocast_dtype",
     "canonical_model_options",
     "check_adapter_options",
@@ -118,18 +120,38 @@ def canonical_model_options(options: Sequence[str]) -> list[str]:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class ModelRunConfig(StageConfig):
-    """The model a stage runs, its weights, device, precision and options (baseline and adapt)."""
+class RuntimeConfig(StageConfig):
+    """Where and in which precision a stage runs its model (baseline, adapt, predict)."""
 
-    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
-    weights: str | None = dataclasses.field(
-        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
-    )
     device: str = dataclasses.field(
         default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
     )
     precision: Precision = dataclasses.field(
         default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
+    )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AllViewsConfig(RuntimeConfig):
+    """A stage that predicts every view, in chunks (baseline, predict: :func:`selfgeom.tta.loop.predict_all_views`)."""
+
+    chunk_size: int = dataclasses.field(
+        default=64, metadata={"help": "views per forward (each chunk includes view 0); more views are chunked"}
+    )
+
+    def validate(self) -> None:
+        if self.chunk_size < 2:
+            raise ConfigError(f"{type(self).__name__}.chunk_size must be >= 2, got {self.chunk_size}")
+        super().validate()
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ModelRunConfig(RuntimeConfig):
+    """The model a stage runs, its weights and options (baseline and adapt), besides its device and precision."""
+
+    model: str = dataclasses.field(default="sg-tiny", metadata={"help": "model registry name"})
+    weights: str | None = dataclasses.field(
+        default=None, metadata={"help": "local weights file or directory (None: the shipped sg-tiny weights)"}
     )
     model_options: tuple[str, ...] = dataclasses.field(
         default=(), metadata={"help": "adapter options KEY=VALUE, e.g. long_side=252 (adapt: the baseline's)"}
@@ -137,6 +159,7 @@ class ModelRunConfig(StageConfig):
 
     def validate(self) -> None:
         parse_model_options(self.model_options)
+        super().validate()
 
 
 def check_adapter_options(model: str, factory: Callable[..., Any], options: Mapping[str, Any]) -> None:

@@ -73,7 +73,6 @@ __all__ = [
     "read_pair_matches",
     "read_table",
     "read_table_meta",
-    "resume_view_arrays",
     "write_table",
     "write_view",
 ]
@@ -717,12 +716,15 @@ def create_view_arrays(
     stage_key: str,
     dtypes: Mapping[str, str] | None = None,
     extra_attrs: Mapping[str, Any] | None = None,
-    overwrite: bool = False,
+    exists: Literal["error", "overwrite", "resume"] = "error",
 ) -> ViewArrays:
     """Create an empty per-view group (all views not done) and return it opened for writing.
 
     ``extra_attrs`` (JSON-ready) is stored under ``attrs["extra"]``; ``dtypes`` picks among each
-    array's allowed dtypes (e.g. ``{"conf": "float16"}``).
+    array's allowed dtypes (e.g. ``{"conf": "float16"}``). ``exists`` says what happens to a group
+    already at ``group_path``: an error, replaced (``"overwrite"``), or, with ``"resume"``, opened
+    for more writes if it was created with exactly these arguments and replaced otherwise
+    (unreadable or different); resume by skipping its ``done_mask()`` views.
     """
     import zarr
 
@@ -732,9 +734,20 @@ def create_view_arrays(
         raise SchemaError(f"{path}: need {n_views} distinct image_names, got {len(names)} ({len(set(names))} distinct)")
     if n_views <= 0 or height <= 0 or width <= 0:
         raise SchemaError(f"{path}: non-positive size n_views={n_views}, height={height}, width={width}")
-    if path.exists() and not overwrite:
-        raise ArtifactError(f"{path} already exists; pass overwrite=True to replace it")
     chosen = _resolve_dtypes(spec, dtypes)
+    extra = _json_ready(extra_attrs)
+    if exists == "resume" and (path / "zarr.json").is_file():
+        try:
+            va = open_view_arrays(path, require_complete=False, spec=spec, mode="r+")
+        except (ArtifactError, SchemaError) as exc:
+            logger.info("not resuming %s: %s", path, exc)
+        else:
+            created = (list(va.image_names), va.n_views, va.height, va.width, va.stage_key, va.attrs.get("dtypes"))
+            if created == (names, n_views, height, width, stage_key, chosen) and va.extra == extra:
+                return va
+            logger.info("not resuming %s: it was created with other arguments", path)
+    elif exists == "error" and path.exists():
+        raise ArtifactError(f"{path} already exists; pass exists='overwrite' to replace it")
     group = zarr.open_group(path, mode="w")
     compressor = zarr.codecs.BloscCodec(**_COMPRESSOR_ARGS)
     chunk_keys = {"name": "default", "separator": "/"}
@@ -770,7 +783,7 @@ def create_view_arrays(
             "dtypes": chosen,
             "convention": spec.convention,
             "stage_key": stage_key,
-            "extra": _json_ready(extra_attrs),
+            "extra": extra,
         }
     )
     return ViewArrays(path, group, spec)
@@ -851,51 +864,6 @@ def open_view_arrays(
                 "writes them was interrupted. Fix: re-run it (it resumes or recomputes)."
             )
     return va
-
-
-def resume_view_arrays(
-    group_path: str | Path,
-    spec: ViewArraysSpec,
-    n_views: int,
-    height: int,
-    width: int,
-    *,
-    image_names: Sequence[str],
-    stage_key: str,
-    dtypes: Mapping[str, str] | None = None,
-    extra_attrs: Mapping[str, Any] | None = None,
-) -> ViewArrays:
-    """Open an interrupted group for more writes if it was created with exactly these arguments,
-    else (absent, unreadable, or different) create it afresh. Resume by skipping ``done_mask()`` views."""
-    path = Path(group_path)
-    if (path / "zarr.json").is_file():
-        try:
-            va = open_view_arrays(path, require_complete=False, spec=spec, mode="r+")
-        except (ArtifactError, SchemaError) as exc:
-            logger.info("not resuming %s: %s", path, exc)
-        else:
-            same = (
-                list(va.image_names) == [str(n) for n in image_names]
-                and (va.n_views, va.height, va.width) == (n_views, height, width)
-                and va.stage_key == stage_key
-                and va.attrs.get("dtypes") == _resolve_dtypes(spec, dtypes)
-                and va.extra == _json_ready(extra_attrs)
-            )
-            if same:
-                return va
-            logger.info("not resuming %s: it was created with other arguments", path)
-    return create_view_arrays(
-        path,
-        spec,
-        n_views,
-        height,
-        width,
-        image_names=image_names,
-        stage_key=stage_key,
-        dtypes=dtypes,
-        extra_attrs=extra_attrs,
-        overwrite=True,
-    )
 
 
 def write_view(group: ViewArrays, i: int | str, **arrays: Any) -> None:

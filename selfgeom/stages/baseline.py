@@ -20,10 +20,9 @@ import torch
 from selfgeom.artifacts.ingest import read_manifest
 from selfgeom.artifacts.predictions import write_predictions
 from selfgeom.datasets.images import read_image_rgb
-from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
 from selfgeom.models.registry import get_adapter, model_code_version, weights_path
-from selfgeom.models.runtime import ModelRunConfig, keyed_config, parse_model_options
+from selfgeom.models.runtime import AllViewsConfig, ModelRunConfig, keyed_config, parse_model_options
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
@@ -36,16 +35,8 @@ CODE_VERSION = "baseline-1"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class BaselineConfig(ModelRunConfig):
-    chunk_size: int = dataclasses.field(
-        default=64, metadata={"help": "views per forward (each chunk includes view 0); more views are chunked"}
-    )
+class BaselineConfig(ModelRunConfig, AllViewsConfig):
     seed: int = dataclasses.field(default=0, metadata={"help": "torch seed for the forward pass"})
-
-    def validate(self) -> None:
-        if self.chunk_size < 2:
-            raise ConfigError(f"BaselineConfig.chunk_size must be >= 2, got {self.chunk_size}")
-        super().validate()
 
 
 def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> StageResult:
@@ -55,7 +46,9 @@ def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> Stage
     manifest = read_manifest(layout, scene)
     weights = weights_path(config.model, config.weights)
     key = make_stage_key(
-        "baseline", f"{CODE_VERSION}+{model_code_version(config.model)}", keyed_config(config, config.model),
+        "baseline",
+        f"{CODE_VERSION}+{model_code_version(config.model)}",
+        keyed_config(config, config.model),
         upstream_keys=SPEC.upstream_keys(layout, scene),
         raw_inputs=[] if weights is None else [weights],
     )

@@ -34,12 +34,12 @@ from selfgeom.artifacts.filter import read_filtered
 from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
-from selfgeom.models.runtime import Precision, keyed_config, parse_model_options, resolve_device
+from selfgeom.models.runtime import AllViewsConfig, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
-from selfgeom.schemas.config import StageConfig, canonical_json
+from selfgeom.schemas.config import canonical_json
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
 from selfgeom.tta.guard import GuardDecision, GuardRule, guard_decision, reference_decision
 from selfgeom.tta.loop import predict_all_views
@@ -52,12 +52,9 @@ CODE_VERSION = "predict-1"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class PredictConfig(StageConfig):
+class PredictConfig(AllViewsConfig):
     """The adapted all-view forward and the no-regression guard."""
 
-    chunk_size: int = dataclasses.field(
-        default=64, metadata={"help": "views per forward (each chunk includes view 0); more views are chunked"}
-    )
     guard: bool = dataclasses.field(
         default=True, metadata={"help": "keep the baseline if held-out residuals get worse"}
     )
@@ -72,18 +69,11 @@ class PredictConfig(StageConfig):
     guard_min_registered: float = dataclasses.field(
         default=0.8, metadata={"help": "reference signal: the share of views COLMAP must register"}
     )
-    device: str = dataclasses.field(
-        default="auto", metadata={"help": "torch device: auto (CUDA when available), cpu, cuda, cuda:N"}
-    )
-    precision: Precision = dataclasses.field(
-        default="auto", metadata={"help": "auto: the official inference precision (bf16 on CUDA for VGGT, π3, DA3)"}
-    )
 
     def validate(self) -> None:
-        if self.chunk_size < 2:
-            raise ConfigError(f"PredictConfig.chunk_size must be >= 2, got {self.chunk_size}")
         if not 0.0 < self.guard_min_registered <= 1.0:
             raise ConfigError(f"PredictConfig.guard_min_registered must be in (0, 1], got {self.guard_min_registered}")
+        super().validate()
 
 
 def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageResult:

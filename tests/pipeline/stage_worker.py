@@ -139,7 +139,7 @@ def run_resumable(
     if work.skipped:
         assert work.result is not None
         return work.result, 0, False
-    va = A.resume_view_arrays(
+    va = A.create_view_arrays(
         layout.stage_file(SCENE, "adapt", "views.zarr", within=work.dir),
         A.PREDICTIONS,
         len(NAMES),
@@ -147,6 +147,7 @@ def run_resumable(
         W,
         image_names=NAMES,
         stage_key=key.digest,
+        exists="resume",
     )
     written = 0
     done = va.done_mask()

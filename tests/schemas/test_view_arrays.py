@@ -115,7 +115,7 @@ def test_float16_confidence_option(tmp_path: Path) -> None:
     assert va["conf"].dtype == np.float16
     np.testing.assert_allclose(va.read_view(0)["conf"], view_data(0)["conf"], atol=1e-3)
     with pytest.raises(SchemaError, match="not allowed"):
-        make(tmp_path, dtypes={"depth": "float16"}, overwrite=True)
+        make(tmp_path, dtypes={"depth": "float16"}, exists="overwrite")
 
 
 def test_write_view_checks(tmp_path: Path) -> None:
@@ -211,7 +211,7 @@ def test_create_refuses_existing_and_checks_arguments(tmp_path: Path) -> None:
     make(tmp_path)
     with pytest.raises(ArtifactError, match="already exists"):
         make(tmp_path)
-    fresh = make(tmp_path, n_done=0, overwrite=True)
+    fresh = make(tmp_path, n_done=0, exists="overwrite")
     assert not fresh.done_mask().any()
     with pytest.raises(SchemaError, match="distinct image_names"):
         A.create_view_arrays(tmp_path / "x.zarr", A.PREDICTIONS, 2, H, W, image_names=["a", "a"], stage_key=KEY)
@@ -232,15 +232,17 @@ def test_resume_keeps_progress_only_for_identical_arguments(tmp_path: Path) -> N
     make(tmp_path, n_done=2)
     root = tmp_path / "pred.zarr"
     args = {"image_names": NAMES, "stage_key": KEY, "extra_attrs": {"model": "vggt"}}
-    va = A.resume_view_arrays(root, A.PREDICTIONS, len(NAMES), H, W, **args)
+    va = A.create_view_arrays(root, A.PREDICTIONS, len(NAMES), H, W, exists="resume", **args)
     assert va.missing() == ["v2.png", "v3.png"]
     for i in (2, 3):
         A.write_view(va, i, **view_data(i))
     assert A.open_view_arrays(root).is_complete()
     # Another key (or size, names, dtypes) starts afresh.
-    other = A.resume_view_arrays(root, A.PREDICTIONS, len(NAMES), H, W, **{**args, "stage_key": "ef" * 32})
+    other = A.create_view_arrays(
+        root, A.PREDICTIONS, len(NAMES), H, W, exists="resume", **{**args, "stage_key": "ef" * 32}
+    )
     assert other.missing() == NAMES and other.stage_key == "ef" * 32
     # A group killed before its attrs were written is recreated.
     (root / "zarr.json").write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}))
-    again = A.resume_view_arrays(root, A.PREDICTIONS, len(NAMES), H, W, **args)
+    again = A.create_view_arrays(root, A.PREDICTIONS, len(NAMES), H, W, exists="resume", **args)
     assert again.missing() == NAMES
