@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
 import bench_quality
+import bench_vfm_cpu
 
 # Paper (DA3-Small rows of the main tables, "Mean" column): the change of Self-Geometry vs the baseline.
 PAPER_DA3S_MEAN_DELTA = {"AUC@3": 15.6, "AUC@30": 2.6, "F1 w/o p.": 13.9, "F1 w/ p.": 2.7}
@@ -588,6 +589,34 @@ MATCHER_LABELS = {
 }
 
 
+def vfm_cpu_section(d: Mapping[str, Any]) -> list[str]:
+    headers, table = bench_vfm_cpu.table_rows(list(d["rows"]))
+    failed = [
+        f"{r['model']} ({r['size']}) {name}: {s['error']}"
+        for r in d["rows"]
+        for name, s in r["stages"].items()
+        if s["state"] == "failed"
+    ]
+    allocators = sorted({json.dumps(r.get("allocator"), sort_keys=True) for r in d["rows"]})
+    out = [
+        "## Official architectures through every stage on the CPU (bench_vfm_cpu)",
+        "",
+        (
+            f"{_machine_line(d)}. `selfgeom run` on 3 views of fountain-P11 (640x480), random weights in the hub "
+            "format (output layers a random network leaves degenerate set to plain values), preset paper with 2 "
+            "TTA iterations; per stage: peak RSS GB / seconds from run.json"
+            + (" (collected from runs started by hand with the same command)." if d.get("collected") else ".")
+            + f" CPU allocator settings of the runs: {', '.join(allocators)}."
+        ),
+        "",
+        C.markdown_table(headers, table),
+        "",
+    ]
+    out += [f"- failed: {line}" for line in failed]
+    out += [f"- not run: {name} ({why})" for name, why in (d.get("skipped") or {}).items()]
+    return out + ([""] if failed or d.get("skipped") else [])
+
+
 def matching_real_section(d: Mapping[str, Any]) -> list[str]:
     """bench_matching's real suite: every matcher on fountain-P11 and templeSparseRing, all pairs."""
     cfg = d["config"]
@@ -904,6 +933,8 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
             for other in sorted(n for n in data if n.startswith("bench_quality_")):
                 lines += matcher_comparison_section(data["bench_quality"], data[other], other) + notes[other]
     lines += gpu_section(data.get("bench_gpu_adapt"))
+    if "bench_vfm_cpu" in data:
+        lines += vfm_cpu_section(data["bench_vfm_cpu"])
     if "bench_matching_real" in data:
         lines += matching_real_section(data["bench_matching_real"])
     for name in sorted(n for n in data if n == "bench_pairs" or n.startswith("bench_pairs_")):
@@ -916,6 +947,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_tta_cost",
         "bench_pipeline",
         "bench_gpu_adapt",
+        "bench_vfm_cpu",
         "bench_synthetic",
         "bench_matching",
         "bench_matching_real",
