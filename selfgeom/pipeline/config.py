@@ -195,8 +195,8 @@ class RunConfig(StageConfig):
         default="auto",
         metadata={
             "help": "glibc malloc settings of the process: compact returns freed blocks above 1 MiB to the OS "
-            "(the large models' CPU peak: VGGT's train-mode forward at 518 px 16.1 -> 7.2 GB, slower), default "
-            "leaves glibc's; auto: compact when baseline or adapt runs a model other than sg-tiny on the CPU"
+            "(a lower peak for the large models on the CPU, at some speed), default leaves glibc's; auto: "
+            "compact when baseline or adapt runs a model other than sg-tiny on the CPU"
         },
     )
 
