@@ -12,7 +12,9 @@ are set to plain values (a real checkpoint needs none of this):
 - DA3: the camera decoder's quaternion and field-of-view layers x 0.01, biases the identity rotation
   (xyzw) and ~1 rad; a random decoder gives a focal of ~1e8 px.
 - π3: the point head's weights x 0.001, its bias a ray ramp inside each 14 px patch (x/z and y/z rise
-  1/500 per pixel, log z = 0): the intrinsics fit from random local points is often negative.
+  1/500 per pixel, log z = 0): the intrinsics fit from random local points is often negative; the
+  camera head's rotation layer x 0.01 with the identity as bias: random 9D rotations turn the views
+  apart, so that nothing triangulates.
 
 Scene: three views of fountain-P11 (``../shared/data/real``, 0000-0002), centre-cropped to 4:3 and
 resized to 640x480 (LANCZOS). Command per model and size (``--sizes``: ``default``, the adapter's own
@@ -93,6 +95,8 @@ def _plain_outputs(model: str, adapter: Any) -> None:
             bias[0], bias[1] = ramp[None, :], ramp[:, None]
             proj.weight.mul_(0.001)
             proj.bias.copy_(bias.reshape(-1))
+            net.camera_head.fc_rot.weight.mul_(0.01)
+            net.camera_head.fc_rot.bias.copy_(torch.eye(3).reshape(-1))
         else:
             (dec,) = [m for m in net.modules() if type(m).__name__ == "CameraDec"]
             dec.fc_qvec.weight.mul_(0.01)
