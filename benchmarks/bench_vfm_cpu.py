@@ -13,8 +13,9 @@ are set to plain values (a real checkpoint needs none of this):
   (xyzw) and ~1 rad; a random decoder gives a focal of ~1e8 px.
 - π3: the point head's weights x 0.001, its bias a ray ramp inside each 14 px patch (x/z and y/z rise
   1/500 per pixel, log z = 0): the intrinsics fit from random local points is often negative; the
-  camera head's rotation layer x 0.01 with the identity as bias: random 9D rotations turn the views
-  apart, so that nothing triangulates.
+  camera head's rotation layer x 0.01 with the identity as bias (random 9D rotations turn the views
+  apart). Even so the random π3 cameras fit the matches too poorly for export's 5 points (1 point at
+  252 px): its export stops with the typed ``ExportDegenerateError``, which the table shows.
 
 Scene: three views of fountain-P11 (``../shared/data/real``, 0000-0002), centre-cropped to 4:3 and
 resized to 640x480 (LANCZOS). Command per model and size (``--sizes``: ``default``, the adapter's own

@@ -605,7 +605,12 @@ def vfm_cpu_section(d: Mapping[str, Any]) -> list[str]:
             f"{_machine_line(d)}. `selfgeom run` on 3 views of fountain-P11 (640x480), random weights in the hub "
             "format (output layers a random network leaves degenerate set to plain values), preset paper with 2 "
             "TTA iterations; per stage: peak RSS GB / seconds from run.json"
-            + (" (collected from runs started by hand with the same command)." if d.get("collected") else ".")
+            + (
+                " (collected from runs started by hand with the same command, on 1 or 2 torch threads with other "
+                "runs beside them: compare memory, not time, across rows)."
+                if d.get("collected")
+                else "."
+            )
             + f" CPU allocator settings of the runs: {', '.join(allocators)}."
         ),
         "",
