@@ -207,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=C.CACHE / "bench_vfm_cpu")
     parser.add_argument("--real", type=Path, default=C.REPO.parent / "shared" / "data" / "real")
     parser.add_argument("--collect", action="store_true", help="read the runs already under --work/runs")
+    parser.add_argument("--note", default=None, help="a remark on the runs, kept in the JSON and RESULTS.md")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     t0 = time.monotonic()
@@ -245,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": C.python_cmd("bench_vfm_cpu.py", *(argv if argv is not None else sys.argv[1:])),
         "goal_gb": GOAL_GB,
         "collected": args.collect,
+        **({"note": args.note} if args.note else {}),
     }
     return C.write_result(
         "bench_vfm_cpu", head, {"rows": rows, "skipped": skipped}, wall_s=time.monotonic() - t0, out=args.out

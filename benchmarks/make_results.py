@@ -617,9 +617,10 @@ def vfm_cpu_section(d: Mapping[str, Any]) -> list[str]:
         C.markdown_table(headers, table),
         "",
     ]
+    out += [f"- note: {d['note']}"] if d.get("note") else []
     out += [f"- failed: {line}" for line in failed]
     out += [f"- not run: {name} ({why})" for name, why in (d.get("skipped") or {}).items()]
-    return out + ([""] if failed or d.get("skipped") else [])
+    return out + ([""] if failed or d.get("skipped") or d.get("note") else [])
 
 
 def matching_real_section(d: Mapping[str, Any]) -> list[str]:
