@@ -143,8 +143,8 @@ def _launch(cmd: list[str], log: Path) -> tuple[int, float, float]:
     t0 = time.monotonic()
     with log.open("w") as fh:
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=C.REPO)
-        _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage, unlike RUSAGE_CHILDREN
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait for it again
     return proc.returncode, time.monotonic() - t0, usage.ru_maxrss * 1024 / 1e9  # KiB on Linux
 
 

@@ -30,23 +30,17 @@ logger = logging.getLogger(__name__)
 
 CpuAllocator = Literal["auto", "compact", "default"]
 
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8  # glibc's malloc.h
-
 COMPACT = {"mmap_threshold_bytes": 1 << 20, "trim_threshold_bytes": 1 << 20, "arena_max": 1}
 """The ``compact`` values."""
 
-ENV_VARS = {
-    "mmap_threshold_bytes": "MALLOC_MMAP_THRESHOLD_",
-    "trim_threshold_bytes": "MALLOC_TRIM_THRESHOLD_",
-    "arena_max": "MALLOC_ARENA_MAX",
+_SETTINGS = {  # name: (glibc's mallopt parameter in malloc.h, its environment variable)
+    "mmap_threshold_bytes": (-3, "MALLOC_MMAP_THRESHOLD_"),
+    "trim_threshold_bytes": (-1, "MALLOC_TRIM_THRESHOLD_"),
+    "arena_max": (-8, "MALLOC_ARENA_MAX"),
 }
+ENV_VARS = {name: var for name, (_, var) in _SETTINGS.items()}
 """glibc's environment variable for each setting."""
 
-_PARAMS = {
-    "mmap_threshold_bytes": _M_MMAP_THRESHOLD,
-    "trim_threshold_bytes": _M_TRIM_THRESHOLD,
-    "arena_max": _M_ARENA_MAX,
-}
 _lock = threading.Lock()
 _applied: dict[str, object] | None = None
 
@@ -81,7 +75,7 @@ def apply_cpu_allocator(mode: Literal["compact", "default"]) -> dict[str, object
         libc = _glibc()
         if libc is None:
             return {"mode": mode, "source": "not glibc"}
-        failed = [name for name, value in COMPACT.items() if libc.mallopt(_PARAMS[name], value) != 1]
+        failed = [name for name, value in COMPACT.items() if libc.mallopt(_SETTINGS[name][0], value) != 1]
         if failed:
             logger.warning("mallopt refused %s; glibc keeps its own values for them", ", ".join(failed))
         _applied = {"mode": mode, "source": "selfgeom", **{k: v for k, v in COMPACT.items() if k not in failed}}

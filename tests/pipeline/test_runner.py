@@ -13,6 +13,7 @@ import pytest
 
 from selfgeom.artifacts.evaluate import read_scene_metrics
 from selfgeom.errors import BadInputError, ConfigError, LockedError, SchemaError
+from selfgeom.pipeline.allocator import apply_cpu_allocator
 from selfgeom.pipeline.config import RunConfig, dataset_from_path
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.scene import SceneRun, is_transient, read_run_record, retry_delays, run_batch
@@ -115,8 +116,10 @@ def test_runs_then_caches_then_recomputes_only_what_is_missing(full_run, tmp_pat
     assert scene == "alpha"
     record = read_run_record(layout, scene)
     assert record is not None and record["scene"] == scene
-    # sg-tiny: auto leaves glibc's settings (unless an earlier test in this process or the environment set them)
-    assert record["last_run"]["allocator"]["source"] in ("glibc default", "selfgeom", "environment", "not glibc")
+    # sg-tiny: auto resolves to "default" (no in-process test applies "compact"), and the record is what the
+    # process runs with (glibc's defaults, or the environment's MALLOC_* settings)
+    allocator = record["last_run"]["allocator"]
+    assert allocator["mode"] == "default" and allocator == apply_cpu_allocator("default"), allocator
     assert {k: v["state"] for k, v in record["stages"].items()} == {s: "done" for s in NO_TTA_PLAN}
     for stage in NO_TTA_PLAN:
         assert record["stages"][stage]["key"] == json.loads(layout.marker(scene, stage).read_text())["key"]
