@@ -28,6 +28,8 @@ from typing import Any
 # shared box: one OpenMP thread, set before torch / open3d are imported by the scripts.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from selfgeom.eval.tables import METRIC_COLUMNS  # after OMP_NUM_THREADS: it imports torch
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CACHE = REPO / ".cache" / "benchmarks"
@@ -42,6 +44,7 @@ def record_path(path: str | Path) -> str:
     p = Path(path).absolute()
     return os.path.relpath(p, REPO) if p.is_relative_to(REPO.parent) else str(path)
 
+
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on
 100000.., the older benchmarks use 200000..200099)."""
@@ -51,15 +54,6 @@ FAST_MODES = ("pose", "sim3", "depth")
 per prediction set and mode on this box (``--recon`` adds ``recon_unposed`` / ``recon_posed``)."""
 RECON_MODES = ("pose", "sim3", "recon_unposed", "recon_posed", "depth")
 
-METRIC_COLUMNS: tuple[tuple[str, str, str, bool], ...] = (
-    ("AUC@1", "pose", "auc01", True),
-    ("AUC@3", "pose", "auc03", True),
-    ("AUC@30", "pose", "auc30", True),
-    ("F1 w/o p.", "recon_unposed", "fscore", True),
-    ("F1 w/ p.", "recon_posed", "fscore", True),
-    ("AbsRel", "depth", "abs_rel", False),
-    ("AbsRel med.", "depth", "abs_rel_median_scaled", False),
-)
 """(label, evaluate mode, metric, higher is better) of the paper-style tables. ``AbsRel`` is the DA3
 protocol's (depth scaled by the Sim(3) pose alignment: meaningless when the poses are); ``AbsRel med.``
 scales each view by its median ratio (depth quality on its own)."""
@@ -157,6 +151,17 @@ def suite_parser(doc: str, small: str, *, views: int, work: str) -> argparse.Arg
     parser.add_argument("--work", type=Path, default=CACHE / work)
     parser.add_argument("--out", type=Path, default=None)
     return parser
+
+
+def suite_head(name: str, small: bool, specs: Sequence[Mapping[str, Any]], **config: Any) -> dict[str, Any]:
+    """The head of a :func:`synthetic_suite` benchmark's record: its scenes' seeds and its ``config``
+    (every suite runs with the ``demo`` run config)."""
+    return {
+        "benchmark": name,
+        "small": small,
+        "seeds": [s["seed"] for s in specs],
+        "config": {"run_config_preset": "demo", **config},
+    }
 
 
 def write_result(

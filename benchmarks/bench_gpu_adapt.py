@@ -49,6 +49,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -153,9 +154,7 @@ def measure(
     if cuda:
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(dev)
-    adapter = get_adapter(
-        model, random_init=True, device=dev, precision=precision, **model_options(model, long_side)
-    )
+    adapter = get_adapter(model, random_init=True, device=dev, precision=precision, **model_options(model, long_side))
     inputs, images, names = load_scene_inputs(layout, scene, adapter)
     inputs = type(inputs)(images=inputs.images.to(dev), original_hw=inputs.original_hw, input_hw=inputs.input_hw)
     sync()
@@ -225,6 +224,33 @@ def _paper() -> dict[str, dict[str, float]]:
     }
 
 
+def table_rows(
+    cases: Sequence[Mapping[str, Any]], paper: Mapping[str, Mapping[str, float]]
+) -> tuple[list[str], list[list[Any]]]:
+    """The headers and rows of the results table (also rendered by make_results): minutes, beside the paper's."""
+    headers = [
+        "model", "precision", "input", "views", "LoRA M", "Init min", "FAN min", "GDO(50) min", "Total min",
+        "paper GDO min", "paper Total min", "peak GiB",
+    ]  # fmt: skip
+    rows = []
+    for c in cases:
+        p = paper.get(c["model"].split(" ")[0], {})
+        rows.append(
+            [
+                c["model"],
+                c.get("precision", "fp32"),
+                "x".join(map(str, c["input_hw"])),
+                c["views"],
+                C.fmt(c["lora_params_m"], 2),
+                *(C.fmt(c[k] / 60, 3) for k in ("init_s", "fan_s")),
+                *(C.fmt(c[k] / 60, 2) for k in ("gdo_50_extrapolated_s", "total_50_extrapolated_s")),
+                *(C.fmt(p.get(k, float("nan")), 2) for k in ("gdo_min", "total_min")),
+                C.fmt(c["peak_memory_gib"], 1),
+            ]
+        )
+    return headers, rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
@@ -259,40 +285,11 @@ def main(argv: list[str] | None = None) -> int:
         for m in models
     ]  # fmt: skip
     device_name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu (dry run)"
-    rows = []
-    for c, m in zip(cases, models, strict=True):
-        p = PAPER[m]
-        rows.append(
-            [
-                c["model"],
-                c["precision"],
-                "x".join(map(str, c["input_hw"])),
-                c["views"],
-                C.fmt(c["lora_params_m"], 2),
-                C.fmt(c["init_s"] / 60, 3),
-                C.fmt(c["fan_s"] / 60, 4),
-                C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
-                C.fmt(c["total_50_extrapolated_s"] / 60, 2),
-                C.fmt(c["peak_memory_gib"], 1),
-                f"{p[0]:.2f} | {p[1]:.2f} {p[2]:.2f} {p[3]:.2f} {p[4]:.2f}",
-            ]
-        )
+    headers, rows = table_rows(cases, _paper())
     C.print_table(
         f"bench_gpu_adapt on {device_name}: minutes, GDO extrapolated from "
         f"{args.iterations} iterations to {FULL_ITERATIONS}",
-        [
-            "model",
-            "precision",
-            "input",
-            "views",
-            "LoRA M",
-            "Init",
-            "FAN",
-            "GDO(50)",
-            "Total",
-            "peak GiB",
-            "paper LoRA M | Init FAN GDO Total (RTX PRO 6000, ETH3D)",
-        ],
+        headers,
         rows,
     )
     if skipped:

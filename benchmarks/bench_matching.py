@@ -61,6 +61,9 @@ from typing import Any
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # after torch: its OMP_NUM_THREADS default does not change this script's threads
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -239,6 +242,7 @@ def run(n_views: int, trajectory: str, budget: int, cache: Path) -> dict:
     out["speedup_pruning_ours"] = out["ours_all_s"] / out["ours_pruned_s"]
     return out
 
+
 # ---------------------------------------------------------------------------------------- real suite
 REAL_SCENES = ("fountain-P11", "templeSparseRing")
 WIDE_GAP = 4
@@ -401,40 +405,45 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
     return out
 
 
-def _real_table(rows: list[dict]) -> str:
-    head = (
-        f"{'scene':>16} {'matcher':>22} {'kp':>5} {'ext s/im':>8} {'match s/pr':>10} {'s/pair':>7} {'cpu s/pr':>8} | "
-        f"{'m/pair':>6} {'ok/pair':>7} {'prec':>5} {'recall':>6} {'>=100':>7} | {'wide ok':>7} {'prec':>5}"
-    )
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        for name, m in r["matchers"].items():
-            a, w = m["all"], m["wide"]
-            lines.append(
-                f"{r['scene']:>16} {name:>22} {m['keypoints_mean']:>5.0f} {m['extract_s_per_image']:>8.2f} "
-                f"{m['match_s_per_pair']:>10.2f} {m['s_per_pair']:>7.2f} {m['cpu']['s_per_pair']:>8.2f} | "
-                f"{a['matches_per_pair']:>6.0f} "
-                f"{a['correct_per_pair']:>7.0f} {a['precision']:>5.2f} {a['recall']:>6.2f} "
-                f"{a['pairs_100_correct']:>3}/{a['pairs']:<3} | {w['correct_per_pair']:>7.0f} {w['precision']:>5.2f}"
-            )
-    return "\n".join(lines)
+REAL_COLUMNS: tuple[tuple[str, str, int | None], ...] = (
+    ("scene", "scene", None), ("matcher", "matcher", None), ("kp", "keypoints_mean", 0),
+    ("ext s/im", "extract_s_per_image", 2), ("match s/pr", "match_s_per_pair", 2), ("s/pair", "s_per_pair", 2),
+    ("cpu s/pr", "cpu.s_per_pair", 2), ("m/pair", "all.matches_per_pair", 0), ("ok/pair", "all.correct_per_pair", 0),
+    ("prec", "all.precision", 2), ("recall", "all.recall", 2), (">=100", "pairs_100", None),
+    ("wide ok", "wide.correct_per_pair", 0), ("wide prec", "wide.precision", 2),
+)  # fmt: skip
+"""(header, dotted key in a matcher's record, digits; None: the value as it is) of the real-capture table."""
+
+COLUMNS: tuple[tuple[str, str, int | None], ...] = (
+    ("traj", "trajectory", None), ("views", "n_views", 0), ("pairs", "n_pairs_all", 0),
+    ("kept", "pruning_depth_maps.n_selected", 0), ("recall", "pruning_depth_maps.recall", 3),
+    ("ours all s", "ours_all_s", 1), ("colmap all s", "colmap_all_s", 1), ("ratio", "ratio_all", 2),
+    ("ours pr. s", "ours_pruned_s", 1), ("colmap pr. s", "colmap_pruned_s", 1), ("ratio", "ratio_pruned", 2),
+    ("colmap+GV s", "colmap_all_verified_s", 1), ("P@2 ours", "ours_quality.precision_2px", 3),
+    ("P@2 colmap", "colmap_quality.precision_2px", 3),
+)  # fmt: skip
+"""The synthetic table's columns, as :data:`REAL_COLUMNS`."""
 
 
-def _table(rows: list[dict]) -> str:
-    head = (
-        f"{'traj':>6} {'views':>5} {'pairs':>5} {'kept':>5} {'recall':>6} | {'ours all':>8} {'colmap all':>10} {'ratio':>5} | "
-        f"{'ours pr.':>8} {'colmap pr.':>10} {'ratio':>5} | {'colmap+GV':>9} | {'P@2 ours':>8} {'P@2 colmap':>10}"
-    )
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(
-            f"{r['trajectory']:>6} {r['n_views']:>5} {r['n_pairs_all']:>5} {int(r['pruning_depth_maps']['n_selected']):>5} "
-            f"{r['pruning_depth_maps']['recall']:>6.3f} | {r['ours_all_s']:>7.1f}s {r['colmap_all_s']:>9.1f}s "
-            f"{r['ratio_all']:>5.2f} | {r['ours_pruned_s']:>7.1f}s {r['colmap_pruned_s']:>9.1f}s {r['ratio_pruned']:>5.2f} | "
-            f"{r['colmap_all_verified_s']:>8.1f}s | {r['ours_quality']['precision_2px']:>8.3f} "
-            f"{r['colmap_quality']['precision_2px']:>10.3f}"
-        )
-    return "\n".join(lines)
+def table(records: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str, int | None]]) -> list[list[str]]:
+    """One row of ``columns`` cells per record."""
+
+    def cell(record: Mapping[str, Any], key: str, digits: int | None) -> str:
+        value: Any = record
+        for part in key.split("."):
+            value = value[part]
+        return str(value) if digits is None else C.fmt(value, digits)
+
+    return [[cell(r, key, digits) for _, key, digits in columns] for r in records]
+
+
+def real_records(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One record per scene and matcher for :data:`REAL_COLUMNS`."""
+    return [
+        {"scene": r["scene"], "matcher": name, "pairs_100": f"{m['all']['pairs_100_correct']}/{m['all']['pairs']}", **m}
+        for r in rows
+        for name, m in r["matchers"].items()
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -452,17 +461,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--real-keypoints", type=int, default=2048)
     parser.add_argument("--real-max-side", type=int, default=1024)
     parser.add_argument("--real-threshold", type=float, default=2.0)
-    parser.add_argument(
-        "--real-out", type=Path, default=REPO / "benchmarks" / "results" / "bench_matching_real.json"
-    )
+    parser.add_argument("--real-out", type=Path, default=REPO / "benchmarks" / "results" / "bench_matching_real.json")
     args = parser.parse_args(argv)
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     if "real" in args.suite:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        import _common as C
-
         C.pin_threads(1)
         scenes = [args.real / s for s in args.real_scenes if (args.real / s).is_dir()]
         if not scenes:
@@ -494,7 +498,9 @@ def main(argv: list[str] | None = None) -> int:
                 "rows": rows,
             }
             C.write_json("bench_matching_real", result, args.real_out)
-            sys.stdout.write(_real_table(rows) + f"\n\nwritten {args.real_out}\n")
+            headers = [c[0] for c in REAL_COLUMNS]
+            C.print_table("bench_matching on real captures", headers, table(real_records(rows), REAL_COLUMNS))
+            print(f"written {args.real_out}")
     if "synthetic" in args.suite:
         rows = [run(n, traj, args.max_keypoints, args.cache) for traj in args.trajectories for n in args.views]
         env = {
@@ -510,7 +516,11 @@ def main(argv: list[str] | None = None) -> int:
         result = {"benchmark": "bench_matching", "max_keypoints": args.max_keypoints, "env": env, "rows": rows}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1, sort_keys=True))
-        sys.stdout.write(_table(rows) + f"\n\nwritten {args.out}\n")
+        headers = [c[0] for c in COLUMNS]
+        C.print_table(
+            "bench_matching on synthetic trajectories: pair pruning vs all pairs", headers, table(rows, COLUMNS)
+        )
+        print(f"written {args.out}")
     return 0
 
 

@@ -666,36 +666,30 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  COLMAP agreement, any >= 3 registered: {guard_vs_gt_line(s['guard_reference_any_vs_gt'])}")
         print(f"  guard_signal=reference: {guard_vs_gt_line(s['guard_signal_reference_vs_gt'])}")
         print(f"  share of the free-parameter bound's AUC@30 gain reached: {s['bound_recovered']}")
-    result = {
-        "benchmark": "bench_quality",
-        "small": args.small,
-        "seeds": [s["seed"] for s in specs],
-        "config": {
-            "run_config_preset": "demo",
-            "tta_preset": "sg-tiny",
-            "paper_hp": PAPER_HP if not args.no_paper_hp else None,
-            "iterations": base_config(args.work, iterations=iterations).adapt.tta.optim.iterations,
-            "views": args.views,
-            "synthetic_hw": [specs[0]["height"], specs[0]["width"]] if specs else None,
-            "gt_points": specs[0]["gt_points"] if specs else None,
-            "num_sample_points": args.num_sample_points,
-            "eval_modes": list(C.RECON_MODES if args.recon else C.FAST_MODES),
-            "real_image_scale": args.real_image_scale,
-            "matcher_backend": base_config(args.work, matcher_backend=args.matcher_backend).matcher.backend,
-            "torch_threads": threads,
-            "da3": {"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
-            "free_parameter_bound": FreeParameterConfig().to_dict(),
-            "real_scenes": [C.record_path(p) for p in real],
-            "datasets": [C.record_path(p) for p in args.dataset],
-        },
+    head = {
+        **C.suite_head(
+            "bench_quality",
+            args.small,
+            specs,
+            tta_preset="sg-tiny",
+            paper_hp=PAPER_HP if not args.no_paper_hp else None,
+            iterations=base_config(args.work, iterations=iterations).adapt.tta.optim.iterations,
+            views=args.views,
+            synthetic_hw=[specs[0]["height"], specs[0]["width"]] if specs else None,
+            gt_points=specs[0]["gt_points"] if specs else None,
+            num_sample_points=args.num_sample_points,
+            eval_modes=list(C.RECON_MODES if args.recon else C.FAST_MODES),
+            real_image_scale=args.real_image_scale,
+            matcher_backend=base_config(args.work, matcher_backend=args.matcher_backend).matcher.backend,
+            torch_threads=threads,
+            da3={"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
+            free_parameter_bound=FreeParameterConfig().to_dict(),
+            real_scenes=[C.record_path(p) for p in real],
+            datasets=[C.record_path(p) for p in args.dataset],
+        ),
         "columns": [list(c) for c in C.METRIC_COLUMNS],
-        "wall_s": wall,
-        "machine": C.machine_record(),
-        **payload,
     }
-    path = C.write_json("bench_quality", result, args.out)
-    print(f"wrote {path} ({wall:.0f} s)")
-    return 0
+    return C.write_result("bench_quality", head, payload, wall_s=wall, out=args.out)
 
 
 if __name__ == "__main__":

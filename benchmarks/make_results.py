@@ -24,6 +24,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C
+import bench_gpu_adapt
 import bench_quality
 import bench_vfm_cpu
 
@@ -535,47 +536,14 @@ def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
             ),
             "",
         ]
-    paper = d.get("paper", {})
-    rows = []
-    for c in d["cases"]:
-        p = paper.get(c["model"].split(" ")[0], {})
-        rows.append(
-            [
-                c["model"],
-                c.get("precision", "fp32"),
-                "x".join(map(str, c["input_hw"])),
-                c["views"],
-                C.fmt(c["lora_params_m"], 2),
-                C.fmt(c["init_s"] / 60, 3),
-                C.fmt(c["gdo_50_extrapolated_s"] / 60, 2),
-                C.fmt(c["total_50_extrapolated_s"] / 60, 2),
-                C.fmt(p.get("gdo_min", float("nan")), 2),
-                C.fmt(p.get("total_min", float("nan")), 2),
-                C.fmt(c["peak_memory_gib"], 1),
-            ]
-        )
+    headers, rows = bench_gpu_adapt.table_rows(d["cases"], d.get("paper", {}))
     skipped = d.get("models_skipped") or {}
     return [
         "## GPU adaptation (bench_gpu_adapt)",
         "",
         f"Device {d['device']}; {_machine_line(d)}. Paper: Tab. complexity (ETH3D mean, RTX PRO 6000).",
         "",
-        C.markdown_table(
-            [
-                "model",
-                "precision",
-                "input",
-                "views",
-                "LoRA M",
-                "Init min",
-                "GDO(50) min",
-                "Total min",
-                "paper GDO min",
-                "paper Total min",
-                "peak GiB",
-            ],
-            rows,
-        ),  # fmt: skip
+        C.markdown_table(headers, rows),
         *([f"Skipped: {', '.join(f'{m} ({why})' for m, why in skipped.items())}.", ""] if skipped else [""]),
     ]
 

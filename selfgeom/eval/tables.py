@@ -30,6 +30,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "DATASET_LABELS",
     "DATASET_ORDER",
+    "METRIC_COLUMNS",
     "SUMMARY_COLUMNS",
     "MetricRow",
     "aggregate",
@@ -45,14 +46,19 @@ __all__ = [
 MetricRow = dict[str, object]
 """``{"dataset", "scene", "method", "mode", "metric": str, "value": float}``."""
 
-SUMMARY_COLUMNS: tuple[tuple[str, str, str, bool], ...] = (
+METRIC_COLUMNS: tuple[tuple[str, str, str, bool], ...] = (
+    ("AUC@1", "pose", "auc01", True),
     ("AUC@3", "pose", "auc03", True),
     ("AUC@30", "pose", "auc30", True),
     ("F1 w/o p.", "recon_unposed", "fscore", True),
     ("F1 w/ p.", "recon_posed", "fscore", True),
     ("AbsRel", "depth", "abs_rel", False),
+    ("AbsRel med.", "depth", "abs_rel_median_scaled", False),
 )
-"""(label, mode, metric, higher is better) of the summary, in the paper's order."""
+"""(label, mode, metric, higher is better) of every headline metric: the summary's and the benchmarks' tables."""
+
+SUMMARY_COLUMNS = tuple(c for c in METRIC_COLUMNS if c[0] in ("AUC@3", "AUC@30", "F1 w/o p.", "F1 w/ p.", "AbsRel"))
+"""The :data:`METRIC_COLUMNS` of the summary, in the paper's order."""
 
 DATASET_ORDER: tuple[str, ...] = (
     "7scenes",

@@ -109,3 +109,18 @@ def test_results_sections_render():
     }
     text = "\n".join(make_results.pairs_section(pairs))
     assert "## Long captures (bench_pairs, matcher config: default)" in text and "700 of 4950 pairs" in text and "280 s" in text
+
+
+@pytest.mark.parametrize("name", ["bench_matching_real", "bench_matching"])
+def test_printed_tables_read_every_column_of_the_stored_results(name: str) -> None:
+    import json
+
+    d = json.loads((BENCH / "results" / f"{name}.json").read_text())
+    records, columns = (
+        (bench_matching.real_records(d["rows"]), bench_matching.REAL_COLUMNS)
+        if name == "bench_matching_real"
+        else (d["rows"], bench_matching.COLUMNS)
+    )
+    rows = bench_matching.table(records, columns)
+    assert rows and all(len(r) == len(columns) for r in rows)
+    assert all(c != "-" for r in rows for c in r[:3])  # names and counts are always present

@@ -247,3 +247,24 @@ def test_make_results_renders_every_section(
     assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
     ablations_section = text.split("## Ablations (bench_ablations)\n\n", 1)[1]
     assert ablations_section.startswith("**Stale:** measured with other sg-tiny")
+
+
+def test_gpu_table_is_one_table_in_the_script_and_results() -> None:
+    case = {
+        "model": "da3-small", "precision": "bf16", "input_hw": [378, 504], "views": 40, "lora_params_m": 1.18,
+        "init_s": 12.0, "fan_s": 0.6, "gdo_50_extrapolated_s": 30.0, "total_50_extrapolated_s": 42.6,
+        "peak_memory_gib": 9.5,
+    }  # fmt: skip
+    d = {
+        "ran": True,
+        "device": "NVIDIA H100",
+        "machine": C.machine_record(),
+        "cases": [case],
+        "paper": bench_gpu_adapt._paper(),
+    }
+    headers, rows = bench_gpu_adapt.table_rows(d["cases"], d["paper"])
+    assert len(rows[0]) == len(headers)
+    cells = dict(zip(headers, rows[0], strict=True))
+    assert cells["Total min"] == C.fmt(0.71, 2) and cells["paper Total min"] == C.fmt(0.49, 2)
+    section = "\n".join(make_results.gpu_section(d))
+    assert C.markdown_table(headers, rows) in section
