@@ -14,19 +14,19 @@ are set to plain values (a real checkpoint needs none of this):
 - π3: the point head's weights x 0.001, its bias a ray ramp inside each 14 px patch (x/z and y/z rise
   1/500 per pixel, log z = 0): the intrinsics fit from random local points is often negative; the
   camera head's rotation layer x 0.01 with the identity as bias (random 9D rotations turn the views
-  apart). Even so the random π3 cameras share one pose bias, so the views barely separate and export
-  triangulates about 1 point from them (at 252 px): its export runs with a minimum of 1 point instead of 5
-  (with 5 it stops with the typed ``ExportDegenerateError``).
+  apart). Even so the random π3 cameras do not fit the matches within COLMAP's limits (0 or 1 point at
+  252 px: the typed ``ExportDegenerateError``), so π3's export runs with loose limits
+  (:data:`EXPORT_OPTIONS`: 1000 px reprojection, 20 deg angular error, 0.01 deg triangulation angle).
 
 Scene: three views of fountain-P11 (``../shared/data/real``, 0000-0002), centre-cropped to 4:3 and
 resized to 640x480 (LANCZOS). Command per model and size (``--sizes``: ``default``, the adapter's own
 input size, and ``252``, ``--model-options long_side=252``)::
 
     selfgeom -v run SCENE --work-dir RUN --model M --weights CKPT --preset paper
-        --adapt.tta.optim.iterations 2 --export.colmap.min-points P --torch-threads T
+        --adapt.tta.optim.iterations 2 --export.colmap.min-points 5 --torch-threads T [EXPORT_OPTIONS]
 
-(the paper preset's LoRA r = 64 and three backward passes per step; export's minimum point count P
-lowered: random cameras triangulate few points; P = 5, 1 for π3). Recorded per run: each stage's state, seconds and
+(the paper preset's LoRA r = 64 and three backward passes per step; export's minimum point count
+lowered: random cameras triangulate few points). Recorded per run: each stage's state, seconds and
 peak RSS from the scene's ``run.json``, the process's maximum RSS (``wait4``), the CPU allocator
 settings the run applied, and the adapt stage's iterations. Goal (issue #19): adapt at the default
 size within 12 GB. ``--collect`` runs nothing and reads the ``run.json`` of runs already under
@@ -58,7 +58,13 @@ PACKAGES = {"vggt": "vggt", "pi3": "pi3"}
 SIZES = ("default", "252")
 SCENE_VIEWS = ("0000", "0001", "0002")
 GOAL_GB = 12.0
-MIN_POINTS = {"pi3": 1}  # export's minimum point count where it is not 5 (see the module docstring)
+EXPORT_OPTIONS = {
+    "pi3": [
+        "--export.colmap.max-reproj-px", "1000", "--export.colmap.start-reproj-px", "1000",
+        "--export.colmap.max-angle-error-deg", "20", "--export.colmap.min-tri-angle-deg", "0.01",
+    ],
+}  # fmt: skip
+"""Export limits per model where the random cameras need looser ones (see the module docstring)."""
 STAGES = ("baseline", "adapt", "predict", "export", "evaluate")
 
 
@@ -135,7 +141,7 @@ def _command(scene: Path, run: Path, model: str, ckpt: Path, size: str, threads:
     cmd = [
         sys.executable, "-m", "selfgeom", "-v", "run", str(scene), "--work-dir", str(run), "--model", model,
         "--weights", str(ckpt), "--preset", "paper", "--adapt.tta.optim.iterations", "2",
-        "--export.colmap.min-points", str(MIN_POINTS.get(model, 5)), "--torch-threads", str(threads),
+        "--export.colmap.min-points", "5", "--torch-threads", str(threads), *EXPORT_OPTIONS.get(model, []),
     ]  # fmt: skip
     return cmd + (["--model-options", f"long_side={size}"] if size != "default" else [])
 
@@ -227,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                 "model": model,
                 "size": size,
                 "run": name,
-                "export_min_points": MIN_POINTS.get(model, 5),
+                "export_options": EXPORT_OPTIONS.get(model, []),
             }
             if not args.collect:
                 assert scene is not None

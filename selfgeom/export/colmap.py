@@ -143,8 +143,8 @@ class ColmapExportOptions(StageConfig):
             raise ConfigError("ColmapExportOptions: need 0 < max_reproj_px <= start_reproj_px")
         if not 0.0 < self.max_angle_error_deg <= self.start_angle_error_deg < 90.0:
             raise ConfigError("ColmapExportOptions: need 0 < max_angle_error_deg <= start_angle_error_deg < 90")
-        if not 0.0 <= self.min_tri_angle_deg < 90.0:
-            raise ConfigError("ColmapExportOptions.min_tri_angle_deg must be in [0, 90)")
+        if not 0.0 < self.min_tri_angle_deg < 90.0:  # COLMAP's triangulator refuses 0
+            raise ConfigError("ColmapExportOptions.min_tri_angle_deg must be in (0, 90)")
         if self.min_track_length < 2 or self.min_points < 1:
             raise ConfigError("ColmapExportOptions: min_track_length must be >= 2 and min_points >= 1")
 

@@ -21,7 +21,9 @@ Scene report (``<out>/index.html`` and ``<out>/figures/*.png``; default ``out`` 
 A section whose inputs are missing says which stage has no output (and the runner's recorded
 error, if any); an unreadable artifact gives a section naming the error. Building never takes the
 scene lock: stages publish complete directories by rename, so a report sees each stage as it was
-or not at all. Text is HTML-escaped; figures are linked relatively, so a report directory can be
+or not at all. The pages are Jinja2 templates (``selfgeom/report/templates``: the page, the
+table / figure macros and one macro per section) filled with what each section's builder read;
+text is HTML-escaped; figures are linked relatively, so a report directory can be
 moved as a whole. Same artifacts and config give the same bytes (no timestamps). Every PNG in
 ``<out>/figures`` is replaced on each build.
 
@@ -34,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import html
 import json
 import logging
 import math
@@ -43,7 +44,9 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import jinja2
 import numpy as np
+from markupsafe import Markup
 
 from selfgeom.errors import ArtifactError, ConfigError, SelfGeomError
 from selfgeom.pipeline.layout import PredictionStage, RunLayout, StageName
@@ -71,17 +74,6 @@ _HIGHER_IS_BETTER: Mapping[str, bool] = {
     "ratio": True,
 }
 
-_CSS = """
-body{font-family:system-ui,-apple-system,"Segoe UI",sans-serif;max-width:1150px;margin:1.5em auto;padding:0 1em;
-color:#222;line-height:1.4}
-h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.6em}
-table{border-collapse:collapse;margin:.5em 0;font-size:90%}th,td{border:1px solid #ccc;padding:2px 7px;
-text-align:right;vertical-align:top}th{background:#f4f4f4}.l{text-align:left}
-.better{color:#17722a}.worse{color:#b3261e}.missing{color:#777;font-style:italic}.failed{color:#b3261e}
-.done{color:#17722a}.pending{color:#777}figure{margin:1em 0}img{max-width:100%;height:auto}
-figcaption,.note{color:#555;font-size:88%}nav a{margin-right:1em}code{font-size:90%}
-""".strip()
-
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ReportConfig(StageConfig):
@@ -106,86 +98,41 @@ class ReportConfig(StageConfig):
 
 
 # --------------------------------------------------------------------------------------------
-# HTML primitives: text is escaped unless it is already markup (_Html)
+# Templates (selfgeom/report/templates): text is escaped unless it is markup
 # --------------------------------------------------------------------------------------------
-
-
-class _Html(str):
-    """A string of markup that is inserted as is."""
-
-
-def _esc(value: object) -> _Html:
-    """``value`` as HTML text (escaped, quotes too) unless it is already markup."""
-    return value if isinstance(value, _Html) else _Html(html.escape(str(value), quote=True))
-
-
-def _tag(name: str, content: object = "", **attrs: object) -> _Html:
-    attr = "".join(
-        f' {k.rstrip("_").replace("_", "-")}="{html.escape(str(v), quote=True)}"'
-        for k, v in attrs.items()
-        if v is not None
-    )
-    return _Html(f"<{name}{attr}>{_esc(content)}</{name}>")
-
-
-def _join(parts: Iterable[object], sep: str = "\n") -> _Html:
-    return _Html(sep.join(_esc(p) for p in parts))
 
 
 @dataclasses.dataclass(frozen=True)
 class _Cell:
+    """A table cell with a tooltip, CSS class or link; plain cells are just their text."""
+
     content: object
     title: str | None = None
     cls: str | None = None
+    href: str | None = None
 
 
-def _table(
-    header: Sequence[object] | None, rows: Iterable[Sequence[object]], *, left: int = 1, caption: str | None = None
-) -> _Html:
-    """A table (no header row if ``header`` is None); the first ``left`` columns are left-aligned.
-    Cells are text, markup or :class:`_Cell`."""
-
-    def cell(tag: str, value: object, k: int) -> _Html:
-        base = "l" if k < left else None
-        if isinstance(value, _Cell):
-            cls = " ".join(c for c in (base, value.cls) if c) or None
-            return _tag(tag, value.content, class_=cls, title=value.title)
-        return _tag(tag, value, class_=base)
-
-    head = "" if header is None else _tag("tr", _join(cell("th", h, k) for k, h in enumerate(header)))
-    body = _join(_tag("tr", _join((cell("td", v, k) for k, v in enumerate(r)), sep="")) for r in rows)
-    cap = _tag("caption", caption, class_="note") if caption else ""
-    return _tag("table", _join([cap, head, body]))
-
-
-def _p(text: object, cls: str | None = None) -> _Html:
-    return _tag("p", text, class_=cls)
-
-
-def _figure(src: str, caption: object) -> _Html:
-    img = _Html(f'<img src="{html.escape(src, quote=True)}" alt="{html.escape(str(caption), quote=True)}">')
-    return _tag("figure", _join([img, _tag("figcaption", caption)]))
-
-
-def _page(title: str, nav: Sequence[tuple[str, str]], body: Iterable[object]) -> bytes:
-    links = _join((_tag("a", label, href=f"#{anchor}") for anchor, label in nav), sep=" ")
-    text = _join(
-        [
-            _Html("<!DOCTYPE html>"),
-            _Html('<html lang="en">'),
-            _Html('<head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">'),
-            _tag("title", title),
-            _tag("style", _Html(_CSS)),
-            _Html("</head>"),
-            _Html("<body>"),
-            _tag("h1", title),
-            _tag("nav", links) if nav else "",
-            *body,
-            _Html("</body>"),
-            _Html("</html>"),
-        ]
+@functools.cache
+def _templates() -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("selfgeom.report", "templates"),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
     )
-    return (text + "\n").encode("utf-8")
+    env.tests["cell"] = lambda value: isinstance(value, _Cell)
+    return env
+
+
+def _macros(template: str) -> Any:
+    """The macros of ``template``, each a function returning markup."""
+    return _templates().get_template(template).module
+
+
+def _page(title: str, nav: Sequence[tuple[str, str]], sections: Sequence[Markup]) -> bytes:
+    text = _templates().get_template("page.html.j2").render(title=title, nav=nav, sections=sections)
+    return (text.rstrip("\n") + "\n").encode("utf-8")
 
 
 def _number(value: float) -> str:
@@ -230,10 +177,6 @@ def _flat(data: Any, prefix: str = "") -> list[tuple[str, str]]:
     else:
         text = "null" if data is None else str(data)
     return [(prefix.rstrip("."), text)]
-
-
-def _kv_table(data: Mapping[str, Any], caption: str | None = None) -> _Html:
-    return _table(["key", "value"], [(k, _Cell(v, cls="l")) for k, v in _flat(data)], caption=caption)
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,13 +363,10 @@ class _Context:
     scene: _Scene
     config: ReportConfig
     figures: Path
-    """Directory of the PNGs; links are ``figures/<name>``."""
+    """Directory of the PNGs (``figures``); the templates link them as ``figures/<name>``."""
 
     def figure_path(self, name: str) -> Path:
         return self.figures / name
-
-    def figure(self, name: str, caption: object) -> _Html:
-        return _figure(f"{self.figures.name}/{name}", caption)
 
 
 def _status_class(state: str) -> str:
@@ -440,20 +380,20 @@ def _gt_kind(manifest: Any) -> str:
     return "poses and depth" if with_depth else "poses"
 
 
-def _section_overview(ctx: _Context) -> _Html:
+def _section_overview(ctx: _Context) -> Markup:
     sc = ctx.scene
-    rows: list[tuple[str, object]] = [("scene", sc.scene)]
+    info: list[tuple[str, object]] = [("scene", sc.scene)]
     try:
         m = sc.manifest
         sizes = sorted({(v.width, v.height) for v in m.views})
-        rows += [
+        info += [
             ("dataset", m.dataset),
             ("views", len(m.views)),
             ("image size (px)", ", ".join(f"{w}x{h}" for w, h in sizes)),
             ("ground truth", _gt_kind(m)),
         ]
     except _Unavailable as exc:
-        rows.append(("manifest", str(exc)))
+        info.append(("manifest", str(exc)))
     for stage, label in (("baseline", "baseline model"), ("predict", "adapted model")):
         path = sc.layout.predictions(sc.scene, stage)  # type: ignore[arg-type]
         if sc.has(stage, path):
@@ -463,21 +403,14 @@ def _section_overview(ctx: _Context) -> _Html:
             text = f"{group.extra.get('model', '?')}, input {group.width}x{group.height} px"
             if group.extra.get("source") == "baseline":
                 text += "; the guard rejected the adaptation, so these are the baseline's predictions"
-            rows.append((label, text))
+            info.append((label, text))
     states = [
         (st.stage, _Cell(st.state, cls=_status_class(st.state)), _Cell(st.detail, cls="l")) for st in sc.states.values()
     ]
-    return _join(
-        [
-            _table(None, [(k, _Cell(v, cls="l")) for k, v in rows]),
-            _tag("h3", "Stages"),
-            _table(["stage", "state", "detail"], states, caption="as selfgeom status shows them: stage markers "
-                   "and the runner's run.json (the latest run's errors)"),
-        ]
-    )  # fmt: skip
+    return _macros("sections.html.j2").overview(info, states)
 
 
-def _section_metrics(ctx: _Context) -> _Html:
+def _section_metrics(ctx: _Context) -> Markup:
     from selfgeom.eval.tables import SUMMARY_COLUMNS
 
     rows, notes = ctx.scene.metrics
@@ -493,25 +426,14 @@ def _section_metrics(ctx: _Context) -> _Html:
         ref = values.get(base, {}).get(key) if method != base else None
         return _value_cell(values[method].get(key), ref, _higher_is_better(key[1]))
 
-    summary = _table(
-        ["method", *(label for label, *_ in SUMMARY_COLUMNS)],
-        [(m, *(cell(m, (mode, metric)) for _, mode, metric, _ in SUMMARY_COLUMNS)) for m in methods],
-        caption=f"change in % against {base}; green better, red worse (AbsRel: lower is better); "
-        "hover a value for its exact figure",
-    )
+    summary = [(m, *(cell(m, (mode, metric)) for _, mode, metric, _ in SUMMARY_COLUMNS)) for m in methods]
     keys = sorted({k for v in values.values() for k in v})
-    full = _table(
-        ["mode", "metric", *methods],
-        [(mode, metric, *(cell(m, (mode, metric)) for m in methods)) for mode, metric in keys],
-        left=2,
-    )
-    parts = [summary, _tag("details", _join([_tag("summary", "All metrics"), full]))]
-    if notes:
-        parts += [_tag("h3", "Evaluation notes"), _tag("ul", _join(_tag("li", n) for n in dict.fromkeys(notes)))]
-    return _join(parts)
+    full = [(mode, metric, *(cell(m, (mode, metric)) for m in methods)) for mode, metric in keys]
+    columns = [label for label, *_ in SUMMARY_COLUMNS]
+    return _macros("sections.html.j2").metrics(columns, summary, base, methods, full, list(dict.fromkeys(notes)))
 
 
-def _history_summary(h: Mapping[str, Any], best: int | None) -> _Html:
+def _history_summary(h: Mapping[str, Any], best: int | None) -> list[tuple[str, object]]:
     it = np.asarray(h["iteration"])
     skipped = [s for s in h.get("skipped", []) if s is not None]
     rows: list[tuple[str, object]] = [("iterations", len(it)), ("skipped steps", len(skipped))]
@@ -525,7 +447,7 @@ def _history_summary(h: Mapping[str, Any], best: int | None) -> _Html:
             rows.append(("metric, lowest", _number(float(np.min(metric[finite])))))
     if best is not None:
         rows.append(("best iteration", best))
-    return _table(None, [(k, _Cell(v, cls="l")) for k, v in rows])
+    return rows
 
 
 def _best_iteration(h: Mapping[str, Any], result: Mapping[str, Any] | None) -> int | None:
@@ -538,45 +460,41 @@ def _best_iteration(h: Mapping[str, Any], result: Mapping[str, Any] | None) -> i
     return None
 
 
-def _section_adaptation(ctx: _Context) -> _Html:
+def _section_adaptation(ctx: _Context) -> Markup:
     from selfgeom.report.plots import conflict_share, plot_grad_conflict, plot_history
 
     sc, dpi = ctx.scene, ctx.config.dpi
     result, _ = sc.json_or_reason("adapt", sc.layout.adapt_result(sc.scene), "adapt result")
-    guard_path = sc.layout.guard(sc.scene)
-    guard, no_guard = sc.json_or_reason("predict", guard_path, "guard decision")
-    parts: list[object] = []
+    guard, no_guard = sc.json_or_reason("predict", sc.layout.guard(sc.scene), "guard decision")
+    missing, summary, best, conflict = None, None, None, None
     try:
         h = sc.history
     except _Unavailable as exc:
         if result is None and guard is None:
             raise
-        parts.append(_p(str(exc), cls="missing"))
+        missing = str(exc)
     else:
         best = _best_iteration(h, result)
-        parts.append(_history_summary(h, best))
+        summary = _history_summary(h, best)
         plot_history(h, ctx.figure_path("history.png"), best_iteration=best, dpi=dpi)
-        parts.append(ctx.figure("history.png", "Loss terms (log), raw residuals and the selection metric, DWA "
-                                "weights and learning rate per iteration; dashed: the best iteration."))  # fmt: skip
         share, n = conflict_share(np.asarray(h.get("grad_cos", []), dtype=np.float64))
         if n:
             plot_grad_conflict(
                 np.asarray(h["grad_cos"], dtype=np.float64), ctx.figure_path("grad_conflict.png"), dpi=dpi
             )
-            parts.append(ctx.figure("grad_conflict.png", f"Angle between grad L_mvc and grad L_ec before gradient "
-                                    f"disentanglement over {n} iterations: obtuse (conflict, red) in {share:.1%}."))  # fmt: skip
-        else:
-            parts.append(_p("No finite gradient cosine in the history (no step computed both gradients).", "missing"))
-    if result is not None:
-        parts += [_tag("h3", "Adapt result"), _kv_table(result)]
-    if guard is not None:
-        parts += [_tag("h3", "No-regression guard (predict stage)"), _kv_table(guard)]
-    else:
-        parts.append(_p(no_guard, cls="missing"))
-    return _join(parts)
+            conflict = {"n": n, "share": f"{share:.1%}"}
+    return _macros("sections.html.j2").adaptation(
+        missing,
+        summary,
+        best,
+        conflict,
+        None if result is None else _flat(result),
+        None if guard is None else _flat(guard),
+        no_guard,
+    )
 
 
-def _section_views(ctx: _Context) -> _Html:
+def _section_views(ctx: _Context) -> Markup:
     from selfgeom.report.plots import plot_so3_bins, top_down_frame
 
     sc = ctx.scene
@@ -601,17 +519,7 @@ def _section_views(ctx: _Context) -> _Html:
          int(sel.active_bins[i]), _number(float(sel.entropy[i])))
         for i, name in enumerate(sel.view_names)
     ]  # fmt: skip
-    return _join(
-        [
-            _table(None, [(k, _Cell(v, cls="l")) for k, v in summary]),
-            ctx.figure("so3_bins.png", "Baseline camera centres (top-down, PCA plane) coloured by the SO(3) bin of "
-                       "their rotation to the target (star), and the source views per bin."),
-            _tag("details", _join([
-                _tag("summary", "Per view: angle to the target, bin, and GRV scores as a candidate target"),
-                _table(["view", "name", "angle (deg)", "bin", "active bins", "entropy (nats)"], per_view, left=2),
-            ])),
-        ]
-    )  # fmt: skip
+    return _macros("sections.html.j2").views(summary, per_view)
 
 
 def _reference(sc: _Scene) -> tuple[str, np.ndarray]:
@@ -628,7 +536,7 @@ def _reference(sc: _Scene) -> tuple[str, np.ndarray]:
         return "baseline", sc.predictions("baseline").cam_from_world.astype(np.float64)
 
 
-def _section_trajectories(ctx: _Context) -> _Html:
+def _section_trajectories(ctx: _Context) -> Markup:
     from selfgeom.errors import GeometryError
     from selfgeom.report.plots import Track, align_centres, plot_trajectories, top_down_frame
 
@@ -670,16 +578,7 @@ def _section_trajectories(ctx: _Context) -> _Html:
         rows.append((name, int(common.sum()), _value_cell(rmse)))
     plot_trajectories(tracks, ctx.figure_path("trajectories.png"), target=sc.target,
                       title=f"Camera centres aligned to {label}, top-down", dpi=ctx.config.dpi)  # fmt: skip
-    parts: list[object] = [
-        ctx.figure("trajectories.png", f"Camera centres, each prediction Sim(3)-aligned onto {label} over the views "
-                   "both have (RANSAC-Umeyama as in the evaluation), drawn in the plane of the two principal axes "
-                   f"of the {label} centres; star: the target view."),
-        _table(["trajectory", "views aligned", f"centre RMSE after alignment ({label} units)"], rows),
-    ]  # fmt: skip
-    if label == "baseline":
-        parts.insert(0, _p("No GT poses and no COLMAP reference: the baseline is the reference.", "note"))
-    parts += [_p(n, "missing") for n in notes]
-    return _join(parts)
+    return _macros("sections.html.j2").trajectories(label, rows, notes)
 
 
 def _depth_views(n: int, target: int | None, k: int) -> list[int]:
@@ -698,7 +597,7 @@ def _depth_views(n: int, target: int | None, k: int) -> list[int]:
     return chosen
 
 
-def _section_depth(ctx: _Context) -> _Html:
+def _section_depth(ctx: _Context) -> Markup:
     from selfgeom.datasets.gt_depth import read_gt_depth
     from selfgeom.datasets.images import read_image_rgb
     from selfgeom.errors import GeometryError
@@ -729,35 +628,27 @@ def _section_depth(ctx: _Context) -> _Html:
         rows.append((i, v.name, *(_value_cell(errors[k][1]) if k in errors else "-" for k in preds)))
     plot_depth_errors(panels, list(preds), ctx.figure_path("depth_errors.png"), vmax=ctx.config.depth_error_vmax,
                       dpi=ctx.config.dpi)  # fmt: skip
-    parts: list[object] = [
-        ctx.figure("depth_errors.png", "Relative depth error |s D - D_gt| / D_gt, one median scale s per view, "
-                   f"prediction resized to the GT size (nearest); colour scale 0-{ctx.config.depth_error_vmax:g}, "
-                   "grey: no valid GT."),
-        _table(["view", "name", *(f"{k} AbsRel (median-scaled)" for k in preds)], rows, left=2),
-    ]  # fmt: skip
-    parts += [_p(n, "missing") for n in notes]
-    return _join(parts)
+    return _macros("sections.html.j2").depth(list(preds), rows, f"{ctx.config.depth_error_vmax:g}", notes)
 
 
-def _section_outputs(ctx: _Context) -> _Html:
+def _section_outputs(ctx: _Context) -> Markup:
     from selfgeom.artifacts.export import read_export_info
 
     sc = ctx.scene
-    parts: list[object] = [_tag("h3", "COLMAP export")]
+    export = colmap = export_missing = colmap_missing = None
     try:
         sc.need("export", sc.layout.export_dir(sc.scene), "COLMAP export")
-        parts.append(_kv_table(read_export_info(sc.layout, sc.scene)))
+        export = _flat(read_export_info(sc.layout, sc.scene))
     except _Unavailable as exc:
-        parts.append(_p(str(exc), "missing"))
-    parts.append(_tag("h3", "COLMAP reference (SIFT SfM)"))
+        export_missing = str(exc)
     try:
-        parts.append(_kv_table(sc.colmap.info))
+        colmap = _flat(sc.colmap.info)
     except _Unavailable as exc:
-        parts.append(_p(str(exc), "missing"))
-    return _join(parts)
+        colmap_missing = str(exc)
+    return _macros("sections.html.j2").outputs(export, export_missing, colmap, colmap_missing)
 
 
-_SECTIONS: tuple[tuple[str, str, Callable[[_Context], _Html]], ...] = (
+_SECTIONS: tuple[tuple[str, str, Callable[[_Context], Markup]], ...] = (
     ("overview", "Overview", _section_overview),
     ("metrics", "Metrics", _section_metrics),
     ("adaptation", "Adaptation", _section_adaptation),
@@ -768,15 +659,15 @@ _SECTIONS: tuple[tuple[str, str, Callable[[_Context], _Html]], ...] = (
 )
 
 
-def _render_section(anchor: str, title: str, build: Callable[[_Context], _Html], ctx: _Context) -> _Html:
+def _render_section(anchor: str, title: str, build: Callable[[_Context], Markup], ctx: _Context) -> Markup:
+    section = _macros("sections.html.j2").section
     try:
-        body = build(ctx)
+        return section(anchor, title, body=build(ctx))
     except _Unavailable as exc:
-        body = _p(str(exc), "missing")
+        return section(anchor, title, missing=str(exc))
     except (SelfGeomError, OSError, ValueError, KeyError, IndexError) as exc:
         logger.warning("scene %s: report section %r failed: %s: %s", ctx.scene.scene, anchor, type(exc).__name__, exc)
-        body = _p(f"This section could not be built: {type(exc).__name__}: {exc}", "failed")
-    return _tag("section", _join([_tag("h2", title), body]), id=anchor)
+        return section(anchor, title, failed=f"This section could not be built: {type(exc).__name__}: {exc}")
 
 
 def _clean_figures(figures: Path) -> None:
@@ -883,7 +774,7 @@ def build_batch_report(
             continue
         sc = _Scene(layout, scene)
         cells = [_Cell(st.state, title=st.detail, cls=_status_class(st.state)) for st in sc.states.values()]
-        status_rows.append((_tag("a", scene, href=link), *cells))
+        status_rows.append((_Cell(scene, href=link), *cells))
         try:
             rows, _ = sc.metrics
         except (_Unavailable, SelfGeomError, OSError, ValueError) as exc:
@@ -894,23 +785,16 @@ def build_batch_report(
             values.setdefault(str(r["method"]), {})[(str(r["mode"]), str(r["metric"]))] = float(r["value"])
             datasets[scene] = str(r["dataset"])
         per_scene[scene] = values
-    parts: list[object] = [
-        _tag("section", _join([
-            _tag("h2", "Stages"),
-            _table(["scene", *STAGE_ORDER], status_rows, caption="hover a state for its detail (key and duration, or "
-                   "the error the runner recorded)"),
-            *(_p(f, "failed") for f in failures),
-        ]), id="stages"),
-        _tag("section", _join([
-            _tag("h2", "Metrics"),
-            _table(["scene", "method", *(label for label, *_ in SUMMARY_COLUMNS)],
-                   _batch_metric_rows(per_scene, datasets, base), left=2,
-                   caption=f"change in % against {base} of the same scenes; mean rows: unweighted over the scenes "
-                   "that have the value") if per_scene else _p("No scene has metrics yet.", "missing"),
-        ]), id="metrics"),
-    ]  # fmt: skip
+    batch = _macros("batch.html.j2")
+    section = _macros("sections.html.j2").section
+    columns = [label for label, *_ in SUMMARY_COLUMNS]
+    metric_rows = _batch_metric_rows(per_scene, datasets, base) if per_scene else []
+    sections = [
+        section("stages", "Stages", body=batch.stages(list(STAGE_ORDER), status_rows, failures)),
+        section("metrics", "Metrics", body=batch.metrics(columns, metric_rows, base)),
+    ]
     page = _page(f"Self-Geometry batch report: {len(scenes)} scenes", [("stages", "Stages"), ("metrics", "Metrics")],
-                 parts)  # fmt: skip
+                 sections)  # fmt: skip
     index = out / "index.html"
     atomic_write_bytes(index, page)
     logger.info("batch report over %d scenes written to %s", len(scenes), index)
