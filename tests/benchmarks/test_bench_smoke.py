@@ -268,3 +268,20 @@ def test_gpu_table_is_one_table_in_the_script_and_results() -> None:
     assert cells["Total min"] == C.fmt(0.71, 2) and cells["paper Total min"] == C.fmt(0.49, 2)
     section = "\n".join(make_results.gpu_section(d))
     assert C.markdown_table(headers, rows) in section
+
+
+def test_gpu_script_dry_run_on_the_cpu_measures_every_column(tmp_path: Path) -> None:
+    """``--device cpu`` runs the whole measuring path (prepare, baseline, 2 TTA iterations: the first is
+    the warm-up the extrapolation leaves out, table):
+    what a CUDA run does, minus the CUDA calls."""
+    out = tmp_path / "gpu.json"
+    argv = ["--device", "cpu", "--models", "da3-small", "--views", "12", "--iterations", "2", "--long-side", "126",
+            "--render", "192", "256", "--work", str(tmp_path / "work"), "--out", str(out)]  # fmt: skip
+    assert bench_gpu_adapt.main(argv) == 0
+    d = json.loads(out.read_text())
+    assert d["ran"] is True and d["device"] == "cpu (dry run)"
+    (case,) = d["cases"]
+    assert case["model"].startswith("da3-small") and case["views"] == 12
+    assert case["total_50_extrapolated_s"] > case["init_s"] > 0 and case["lora_params_m"] > 0
+    headers, rows = bench_gpu_adapt.table_rows(d["cases"], d["paper"])
+    assert "-" not in rows[0][: headers.index("paper GDO min")]  # every measured cell has a value

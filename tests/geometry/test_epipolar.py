@@ -371,3 +371,30 @@ def test_fundamental_handles_rotation_only_as_zero() -> None:
     assert F.abs().max() == 0
     d = sampson_distance(F, torch.ones(2, 2, dtype=F64), torch.ones(2, 2, dtype=F64))
     assert torch.isfinite(d).all()
+
+
+def test_sampson_equals_kornias_and_differs_only_without_a_baseline() -> None:
+    """kornia's ``sampson_epipolar_distance`` (``x2^T F x1``, so pts1 = x_j, pts2 = x_i) gives the same
+    values, in float64 and float32; but for F = 0 (no baseline, e.g. a pair the model places at one
+    position) it returns inf, which would make the EC loss and the filter unusable, where ours is 0.
+    Guarded against that, kornia was not faster on one pair's matches (the filter's case), so the project
+    keeps its own."""
+    from kornia.geometry.epipolar import sampson_epipolar_distance
+
+    s = scene(11, n=500)
+    F = fundamental_from_poses(s.K_i, s.cam_from_world_i, s.K_j, s.cam_from_world_j)
+    g = torch.Generator().manual_seed(1)
+    uv_i = s.uv_i + 5 * torch.randn(s.uv_i.shape, generator=g, dtype=F64)
+    ours = sampson_distance(F, uv_i, s.uv_j)
+    # rtol: our eps (1e-12 on the unit-norm F's denominator) alone moves values by up to ~1e-7
+    torch.testing.assert_close(sampson_epipolar_distance(s.uv_j, uv_i, F), ours, rtol=1e-6, atol=1e-12)
+    F32, ui32, uj32 = F.float(), uv_i.float(), s.uv_j.float()
+    ref = ours.clamp_min(1e-3)
+    err_ours, err_kornia = (
+        float(((value.double() - ours).abs() / ref).median())
+        for value in (sampson_distance(F32, ui32, uj32), sampson_epipolar_distance(uj32, ui32, F32))
+    )
+    assert err_ours < 1e-4 and err_kornia < 1e-4  # float32: both ~1e-5 relative (kornia's elementwise form ~2x less)
+    zero = torch.zeros(3, 3, dtype=F64)
+    assert torch.isinf(sampson_epipolar_distance(s.uv_j, uv_i, zero)).all()
+    assert (sampson_distance(zero, uv_i, s.uv_j) == 0).all()
