@@ -24,7 +24,10 @@ from selfgeom.models.lora import LoRAConfig
 from selfgeom.schemas.config import StageConfig
 from selfgeom.tta.fan import FANConfig
 from selfgeom.tta.gd import GDMode
-from selfgeom.tta.peers.config import PEER_TTA_PRESETS, FreeGeometryConfig, TCOConfig
+from selfgeom.tta.peers.free_geometry import config as free_geometry
+from selfgeom.tta.peers.free_geometry.config import FreeGeometryConfig
+from selfgeom.tta.peers.tco import config as tco
+from selfgeom.tta.peers.tco.config import TCOConfig
 
 __all__ = ["DWAConfig", "GuardConfig", "LossConfig", "ObjectiveName", "OptimConfig", "TTAConfig"]
 
@@ -187,7 +190,8 @@ class TTAConfig(StageConfig):
         "order-asc": {"fan": {"order": "asc_matches"}},
         "order-desc": {"fan": {"order": "desc_matches"}},
         "no-refilter": {"refilter": False},
-        **PEER_TTA_PRESETS,  # free-geometry, free-geometry-smoke, tco, tco-smoke
+        **free_geometry.TTA_PRESETS,  # free-geometry, free-geometry-smoke
+        **tco.TTA_PRESETS,  # tco, tco-smoke
     }
 
     objective: ObjectiveName = "self-geometry"
@@ -225,9 +229,9 @@ class TTAConfig(StageConfig):
     checkpoint_every: int = 10
     """Iterations between resumable checkpoints (with a checkpoint writer)."""
     free_geometry: FreeGeometryConfig = dataclasses.field(default_factory=FreeGeometryConfig)
-    """Settings of ``objective = "free-geometry"`` (:mod:`selfgeom.tta.peers.free_geometry`)."""
+    """Settings of ``objective = "free-geometry"`` (the objective in :mod:`selfgeom.tta.peers.free_geometry.objective`)."""
     tco: TCOConfig = dataclasses.field(default_factory=TCOConfig)
-    """Settings of ``objective = "tco"`` (:mod:`selfgeom.tta.peers.tco`)."""
+    """Settings of ``objective = "tco"`` (the objective in :mod:`selfgeom.tta.peers.tco.objective`)."""
 
     def validate(self) -> None:
         if self.checkpoint_every < 1:

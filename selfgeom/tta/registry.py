@@ -12,8 +12,8 @@ from collections.abc import Callable, Mapping
 from selfgeom.errors import ConfigError
 from selfgeom.tta.config import ObjectiveName, TTAConfig
 from selfgeom.tta.objectives import Objective, SelfGeometry
-from selfgeom.tta.peers.free_geometry import FreeGeometry
-from selfgeom.tta.peers.tco import TCO
+from selfgeom.tta.peers.free_geometry.objective import FreeGeometry
+from selfgeom.tta.peers.tco.objective import TCO
 
 __all__ = ["OBJECTIVES", "make_objective"]
 

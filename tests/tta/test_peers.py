@@ -34,14 +34,17 @@ from selfgeom.schemas.artifacts import HISTORY_SCHEMA
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.loop import FileCheckpoint, run_tta
 from selfgeom.tta.objectives import Batch, MatchPair, Objective, TTAContext, TTAScene
-from selfgeom.tta.peers.config import PEER_TTA_PRESETS, FreeGeometryConfig, TCOConfig
-from selfgeom.tta.peers.free_geometry import (
+from selfgeom.tta.peers.free_geometry import config as free_geometry_config
+from selfgeom.tta.peers.free_geometry.config import FreeGeometryConfig
+from selfgeom.tta.peers.free_geometry.objective import (
     FreeGeometry,
     cross_frame_losses,
     patch_token_losses,
     sample_views,
 )
-from selfgeom.tta.peers.tco import TCO, depth_prior, intrinsics_prior, pose_priors, tco_photometric
+from selfgeom.tta.peers.tco import config as tco_config
+from selfgeom.tta.peers.tco.config import TCOConfig
+from selfgeom.tta.peers.tco.objective import TCO, depth_prior, intrinsics_prior, pose_priors, tco_photometric
 from tests.tta.crash import CheckpointCrash, crashing_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -64,6 +67,9 @@ def _synth_scene(synth) -> tuple[TTAScene, list[np.ndarray]]:
     unit = torch.stack([v.rgb.permute(2, 0, 1).float() / 255.0 for v in synth.views])
     names = tuple(f"v{k}" for k in range(len(synth.views)))
     return TTAScene(scene="s", view_names=names, pairs=tuple(pairs), images=unit), [v.rgb.numpy() for v in synth.views]
+
+
+PEER_TTA_PRESETS = {**free_geometry_config.TTA_PRESETS, **tco_config.TTA_PRESETS}
 
 
 def _config(preset: str, **over) -> TTAConfig:
@@ -267,7 +273,8 @@ def test_lora_targets_on_the_shipped_architecture_and_unknown_models():
 
 def test_presets_and_settings_validate():
     for name, preset in PEER_TTA_PRESETS.items():
-        assert preset["objective"] in ("free-geometry", "tco"), name
+        assert preset["objective"] == name.removesuffix("-smoke"), name  # each peer presets only itself
+        assert TTAConfig.PRESETS[name] == preset  # and TTAConfig offers every one
         _config(name)
     assert _config("tco").optim.final_lr == _config("tco").optim.lr  # constant rate, as TCO's Adam
     for bad in ({"mask_rate": 1.0}, {"num_views": 1}, {"topk": 0}, {"angle_weight": -1.0}):

@@ -1,6 +1,6 @@
 """Peer TTA objectives run in the same loop as Self-Geometry: Free-Geometry and TCO (GT-free).
 
-:mod:`~selfgeom.tta.peers.free_geometry` and :mod:`~selfgeom.tta.peers.tco` implement the
-:class:`~selfgeom.tta.objectives.Objective` protocol; their settings and ``TTAConfig`` presets are
-in :mod:`~selfgeom.tta.peers.config`.
+Each peer is a package that owns its settings and ``TTAConfig`` presets (``<peer>/config.py``, which
+imports nothing from :mod:`selfgeom.tta`) and its :class:`~selfgeom.tta.objectives.Objective`
+(``<peer>/objective.py``): :mod:`~selfgeom.tta.peers.free_geometry`, :mod:`~selfgeom.tta.peers.tco`.
 """

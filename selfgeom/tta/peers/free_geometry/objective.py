@@ -57,7 +57,7 @@ from selfgeom.models.lora import set_train_mode
 from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.objectives import Batch, LossTerms, TTAContext
 from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, WeightedSumObjective, frozen_model, peer_row
-from selfgeom.tta.peers.config import FreeGeometryConfig
+from selfgeom.tta.peers.free_geometry.config import FreeGeometryConfig
 
 logger = logging.getLogger(__name__)
 

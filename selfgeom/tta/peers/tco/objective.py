@@ -51,7 +51,7 @@ from selfgeom.tta.config import TTAConfig
 from selfgeom.tta.losses import photometric_residuals, robust_mean
 from selfgeom.tta.objectives import Batch, LossTerms, TTAContext
 from selfgeom.tta.peers.common import CONTRACT_COLUMNS, TERMS_COLUMN, WeightedSumObjective, frozen_forward, peer_row
-from selfgeom.tta.peers.config import TCOConfig
+from selfgeom.tta.peers.tco.config import TCOConfig
 
 logger = logging.getLogger(__name__)
 
