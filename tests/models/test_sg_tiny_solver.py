@@ -263,3 +263,29 @@ def test_symmetrized_fits_have_finite_gradients_at_identities() -> None:
     s2, R2, t2 = symmetrize_pair_fits(scale, axis_angle_to_rotmat(aa), t, torch.ones(1, n, n, dtype=F64))
     (s2.sum() + R2.sum() + t2.sum()).backward()
     assert all(torch.isfinite(x.grad).all() for x in (scale, aa, t))
+
+
+def test_weighted_sim3_with_equal_weights_is_umeyama_and_differs_where_it_must() -> None:
+    """Equal weights and eps = 0: the evaluation's Umeyama fit (``geometry.sim3.umeyama_sim3``) to
+    1e-12 on noisy points. On collinear points Umeyama raises (evo's degeneracy test), while the
+    solver's fit returns finite values and gradients (a training step must not stop): the reason
+    both exist."""
+    import pytest
+
+    from selfgeom.errors import GeometryError
+    from selfgeom.geometry.sim3 import umeyama_sim3
+
+    g = torch.Generator().manual_seed(3)
+    s, R, t = _random_sim3(g)
+    src = _points(g, 50)
+    dst = s * src @ R.T + t + 0.05 * torch.randn(50, 3, generator=g, dtype=F64)
+    ours = weighted_sim3(src, dst, torch.ones(50, dtype=F64), eps=0.0, floor=0.0)
+    for a, b in zip(ours, umeyama_sim3(src, dst), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    line = torch.linspace(0.0, 1.0, 20, dtype=F64)[:, None] * torch.tensor([1.0, 2.0, 3.0], dtype=F64)
+    with pytest.raises(GeometryError):
+        umeyama_sim3(line, line + 1.0)
+    src_line = line.clone().requires_grad_(True)
+    s_l, R_l, t_l = weighted_sim3(src_line, line + 1.0, torch.ones(20, dtype=F64))
+    (s_l + R_l.sum() + t_l.sum()).backward()
+    assert torch.isfinite(torch.stack([s_l, R_l.sum(), t_l.sum()])).all() and torch.isfinite(src_line.grad).all()
