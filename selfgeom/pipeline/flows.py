@@ -11,8 +11,7 @@ Tasks return small values only (keys, timings), never arrays.
 ``batch_flow(config, dataset)`` lists the dataset's scenes at each run, then runs a sub-flow
 whose task runner comes from the config (threads, a local Dask cluster, or a Dask scheduler,
 see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, all at once, tagged
-with the run root's Prefect tag concurrency limit of ``scene_slots`` (enforced by Prefect on every
-runner), and
+with a Prefect tag concurrency limit of ``scene_slots`` that Prefect enforces on every runner, and
 each scene task runs ``scene_flow``'s body (its stage tasks nest under the scene task). A scene that fails is recorded (its stage and error) and never stops the
 others.
 
@@ -144,27 +143,20 @@ def scene_task(config: dict[str, Any], scene: str) -> dict[str, Any]:
     return scene_flow.fn(config, scene)
 
 
-def scene_limit_tag(layout: RunLayout) -> str:
-    """The Prefect concurrency tag of a run root's scene tasks (one per run root)."""
-    import hashlib
-
-    return "selfgeom-scenes-" + hashlib.sha256(str(layout.root.resolve()).encode()).hexdigest()[:12]
-
-
 @contextlib.contextmanager
-def _scene_limit(layout: RunLayout, slots: int) -> Iterator[str]:
-    """A Prefect tag concurrency limit of ``slots`` for the run root's scene tasks; yields its tag.
+def _scene_limit(slots: int) -> Iterator[str]:
+    """A Prefect tag concurrency limit of ``slots`` for this batch's scene tasks; yields its tag.
 
     Prefect's task engine takes a slot before a tagged task runs, on whichever runner (threads,
-    local or remote Dask), so no more than ``slots`` scenes run at once. The tag is the run root's,
-    so a batch that was killed before deleting its limit leaves one that the next batch on that root
-    overwrites and deletes.
+    local or remote Dask), so no more than ``slots`` scenes run at once; the limit is deleted after.
     """
+    import uuid
+
     from prefect.client.orchestration import get_client
 
-    tag = scene_limit_tag(layout)
+    tag = f"selfgeom-scenes-{uuid.uuid4().hex[:12]}"
     with get_client(sync_client=True) as client:
-        client.create_concurrency_limit(tag=tag, concurrency_limit=slots)  # an existing one is updated
+        client.create_concurrency_limit(tag=tag, concurrency_limit=slots)
         try:
             yield tag
         finally:
@@ -177,7 +169,7 @@ def _scenes_flow(config: dict[str, Any], scenes: list[str]) -> dict[str, Any]:
     cfg = _as_config(config)
     layout = cfg.layout()
     reports: dict[str, dict[str, Any]] = {}
-    with _scene_limit(layout, scene_slots(cfg, len(scenes))) as tag:
+    with _scene_limit(scene_slots(cfg, len(scenes))) as tag:
         with gpu_annotation(cfg):
             futures = [(scene_task.with_options(tags=[tag]).submit(cfg.to_dict(), n), n) for n in scenes]
         for future in as_completed([f for f, _ in futures]):

@@ -104,7 +104,7 @@ def test_batch_flow_isolates_failed_scenes_and_resumes(tmp_path, make_dataset) -
 
 def test_a_tag_concurrency_limit_holds_scenes_back_on_any_runner(tmp_path, monkeypatch) -> None:
     """The thread runner gets more workers than ``concurrency``: only Prefect's tag limit keeps
-    two scenes in flight; a stale limit of the run root is overwritten, and deleted when the batch ends."""
+    two scenes in flight; the limit is deleted when the batch ends."""
     import threading
     import time
 
@@ -128,12 +128,9 @@ def test_a_tag_concurrency_limit_holds_scenes_back_on_any_runner(tmp_path, monke
 
     monkeypatch.setattr(flows, "scene_flow", OneSecondScene)
     cfg = RunConfig(work_dir=str(tmp_path / "work"), concurrency=2)
-    tag = flows.scene_limit_tag(cfg.layout())
-    with get_client(sync_client=True) as client:  # a killed batch's limit on this root, of another size
-        client.create_concurrency_limit(tag=tag, concurrency_limit=1)
     scenes = ["a", "b", "c", "d"]
     out = flows._scenes_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=4))(cfg.to_dict(), scenes)
     assert [s["scene"] for s in out["scenes"]] == scenes
     assert counts["peak"] == 2
     with get_client(sync_client=True) as client:
-        assert tag not in {c.tag for c in client.read_concurrency_limits(limit=200, offset=0)}
+        assert not [c for c in client.read_concurrency_limits(limit=200, offset=0) if c.tag.startswith("selfgeom-")]
