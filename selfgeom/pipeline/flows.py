@@ -10,9 +10,9 @@ Tasks return small values only (keys, timings), never arrays.
 
 ``batch_flow(config, dataset)`` lists the dataset's scenes at each run, then runs a sub-flow
 whose task runner comes from the config (threads, a local Dask cluster, or a Dask scheduler,
-see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, all at once, tagged
-with a Prefect tag concurrency limit of ``scene_slots`` that Prefect enforces on every runner, and
-each scene task runs ``scene_flow``'s body (its stage tasks nest under the scene task). A scene that fails is recorded (its stage and error) and never stops the
+see :mod:`selfgeom.pipeline.dask`); it submits one ``scene`` task per scene, at most
+``scene_slots`` at a time, and each scene task runs ``scene_flow``'s body (its stage tasks nest
+under the scene task). A scene that fails is recorded (its stage and error) and never stops the
 others.
 
 Flow parameters are JSON (``RunConfig.to_dict()``), so a deployment can carry them.
@@ -38,7 +38,7 @@ from typing import Any
 
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
-from prefect.futures import as_completed
+from prefect.futures import PrefectFuture, as_completed
 
 from selfgeom.errors import PrefectStartupError, SelfGeomError
 from selfgeom.pipeline.config import RunConfig
@@ -143,44 +143,30 @@ def scene_task(config: dict[str, Any], scene: str) -> dict[str, Any]:
     return scene_flow.fn(config, scene)
 
 
-@contextlib.contextmanager
-def _scene_limit(slots: int) -> Iterator[str]:
-    """A Prefect tag concurrency limit of ``slots`` for this batch's scene tasks; yields its tag.
-
-    Prefect's task engine takes a slot before a tagged task runs, on whichever runner (threads,
-    local or remote Dask), so no more than ``slots`` scenes run at once; the limit is deleted after.
-    """
-    import uuid
-
-    from prefect.client.orchestration import get_client
-
-    tag = f"selfgeom-scenes-{uuid.uuid4().hex[:12]}"
-    with get_client(sync_client=True) as client:
-        client.create_concurrency_limit(tag=tag, concurrency_limit=slots)
-        try:
-            yield tag
-        finally:
-            client.delete_concurrency_limit_by_tag(tag)
-
-
 @flow(name="selfgeom-scenes", validate_parameters=False)
 def _scenes_flow(config: dict[str, Any], scenes: list[str]) -> dict[str, Any]:
-    """Submit every scene task at once; a tag concurrency limit of ``scene_slots`` runs that many at a time."""
+    """Submit one scene task per scene, keeping at most ``scene_slots`` in flight."""
     cfg = _as_config(config)
     layout = cfg.layout()
+    slots = scene_slots(cfg, len(scenes))
+    todo = list(scenes)
+    in_flight: list[tuple[PrefectFuture[Any], str]] = []
     reports: dict[str, dict[str, Any]] = {}
-    with _scene_limit(scene_slots(cfg, len(scenes))) as tag:
-        with gpu_annotation(cfg):
-            futures = [(scene_task.with_options(tags=[tag]).submit(cfg.to_dict(), n), n) for n in scenes]
-        for future in as_completed([f for f, _ in futures]):
-            name = next(n for f, n in futures if f is future)
-            result = future.result(raise_on_failure=False)  # waits until the task's final state is known
-            if isinstance(result, dict):
-                reports[name] = result
-            else:
-                exc = result if isinstance(result, BaseException) else RuntimeError(f"scene task returned {result!r}")
-                logger.warning("scene=%s crashed outside its stages: %s", name, exc)
-                reports[name] = record_scene_crash(cfg, layout, name, exc).to_dict()
+    while todo or in_flight:
+        while todo and len(in_flight) < slots:
+            name = todo.pop(0)
+            with gpu_annotation(cfg):
+                in_flight.append((scene_task.submit(cfg.to_dict(), name), name))
+        finished = next(as_completed([f for f, _ in in_flight]))
+        name = next(n for f, n in in_flight if f is finished)
+        in_flight = [(f, n) for f, n in in_flight if f is not finished]
+        result = finished.result(raise_on_failure=False)  # waits until the task's final state is known
+        if isinstance(result, dict):
+            reports[name] = result
+        else:
+            exc = result if isinstance(result, BaseException) else RuntimeError(f"scene task returned {result!r}")
+            logger.warning("scene=%s crashed outside its stages: %s", name, exc)
+            reports[name] = record_scene_crash(cfg, layout, name, exc).to_dict()
     return {"scenes": [reports[n] for n in scenes]}
 
 

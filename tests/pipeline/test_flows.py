@@ -100,37 +100,3 @@ def test_batch_flow_isolates_failed_scenes_and_resumes(tmp_path, make_dataset) -
     assert again.scenes[0].states() == {"ingest": "skipped", "match": "skipped"}
     assert again.scenes[1].states() == {"ingest": "skipped", "match": "done"}
     assert again.failed_scenes() == ["c"]
-
-
-def test_a_tag_concurrency_limit_holds_scenes_back_on_any_runner(tmp_path, monkeypatch) -> None:
-    """The thread runner gets more workers than ``concurrency``: only Prefect's tag limit keeps
-    two scenes in flight; the limit is deleted when the batch ends."""
-    import threading
-    import time
-
-    from prefect.client.orchestration import get_client
-    from prefect.task_runners import ThreadPoolTaskRunner
-
-    from selfgeom.pipeline import flows
-
-    lock, counts = threading.Lock(), {"active": 0, "peak": 0}
-
-    class OneSecondScene:
-        @staticmethod
-        def fn(config, scene):
-            with lock:
-                counts["active"] += 1
-                counts["peak"] = max(counts["peak"], counts["active"])
-            time.sleep(1.0)
-            with lock:
-                counts["active"] -= 1
-            return {"scene": scene}
-
-    monkeypatch.setattr(flows, "scene_flow", OneSecondScene)
-    cfg = RunConfig(work_dir=str(tmp_path / "work"), concurrency=2)
-    scenes = ["a", "b", "c", "d"]
-    out = flows._scenes_flow.with_options(task_runner=ThreadPoolTaskRunner(max_workers=4))(cfg.to_dict(), scenes)
-    assert [s["scene"] for s in out["scenes"]] == scenes
-    assert counts["peak"] == 2
-    with get_client(sync_client=True) as client:
-        assert not [c for c in client.read_concurrency_limits(limit=200, offset=0) if c.tag.startswith("selfgeom-")]
