@@ -145,7 +145,13 @@ def scene_task(config: dict[str, Any], scene: str) -> dict[str, Any]:
 
 @flow(name="selfgeom-scenes", validate_parameters=False)
 def _scenes_flow(config: dict[str, Any], scenes: list[str]) -> dict[str, Any]:
-    """Submit one scene task per scene, keeping at most ``scene_slots`` in flight."""
+    """Submit one scene task per scene, keeping at most ``scene_slots`` in flight.
+
+    The flow holds the slots itself rather than through a Prefect tag concurrency limit: a scene
+    task that dies holding a tag slot keeps it until the server reclaims its lease, and the batch
+    after it waits on that slot (the test suite hung so); here a finished or crashed scene frees
+    its slot at once, on every runner.
+    """
     cfg = _as_config(config)
     layout = cfg.layout()
     slots = scene_slots(cfg, len(scenes))
