@@ -305,6 +305,21 @@ def _correspondence_graph(
     return graph
 
 
+def triangulator_options(
+    angle_deg: float, reproj_px: float, min_tri_angle_deg: float, *, seed: int = 0
+) -> pycolmap.IncrementalTriangulatorOptions:
+    """COLMAP's triangulator options for one round: angular error to create / extend a track,
+    reprojection limit to merge / complete tracks, smallest triangulation angle."""
+    o = pycolmap.IncrementalTriangulatorOptions()
+    o.create_max_angle_error = o.continue_max_angle_error = o.re_max_angle_error = angle_deg
+    o.merge_max_reproj_error = o.complete_max_reproj_error = reproj_px
+    o.min_angle = min_tri_angle_deg
+    o.ignore_two_view_tracks = False
+    o.min_focal_length_ratio, o.max_focal_length_ratio = _BOGUS_FOCAL_RATIO
+    o.random_seed = seed
+    return o
+
+
 class _Triangulation:
     """A reconstruction with its correspondence graph, observation manager and triangulator."""
 
@@ -316,13 +331,7 @@ class _Triangulation:
         self.seed = seed
 
     def triangulate(self, angle_deg: float, reproj_px: float, min_tri_angle_deg: float) -> None:
-        o = pycolmap.IncrementalTriangulatorOptions()
-        o.create_max_angle_error = o.continue_max_angle_error = o.re_max_angle_error = angle_deg
-        o.merge_max_reproj_error = o.complete_max_reproj_error = reproj_px
-        o.min_angle = min_tri_angle_deg
-        o.ignore_two_view_tracks = False
-        o.min_focal_length_ratio, o.max_focal_length_ratio = _BOGUS_FOCAL_RATIO
-        o.random_seed = self.seed
+        o = triangulator_options(angle_deg, reproj_px, min_tri_angle_deg, seed=self.seed)
         for image_id in sorted(self.rec.reg_image_ids()):
             self.triangulator.triangulate_image(o, image_id)
         self.triangulator.complete_all_tracks(o)

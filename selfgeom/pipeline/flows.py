@@ -149,8 +149,8 @@ def _scenes_flow(config: dict[str, Any], scenes: list[str]) -> dict[str, Any]:
 
     The flow holds the slots itself rather than through a Prefect tag concurrency limit: a scene
     task that dies holding a tag slot keeps it until the server reclaims its lease, and the batch
-    after it waits on that slot (the test suite hung so); here a finished or crashed scene frees
-    its slot at once, on every runner.
+    after it waits on that slot; here a finished or crashed scene frees its slot at once, on every
+    runner.
     """
     cfg = _as_config(config)
     layout = cfg.layout()

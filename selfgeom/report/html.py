@@ -58,6 +58,8 @@ logger = logging.getLogger(__name__)
 __all__ = ["ReportConfig", "StageState", "build_batch_report", "build_scene_report", "stage_states"]
 
 _ADAPTED = "adapted"
+_FIGURES_DIR = "figures"
+"""The scene report's figure directory, beside its ``index.html``."""
 _METHOD_ORDER = ("baseline", "self-geometry", "export", "colmap")
 _HIGHER_IS_BETTER: Mapping[str, bool] = {
     "fscore": True,
@@ -122,6 +124,7 @@ def _templates() -> jinja2.Environment:
         lstrip_blocks=True,
     )
     env.tests["cell"] = lambda value: isinstance(value, _Cell)
+    env.globals["figures_dir"] = _FIGURES_DIR
     return env
 
 
@@ -363,7 +366,7 @@ class _Context:
     scene: _Scene
     config: ReportConfig
     figures: Path
-    """Directory of the PNGs (``figures``); the templates link them as ``figures/<name>``."""
+    """Directory of the PNGs (``<out>/`` :data:`_FIGURES_DIR`, which the templates link relatively)."""
 
     def figure_path(self, name: str) -> Path:
         return self.figures / name
@@ -466,7 +469,7 @@ def _section_adaptation(ctx: _Context) -> Markup:
     sc, dpi = ctx.scene, ctx.config.dpi
     result, _ = sc.json_or_reason("adapt", sc.layout.adapt_result(sc.scene), "adapt result")
     guard, no_guard = sc.json_or_reason("predict", sc.layout.guard(sc.scene), "guard decision")
-    missing, summary, best, conflict = None, None, None, None
+    missing, summary, conflict = None, None, None
     try:
         h = sc.history
     except _Unavailable as exc:
@@ -486,7 +489,6 @@ def _section_adaptation(ctx: _Context) -> Markup:
     return _macros("sections.html.j2").adaptation(
         missing,
         summary,
-        best,
         conflict,
         None if result is None else _flat(result),
         None if guard is None else _flat(guard),
@@ -694,7 +696,7 @@ def build_scene_report(
     if not layout.scene_dir(scene).is_dir():
         raise ArtifactError(f"scene {scene!r} has no directory under {layout.root}")
     out = Path(out_dir) if out_dir is not None else layout.report_dir(scene)
-    ctx = _Context(_Scene(layout, scene), config, out / "figures")
+    ctx = _Context(_Scene(layout, scene), config, out / _FIGURES_DIR)
     _clean_figures(ctx.figures)
     body = [_render_section(anchor, title, build, ctx) for anchor, title, build in _SECTIONS]
     page = _page(f"Self-Geometry report: {scene}", [(a, t) for a, t, _ in _SECTIONS], body)

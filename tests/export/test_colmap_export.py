@@ -388,16 +388,16 @@ def test_small_images_keep_the_limits_as_given(gt: GTSetup) -> None:
     "field, value",
     [("min_tri_angle_deg", 0.0), ("max_angle_error_deg", 30.0), ("min_points", 0), ("max_reproj_px", 200.0)],
 )
-def test_options_that_colmap_refuses_are_a_config_error(field: str, value: float) -> None:
+def test_option_limits_are_config_errors(field: str, value: float) -> None:
+    """A zero triangulation angle (COLMAP's triangulator refuses it), a final limit looser than the
+    first round's, no minimum point count: each a typed ConfigError before any triangulation."""
     from selfgeom.errors import ConfigError
 
     with pytest.raises(ConfigError, match=field.split("_deg")[0].split("_px")[0]):
         ColmapExportOptions(**{field: value})
 
 
-def test_the_smallest_accepted_options_satisfy_colmaps_triangulator() -> None:
+def test_the_extreme_accepted_options_satisfy_colmaps_triangulator() -> None:
     o = ColmapExportOptions(min_tri_angle_deg=1e-3, max_angle_error_deg=20.0, start_angle_error_deg=89.0)
-    t = pycolmap.IncrementalTriangulatorOptions()
-    t.min_angle = o.min_tri_angle_deg
-    t.create_max_angle_error = t.continue_max_angle_error = t.re_max_angle_error = o.start_angle_error_deg
-    assert t.check()
+    for angle in (o.start_angle_error_deg, o.max_angle_error_deg):
+        assert colmap_export.triangulator_options(angle, o.max_reproj_px, o.min_tri_angle_deg).check()
