@@ -15,7 +15,7 @@ from selfgeom.artifacts.export import model_dir
 from selfgeom.cli import main
 from selfgeom.demo import DemoConfig, run_demo, run_demo_stages
 from selfgeom.pipeline.config import RunConfig
-from selfgeom.pipeline.stages import STAGE_ORDER
+from selfgeom.pipeline.stages import STAGE_ORDER, specs
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +56,9 @@ def test_demo_runs_every_stage_and_prints_the_table(tmp_path, scene_dir, capsys,
     methods = {r["method"] for r in rows}
     assert methods == {"baseline", "self-geometry", "export", "colmap"}
     assert (layout.report_dir(scene) / "index.html").is_file()
+    for spec in specs():  # every stage writes exactly what its spec declares (besides its marker)
+        written = {p.name for p in layout.stage_dir(scene, spec.name).iterdir()} - {"_SUCCESS.json", "_WARNINGS.json"}
+        assert written == set(spec.outputs), spec.name
 
     # The second run computes nothing.
     t0 = time.monotonic()

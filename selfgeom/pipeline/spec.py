@@ -1,7 +1,7 @@
 """A stage's one declaration (:class:`StageSpec`): each stage module sets ``SPEC`` beside its function.
 
 A spec names the stage, the :class:`~selfgeom.pipeline.config.RunConfig` field and type of its
-config, its function, and the stages whose outputs it reads. The registry
+config, its function, the stages whose outputs it reads, and what it writes. The registry
 (:mod:`selfgeom.pipeline.stages`) collects the specs; the runners plan and block from ``upstream``,
 and the stage keys on :meth:`StageSpec.upstream_keys` of the same declaration.
 ``ingest`` takes the scene manifest, every other stage takes ``(config, layout, scene_id)``.
@@ -42,6 +42,8 @@ class StageSpec:
     source_field: str | None = None
     """Config field naming one more upstream stage (export's ``source``: ``predict`` or ``baseline``)."""
     takes_manifest: bool = False
+    outputs: tuple[str, ...] = ()
+    """What a successful run writes in the stage directory besides its marker (files or folders)."""
     long: bool = False
     """Minutes rather than seconds on a CPU (progress displays say so)."""
 

@@ -128,4 +128,12 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
     return work.finalize({k: float(v) for k, v in result.timings.items()})
 
 
-SPEC = StageSpec("adapt", "adapt", run_adapt, AdaptConfig, ("ingest", "baseline", "filter", "select_views"), long=True)
+SPEC = StageSpec(
+    "adapt",
+    "adapt",
+    run_adapt,
+    AdaptConfig,
+    ("ingest", "baseline", "filter", "select_views"),
+    long=True,
+    outputs=("history.parquet", "lora", "result.json"),
+)

@@ -71,4 +71,4 @@ def run_baseline(config: BaselineConfig, layout: RunLayout, scene: str) -> Stage
     return run_stage(layout, scene, "baseline", key, write)
 
 
-SPEC = StageSpec("baseline", "baseline", run_baseline, BaselineConfig, ("ingest",))
+SPEC = StageSpec("baseline", "baseline", run_baseline, BaselineConfig, ("ingest",), outputs=("predictions.zarr",))

@@ -326,4 +326,5 @@ SPEC = StageSpec(
     ("ingest", "baseline"),
     optional_upstream=("predict", "export", "colmap_reference"),
     narrow=_narrow,
+    outputs=("metrics.parquet", "notes.json"),
 )

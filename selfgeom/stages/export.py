@@ -166,4 +166,12 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
     return run_stage(layout, scene, "export", key, write)
 
 
-SPEC = StageSpec("export", "export", run_export, ExportConfig, ("ingest", "match", "filter"), source_field="source")
+SPEC = StageSpec(
+    "export",
+    "export",
+    run_export,
+    ExportConfig,
+    ("ingest", "match", "filter"),
+    source_field="source",
+    outputs=("colmap",),
+)

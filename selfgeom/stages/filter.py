@@ -235,4 +235,11 @@ def run_filter(config: FilterStageConfig, layout: RunLayout, scene: str) -> Stag
     return run_stage(layout, scene, "filter", key, write)
 
 
-SPEC = StageSpec("filter", "filter", run_filter, FilterStageConfig, ("match", "baseline"))
+SPEC = StageSpec(
+    "filter",
+    "filter",
+    run_filter,
+    FilterStageConfig,
+    ("match", "baseline"),
+    outputs=("filter.json", "matches.parquet", "pairs.parquet"),
+)

@@ -86,4 +86,4 @@ def ingest(config: IngestConfig, layout: RunLayout, manifest: SceneManifest) -> 
     return run_stage(layout, sid, "ingest", key, write)
 
 
-SPEC = StageSpec("ingest", "ingest", ingest, IngestConfig, takes_manifest=True)
+SPEC = StageSpec("ingest", "ingest", ingest, IngestConfig, takes_manifest=True, outputs=("manifest.json",))

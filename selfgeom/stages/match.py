@@ -94,7 +94,14 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
     return dataclasses.replace(result, details={"selection": _stored_selection(result.path), **cache_use})
 
 
-SPEC = StageSpec("match", "matcher", match, MatcherConfig, ("ingest",))
+SPEC = StageSpec(
+    "match",
+    "matcher",
+    match,
+    MatcherConfig,
+    ("ingest",),
+    outputs=("keypoints.parquet", "match_status.json", "matches.parquet"),
+)
 
 
 def _report_pairs(matcher: Any, scene: str, batch_size: int) -> None:

@@ -173,6 +173,7 @@ SPEC = StageSpec(
     ("adapt", "baseline", "filter"),
     optional_upstream=("colmap_reference",),
     narrow=_narrow,
+    outputs=("guard.json", "predictions.zarr"),
 )
 
 

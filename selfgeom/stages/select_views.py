@@ -98,4 +98,6 @@ def run_select_views(config: SelectViewsConfig, layout: RunLayout, scene: str) -
     return run_stage(layout, scene, "select_views", key, write)
 
 
-SPEC = StageSpec("select_views", "select_views", run_select_views, SelectViewsConfig, ("baseline",))
+SPEC = StageSpec(
+    "select_views", "select_views", run_select_views, SelectViewsConfig, ("baseline",), outputs=("selection.json",)
+)

@@ -43,6 +43,7 @@ def test_each_stage_declares_itself_once_in_its_module() -> None:
         assert spec.run is getattr(module, spec.function.__name__)
         assert isinstance(cfg.stage_config(spec.name), spec.config_type)
         assert isinstance(getattr(cfg, spec.config_field), spec.config_type)
+        assert spec.outputs, f"{spec.name} declares no outputs"  # tests/test_demo.py checks they are what it writes
 
 
 def test_upstream_keys_follow_the_declaration(tmp_path) -> None:
