@@ -129,11 +129,6 @@ def run_adapt(config: AdaptConfig, layout: RunLayout, scene: str, *, lock: Scene
 
 
 SPEC = StageSpec(
-    "adapt",
-    "adapt",
-    run_adapt,
-    AdaptConfig,
-    ("ingest", "baseline", "filter", "select_views"),
-    long=True,
+    "adapt", "adapt", run_adapt, AdaptConfig, ("ingest", "baseline", "filter", "select_views"), long=True,
     outputs=("history.parquet", "lora", "result.json"),
-)
+)  # fmt: skip

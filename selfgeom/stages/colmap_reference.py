@@ -243,11 +243,6 @@ def run_colmap_reference(config: ColmapReferenceConfig, layout: RunLayout, scene
 
 
 SPEC = StageSpec(
-    "colmap_reference",
-    "colmap_reference",
-    run_colmap_reference,
-    ColmapReferenceConfig,
-    ("ingest",),
-    long=True,
+    "colmap_reference", "colmap_reference", run_colmap_reference, ColmapReferenceConfig, ("ingest",), long=True,
     outputs=("reference.json", "sparse"),
-)
+)  # fmt: skip

@@ -167,11 +167,6 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
 
 
 SPEC = StageSpec(
-    "export",
-    "export",
-    run_export,
-    ExportConfig,
-    ("ingest", "match", "filter"),
-    source_field="source",
+    "export", "export", run_export, ExportConfig, ("ingest", "match", "filter"), source_field="source",
     outputs=("colmap",),
-)
+)  # fmt: skip

@@ -236,10 +236,6 @@ def run_filter(config: FilterStageConfig, layout: RunLayout, scene: str) -> Stag
 
 
 SPEC = StageSpec(
-    "filter",
-    "filter",
-    run_filter,
-    FilterStageConfig,
-    ("match", "baseline"),
+    "filter", "filter", run_filter, FilterStageConfig, ("match", "baseline"),
     outputs=("filter.json", "matches.parquet", "pairs.parquet"),
-)
+)  # fmt: skip

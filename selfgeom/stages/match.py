@@ -95,13 +95,9 @@ def match(config: MatcherConfig, layout: RunLayout, scene: str) -> StageResult:
 
 
 SPEC = StageSpec(
-    "match",
-    "matcher",
-    match,
-    MatcherConfig,
-    ("ingest",),
+    "match", "matcher", match, MatcherConfig, ("ingest",),
     outputs=("keypoints.parquet", "match_status.json", "matches.parquet"),
-)
+)  # fmt: skip
 
 
 def _report_pairs(matcher: Any, scene: str, batch_size: int) -> None:
