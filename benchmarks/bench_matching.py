@@ -5,7 +5,8 @@ Two suites (``--suite``), each written to its own JSON:
 ``real`` (``benchmarks/results/bench_matching_real.json``): the scenes of ``../shared/data/real``
 (fountain-P11, 11 views 3072x2048; templeSparseRing, 16 views 640x480, a ring) with GT cameras
 only, all pairs, every matcher in one run on one torch thread (pycolmap on one thread too): SIFT
-(selfgeom), ALIKED + LightGlue (the default), ALIKED + LightGlue with the ``fast`` preset, DISK +
+(selfgeom), ALIKED + LightGlue (the default; again on two threads, both cores of the target
+machine, for the wall clock a user's run sees), ALIKED + LightGlue with the ``fast`` preset, DISK +
 LightGlue, and pycolmap's SIFT (``match_exhaustive`` without geometric verification). Budget
 ``--real-keypoints`` (2048) per view, the long side shrunk to ``--real-max-side`` (1024) px
 (templeSparseRing stays 640 px). Per matcher and scene: extraction time per image, matching time
@@ -337,21 +338,25 @@ def _cpu(c_ext: float, c_match: float, n_views: int, n_pairs: int) -> dict:
 
 
 def _real_matchers(budget: int, max_side: int) -> dict:
+    """name -> (config, torch threads): every matcher on one thread, the default also on both cores."""
     from selfgeom.matching import MatcherConfig
 
     base = {"max_keypoints": budget, "max_image_side_px": max_side, "device": "cpu", "min_pairs": 0}
+    default = MatcherConfig(backend="lightglue", features="aliked", **base)
     return {
-        "sift": MatcherConfig(backend="sift", **base),
-        "aliked_lightglue": MatcherConfig(backend="lightglue", features="aliked", **base),
-        "aliked_lightglue_fast": MatcherConfig.preset(
-            "fast", backend="lightglue", features="aliked", device="cpu", min_pairs=0
+        "sift": (MatcherConfig(backend="sift", **base), 1),
+        "aliked_lightglue": (default, 1),
+        "aliked_lightglue_2_threads": (default, 2),
+        "aliked_lightglue_fast": (
+            MatcherConfig.preset("fast", backend="lightglue", features="aliked", device="cpu", min_pairs=0),
+            1,
         ),
-        "disk_lightglue": MatcherConfig(backend="lightglue", features="disk", **base),
+        "disk_lightglue": (MatcherConfig(backend="lightglue", features="disk", **base), 1),
     }
 
 
-def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
-    """Every matcher of the real suite on the scene at ``root`` (see the module docstring)."""
+def run_real(root: Path, budget: int, max_side: int, thr: float, only: Sequence[str] = ()) -> dict:
+    """Every matcher of the real suite (``only``: those named) on the scene at ``root`` (module docstring)."""
     from selfgeom.matching import create_matcher
     from selfgeom.matching.base import load_image_rgb
     from selfgeom.matching.pairs import all_pairs
@@ -365,7 +370,10 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
     pairs = all_pairs(n)
     out: dict = {"scene": root.name, "n_views": n, "image_hw": list(hw[0]), "n_pairs": len(pairs), "ring": ring}
     matchers: dict = {}
-    for name, cfg in _real_matchers(budget, max_side).items():
+    for name, (cfg, threads) in _real_matchers(budget, max_side).items():
+        if only and name not in only:
+            continue
+        torch.set_num_threads(threads)
         matcher = create_matcher(cfg)
         images = [load_image_rgb(p) for p in paths]
         scale = [cfg.extraction_scale(h) for h in hw]
@@ -381,7 +389,12 @@ def run_real(root: Path, budget: int, max_side: int, thr: float) -> dict:
         config = {k: v for k, v in cfg.to_dict().items() if k not in ("pairs",)}
         timing = (t_ext, t_match, c_ext, c_match)
         matchers[name] = _matcher_record(config, round(max(hw[0]) * scale[0]), kps, rows, timing, n, len(pairs))
+        matchers[name]["torch_threads"] = threads
         del matcher, feats
+    torch.set_num_threads(1)
+    if only and "pycolmap_sift" not in only:
+        out["matchers"] = matchers
+        return out
     # pycolmap SIFT: extraction at the same long side and budget, exhaustive matching, no verification
     with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
         db = Path(tmp) / "db.db"
@@ -461,6 +474,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--real-keypoints", type=int, default=2048)
     parser.add_argument("--real-max-side", type=int, default=1024)
     parser.add_argument("--real-threshold", type=float, default=2.0)
+    parser.add_argument(
+        "--real-matchers", nargs="+", default=[], help="only these matchers of the real suite (default: all)"
+    )
     parser.add_argument("--real-out", type=Path, default=REPO / "benchmarks" / "results" / "bench_matching_real.json")
     args = parser.parse_args(argv)
     import pycolmap
@@ -473,7 +489,10 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.write(f"real suite skipped: none of {args.real_scenes} under {args.real}\n")
         else:
             machine_start = C.machine_record()
-            rows = [run_real(p, args.real_keypoints, args.real_max_side, args.real_threshold) for p in scenes]
+            rows = [
+                run_real(p, args.real_keypoints, args.real_max_side, args.real_threshold, args.real_matchers)
+                for p in scenes
+            ]
             result = {
                 "benchmark": "bench_matching_real",
                 "config": {
@@ -481,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
                     "max_side_px": args.real_max_side,
                     "threshold_px_at_extraction_resolution": args.real_threshold,
                     "wide_gap": WIDE_GAP,
-                    "torch_threads": 1,
+                    "torch_threads": "1, and 2 for aliked_lightglue_2_threads (each matcher's torch_threads)",
                     "scenes": [C.record_path(p) for p in scenes],
                     "goal_s_per_pair": 1.0,
                 },

@@ -98,10 +98,10 @@ def base_config(
     image_scale: float = 1.0,
     num_sample_points: int = 100_000,
     recon: bool = False,
-    matcher_backend: str | None = None,
+    matcher: Mapping[str, Any] | None = None,
 ) -> Any:
     """The ``demo`` RunConfig with the benchmark's changes (evaluation modes; pose only on real scenes;
-    ``matcher_backend``: another match backend than the default, e.g. ``sift``, for a comparison run)."""
+    ``matcher``: MatcherConfig fields to change, e.g. another backend, for a comparison run)."""
     from selfgeom.matching.base import MatcherConfig
     from selfgeom.pipeline.config import RunConfig
     from selfgeom.stages.colmap_reference import ColmapReferenceConfig
@@ -129,8 +129,8 @@ def base_config(
             "filter_threshold": default.filter_threshold,
         }
         changes["colmap_reference"] = ColmapReferenceConfig.preset("colmap", max_num_features=4096).to_dict()
-    if matcher_backend is not None:
-        changes.setdefault("matcher", {})["backend"] = matcher_backend
+    if matcher:
+        changes.setdefault("matcher", {}).update(matcher)
     return RunConfig.preset("demo").replace(**changes)
 
 
@@ -324,11 +324,24 @@ def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str,
 
 def with_reference_signal(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """``scenes`` with ``guard_signal_reference``: what ``predict.guard_signal="reference"`` decides, the
-    COLMAP-agreement verdict where the reference registered enough views, else the held-out one."""
+    COLMAP-agreement verdict where the reference registered enough views, else the held-out one
+    (the ``combined`` rule on the recorded medians), and ``guard_holdout``: the held-out verdict alone."""
     out = []
     for s in scenes:
         ref = s.get("guard_reference") or {}
-        out.append({**s, "guard_signal_reference": ref if ref.get("checked") else s.get("guard")})
+        holdout = other_rule_decision(s.get("guard"), "combined")
+        out.append({**s, "guard_signal_reference": ref if ref.get("checked") else holdout, "guard_holdout": holdout})
+    return out
+
+
+def with_bundle_signals(scenes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``scenes`` with ``guard_consensus`` and ``guard_support``: the bundle-adjustment verdicts
+    (:func:`selfgeom.tta.guard.consensus_decision`, :func:`~selfgeom.tta.guard.support_decision`) on
+    the scenes where they decided, else None (not scored)."""
+    out = []
+    for s in scenes:
+        g = s.get("guard") or {}
+        out.append({**s, **{f"guard_{k}": g if g.get("signal") == k else None for k in ("consensus", "support")}})
     return out
 
 
@@ -444,6 +457,10 @@ def suite_summary(scenes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out["guard_both_vs_gt"] = guard_vs_gt(scenes, guard_key="guard_both")
     out["guard_signal_reference_vs_gt"] = guard_vs_gt(with_reference_signal(scenes), guard_key="guard_signal_reference")
     out["guard_reference_any_vs_gt"] = guard_vs_gt(with_reference_any(scenes), guard_key="guard_reference_any")
+    bundle = with_bundle_signals(scenes)
+    out["guard_consensus_vs_gt"] = guard_vs_gt(bundle, guard_key="guard_consensus")
+    out["guard_support_vs_gt"] = guard_vs_gt(bundle, guard_key="guard_support")
+    out["guard_holdout_vs_gt"] = guard_vs_gt(with_reference_signal(scenes), guard_key="guard_holdout")
     out["bound_recovered"] = bound_recovered(out)
     return out
 
@@ -551,7 +568,7 @@ def run(
     num_sample_points: int,
     recon: bool = False,
     paper_hp: bool = True,
-    matcher_backend: str | None = None,
+    matcher: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run every suite; returns the JSON payload (without the machine record)."""
     from selfgeom.datasets.registry import load_from_config, scene_names
@@ -563,7 +580,7 @@ def run(
         iterations=iterations,
         num_sample_points=num_sample_points,
         recon=recon,
-        matcher_backend=matcher_backend,
+        matcher=matcher,
     )
     for spec in specs:
         manifest = C.synthetic_manifest(spec)
@@ -579,7 +596,7 @@ def run(
             real=is_real,
             image_scale=real_image_scale,
             num_sample_points=num_sample_points,
-            matcher_backend=matcher_backend,
+            matcher=matcher,
         )
         for name in scene_names(dcfg):
             manifest = load_from_config(dcfg, name)
@@ -598,6 +615,20 @@ def run(
         "suites": {name: {"scenes": scenes, "summary": suite_summary(scenes)} for name, scenes in suites.items()},
         "da3_small_timing": da3_row,
     }
+
+
+def matcher_changes(backend: str | None, options: Sequence[str]) -> dict[str, Any]:
+    """The MatcherConfig changes of ``--matcher-backend`` and ``--matcher-option FIELD=VALUE`` (JSON values)."""
+    changes: dict[str, Any] = {} if backend is None else {"backend": backend}
+    for option in options:
+        field, sep, value = option.partition("=")
+        if not sep or not field:
+            raise SystemExit(f"--matcher-option {option!r}: expected FIELD=VALUE, e.g. filter_threshold=0.7")
+        try:
+            changes[field] = json.loads(value)
+        except json.JSONDecodeError:
+            changes[field] = value
+    return changes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -626,9 +657,17 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="match backend instead of the default (a comparison run; write it with --out elsewhere)",
     )
+    parser.add_argument(
+        "--matcher-option",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a MatcherConfig field to change (JSON value), e.g. filter_threshold=0.7; repeatable (comparison runs)",
+    )
     parser.add_argument("--work", type=Path, default=C.CACHE / "quality")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
+    matcher = matcher_changes(args.matcher_backend, args.matcher_option)
     threads = C.pin_threads(1)
     n_scenes, iterations = args.scenes, args.iterations
     real = sorted(p for p in args.real.iterdir() if p.is_dir()) if args.real.is_dir() else []
@@ -650,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
         num_sample_points=args.num_sample_points,
         recon=args.recon,
         paper_hp=not args.no_paper_hp,
-        matcher_backend=args.matcher_backend,
+        matcher=matcher,
     )
     wall = time.perf_counter() - t0
     for name, suite in payload["suites"].items():
@@ -665,6 +704,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  COLMAP-agreement signal: {guard_vs_gt_line(s['guard_reference_vs_gt'])}")
         print(f"  COLMAP agreement, any >= 3 registered: {guard_vs_gt_line(s['guard_reference_any_vs_gt'])}")
         print(f"  guard_signal=reference: {guard_vs_gt_line(s['guard_signal_reference_vs_gt'])}")
+        print(f"  consensus signal where it decided: {guard_vs_gt_line(s['guard_consensus_vs_gt'])}")
+        print(f"  support signal where it decided: {guard_vs_gt_line(s['guard_support_vs_gt'])}")
+        print(f"  held-out residuals alone: {guard_vs_gt_line(s['guard_holdout_vs_gt'])}")
         print(f"  share of the free-parameter bound's AUC@30 gain reached: {s['bound_recovered']}")
     head = {
         **C.suite_head(
@@ -680,7 +722,8 @@ def main(argv: list[str] | None = None) -> int:
             num_sample_points=args.num_sample_points,
             eval_modes=list(C.RECON_MODES if args.recon else C.FAST_MODES),
             real_image_scale=args.real_image_scale,
-            matcher_backend=base_config(args.work, matcher_backend=args.matcher_backend).matcher.backend,
+            matcher_backend=base_config(args.work, matcher=matcher).matcher.backend,
+            matcher_changes=matcher,
             torch_threads=threads,
             da3={"long_side": args.da3_long_side, "iterations": args.da3_iterations, "tta_preset": "paper"},
             free_parameter_bound=FreeParameterConfig().to_dict(),

@@ -119,6 +119,11 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
             f"evaluation modes {cfg.get('eval_modes')}, {cfg['num_sample_points']:,} sampled points; real scenes "
             f"with the default matcher at image scale {cfg['real_image_scale']}. Change vs the baseline in "
             f"parentheses; {_bound_sentence(d)}"
+            + "".join(
+                f" The {', '.join(m['suites'])} suite(s) come from the run `{m['command']}` (wall {m['wall_s'] / 60:.1f} "
+                "min, same commit and machine)."
+                for m in d.get("merged_from", ())
+            )
         ),
         "",
     ]
@@ -262,7 +267,9 @@ def _matcher_label(d: Mapping[str, Any]) -> str:
     """The synthetic suite's match backend of a bench_quality record (records before the field: the
     demo preset's ALIKED + LightGlue of that time)."""
     names = {"sift": "SIFT", "lightglue": "ALIKED + LightGlue"}
-    return names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
+    label = names.get(d["config"].get("matcher_backend"), "ALIKED + LightGlue (demo preset of the time)")
+    changes = {k: v for k, v in (d["config"].get("matcher_changes") or {}).items() if k != "backend"}
+    return label + (f" ({', '.join(f'{k} {v}' for k, v in changes.items())})" if changes else "")
 
 
 def _bound_sentence(d: Mapping[str, Any]) -> str:
@@ -289,11 +296,19 @@ def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
     share = f">= {bench_quality.REFERENCE_MIN_REGISTERED:.0%} of the views"
     scored = [
         {**sc, "guard_both": sc.get("guard_both") or bench_quality.other_rule_decision(sc.get("guard"), "both")}
-        for sc in bench_quality.with_reference_any(bench_quality.with_reference_signal(scenes))
+        for sc in bench_quality.with_bundle_signals(
+            bench_quality.with_reference_any(bench_quality.with_reference_signal(scenes))
+        )
     ]
     signals = (
+        ("guard_consensus", "Bundle-adjustment consensus signal (scored only where the adjustments from both "
+         "models' cameras agreed and it decided)"),
+        ("guard_support", "Bundle-adjustment support signal (which start's adjustment kept more observations; scored "
+         "only where it decided: the adjustments disagreed and no COLMAP reference decided)"),
         ("guard_signal_reference", f"`predict.guard_signal = reference` (the COLMAP-agreement verdict where the "
          f"reference registered {share}, the held-out one elsewhere)"),
+        ("guard_holdout", "Held-out residuals alone (`predict.guard_signal = holdout`, rule `combined`, on the "
+         "recorded medians)"),
         ("guard_both", "The `both` rule (neither held-out median may rise; the default before `combined`) on the "
          "same medians"),
         ("guard_reference", f"COLMAP-agreement signal (scored only where the reference registered {share})"),
@@ -551,6 +566,7 @@ def gpu_section(d: Mapping[str, Any] | None) -> list[str]:
 MATCHER_LABELS = {
     "sift": "SIFT (selfgeom)",
     "aliked_lightglue": "ALIKED + LightGlue (default)",
+    "aliked_lightglue_2_threads": "ALIKED + LightGlue (default), 2 threads",
     "aliked_lightglue_fast": "ALIKED + LightGlue, fast preset",
     "disk_lightglue": "DISK + LightGlue",
     "pycolmap_sift": "pycolmap SIFT",
@@ -658,6 +674,14 @@ def matching_real_section(d: Mapping[str, Any]) -> list[str]:
                 f"{cpu.get('match_s_per_pair', m['match_s_per_pair']):.2f} s per pair, extraction "
                 f"{cpu.get('extract_s_per_image', m['extract_s_per_image']):.2f} s per image), {m['s_per_pair']:.2f} s "
                 f"wall clock: the {goal:g} s goal is {verdict}."
+            )
+        m2 = r["matchers"].get("aliked_lightglue_2_threads")
+        if m2:
+            verdict = "met" if m2["s_per_pair"] <= goal else "not met"
+            out.append(
+                f"  On both cores (2 torch threads): {m2['s_per_pair']:.2f} s wall clock per pair (LightGlue "
+                f"{m2['match_s_per_pair']:.2f} s per pair, extraction {m2['extract_s_per_image']:.2f} s per image): "
+                f"the {goal:g} s goal is {verdict} on this 2-core machine."
             )
     start = (d.get("machine_start") or {}).get("load_average_1_5_15")
     if start:

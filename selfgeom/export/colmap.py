@@ -212,6 +212,21 @@ class ExportedModel:
             "warnings": list(self.warnings),
         }
 
+    def adjusted_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(cam_from_world (N, 4, 4), adjusted (N,) bool)`` of the model's images in order:
+        ``adjusted`` marks the views with at least :data:`MIN_BA_OBSERVATIONS` observations in a kept
+        refinement (none without one): the others kept their output pose, or nearly (the last
+        round's observation counts)."""
+        rec = self.reconstruction
+        n = rec.num_images()
+        _, T = _poses(rec, n)
+        observations = np.zeros(n + 1, np.int64)
+        for point in rec.points3D.values():
+            for el in point.track.elements:
+                observations[el.image_id] += 1
+        adjusted = (observations[1:] >= MIN_BA_OBSERVATIONS) & self.refined
+        return T, adjusted
+
 
 @contextlib.contextmanager
 def quiet_colmap() -> Iterator[None]:

@@ -5,12 +5,24 @@ The model, weights and adapter options are the adapt stage's (its ``result.json`
 ``chunk_size`` that each contain view 0). The no-regression guard (:mod:`selfgeom.tta.guard`)
 compares baseline and adapted predictions on the adapt stage's held-out pairs (all their verified
 matches in model px) by ``guard_rule``; when it rejects, the baseline predictions are written instead.
-With ``guard_signal="reference"`` (default) the colmap_reference stage's poses decide instead where
-COLMAP registered at least ``guard_min_registered`` of the views (pose agreement, AUC@30, of
-baseline vs adapted; :func:`~selfgeom.tta.guard.reference_decision`), the held-out residuals
-elsewhere. colmap_reference is an optional upstream: without its output (failed, not run, or the
-stage called on its own) the held-out signal decides, and the stage key says which was read.
-On the held-out synthetic suite the reference signal was right more often than the held-out one
+Pose-agreement signals decide before the held-out residuals, in this order:
+
+- ``guard_signal="consensus"`` (default): the filter stage's kept matches are triangulated and
+  bundle-adjusted twice, as the export does (:func:`~selfgeom.export.colmap.build_model`, default
+  options), once from the baseline's and once from the adapted model's cameras. Where both reach
+  the same cameras (mutual pose AUC@30 at least ``guard_consensus_min_auc`` on the views both
+  adjusted, at least ``guard_min_registered`` of them) the matches determine the cameras and the
+  model that agrees better with them is kept (:func:`~selfgeom.tta.guard.consensus_decision`).
+- ``"reference"`` (and ``consensus`` where the adjustments disagree): the colmap_reference stage's
+  poses where COLMAP registered at least ``guard_min_registered`` of the views (pose agreement,
+  AUC@30, of baseline vs adapted; :func:`~selfgeom.tta.guard.reference_decision`).
+- ``consensus`` where neither decided but both adjustments ran: the start whose adjustment kept more
+  observations of the matches (:func:`~selfgeom.tta.guard.support_decision`).
+- ``"holdout"`` (and the others where they do not decide): the held-out residuals.
+
+colmap_reference is an optional upstream: without its output (failed, not run, or the
+stage called on its own) it does not decide, and the stage key says which was read.
+On the held-out synthetic suite the pose signals were right more often than the held-out one
 alone (benchmarks/RESULTS.md, "guard vs GT"). With the guard off in
 this config, or no held-out pairs (a scene with too few usable pairs), the adapted predictions are
 written and ``guard.json`` says why nothing was checked.
@@ -31,6 +43,8 @@ from typing import Any, Literal
 
 from selfgeom.artifacts.adapt import read_adapt_result
 from selfgeom.artifacts.filter import read_filtered
+from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.match import read_matches
 from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
@@ -41,14 +55,21 @@ from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage
 from selfgeom.schemas.artifacts import atomic_write_bytes
 from selfgeom.schemas.config import canonical_json
 from selfgeom.stages.model_inputs import load_scene_inputs, match_pairs
-from selfgeom.tta.guard import GuardDecision, GuardRule, guard_decision, reference_decision
+from selfgeom.tta.guard import (
+    GuardDecision,
+    GuardRule,
+    consensus_decision,
+    guard_decision,
+    reference_decision,
+    support_decision,
+)
 from selfgeom.tta.loop import predict_all_views
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["CODE_VERSION", "SPEC", "PredictConfig", "run_predict"]
 
-CODE_VERSION = "predict-1"
+CODE_VERSION = "predict-2"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -62,17 +83,28 @@ class PredictConfig(AllViewsConfig):
         default="combined",
         metadata={"help": "combined: sqrt(MVC * EC) of the held-out medians must drop; both: neither may rise"},
     )
-    guard_signal: Literal["holdout", "reference"] = dataclasses.field(
-        default="reference",
-        metadata={"help": "reference: agreement with the COLMAP reference decides where it registered enough views"},
+    guard_signal: Literal["holdout", "reference", "consensus"] = dataclasses.field(
+        default="consensus",
+        metadata={
+            "help": "consensus: agreement with the matches' bundle adjustments from both models' cameras where they "
+            "agree, then reference: with the COLMAP reference where it registered enough views, then the held-out "
+            "residuals"
+        },
     )
     guard_min_registered: float = dataclasses.field(
-        default=0.8, metadata={"help": "reference signal: the share of views COLMAP must register"}
+        default=0.8, metadata={"help": "pose signals: the share of views COLMAP must register / BA must adjust"}
+    )
+    guard_consensus_min_auc: float = dataclasses.field(
+        default=0.9, metadata={"help": "consensus signal: the two bundle adjustments' mutual pose AUC@30"}
     )
 
     def validate(self) -> None:
         if not 0.0 < self.guard_min_registered <= 1.0:
             raise ConfigError(f"PredictConfig.guard_min_registered must be in (0, 1], got {self.guard_min_registered}")
+        if not 0.0 < self.guard_consensus_min_auc <= 1.0:
+            raise ConfigError(
+                f"PredictConfig.guard_consensus_min_auc must be in (0, 1], got {self.guard_consensus_min_auc}"
+            )
         super().validate()
 
 
@@ -82,7 +114,9 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
     from selfgeom.models.registry import get_adapter
 
     use_reference = (
-        config.guard and config.guard_signal == "reference" and layout.marker(scene, "colmap_reference").is_file()
+        config.guard
+        and config.guard_signal in ("reference", "consensus")
+        and layout.marker(scene, "colmap_reference").is_file()
     )
     stages = (*SPEC.upstream, "colmap_reference") if use_reference else SPEC.upstream
     upstream = SPEC.upstream_keys(layout, scene, stages=stages)
@@ -107,8 +141,20 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             use, info = adapted, {"checked": False, "accepted": True, "reason": "guard disabled by config"}
         else:
             decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule) if holdout else None
-            if use_reference:
-                decision = _reference_decision(config, layout, scene, names, baseline, adapted, decision)
+            consensus, support, note = (
+                _bundle_decisions(config, layout, scene, baseline, adapted, decision)
+                if config.guard_signal == "consensus"
+                else (None, None, "")
+            )
+            if consensus is not None:
+                decision = consensus
+            else:
+                if use_reference:
+                    decision = _reference_decision(config, layout, scene, names, baseline, adapted, decision)
+                if support is not None and (decision is None or decision.signal == "holdout"):
+                    decision = support
+                if note and decision is not None:  # why the consensus did not decide
+                    decision = dataclasses.replace(decision, reason=f"{decision.reason}; {note}")
             if decision is None:
                 use, info = (
                     adapted,
@@ -128,6 +174,61 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         return {}
 
     return run_stage(layout, scene, "predict", key, write)
+
+
+def _bundle_decisions(
+    config: PredictConfig,
+    layout: RunLayout,
+    scene: str,
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    holdout: GuardDecision | None,
+) -> tuple[GuardDecision | None, GuardDecision | None, str]:
+    """The consensus verdict and the support verdict of the two bundle adjustments (module docstring;
+    each None where it cannot decide), and why the consensus did not decide (empty when it did)."""
+    import numpy as np
+    import torch
+
+    from selfgeom.export.colmap import ExportDegenerateError, build_model, intrinsics_at_original_size
+    from selfgeom.export.tracks import PairKeypointMatches
+
+    manifest = read_manifest(layout, scene)
+    keypoints = read_matches(layout, scene).keypoints_px
+    filtered = read_filtered(layout, scene)
+    kept = [PairKeypointMatches(p.i, p.j, p.idx_i[p.keep], p.idx_j[p.keep]) for p in filtered.usable_pairs()]
+    names = manifest.view_names
+    image_hw = [(v.height, v.width) for v in manifest.views]
+    input_hw = (int(baseline.depth.shape[-2]), int(baseline.depth.shape[-1]))
+    adjusted: list[tuple[np.ndarray, np.ndarray]] = []
+    observations: list[int] = []
+    for model, out in (("baseline", baseline), ("adapted", adapted)):
+        K = intrinsics_at_original_size(out.K.detach().double().cpu().numpy(), input_hw, image_hw)
+        try:
+            built = build_model(
+                names, image_hw, K, out.cam_from_world.detach().double().cpu().numpy(), keypoints, kept, scene=scene
+            )
+        except ExportDegenerateError as exc:
+            logger.info("scene %s: no bundle adjustment from the %s cameras (%s)", scene, model, exc)
+            return None, None, f"no bundle adjustment from the {model} cameras ({type(exc).__name__})"
+        if not built.refined:
+            return None, None, f"the bundle adjustment from the {model} cameras was rejected ({built.rejected})"
+        adjusted.append(built.adjusted_poses())
+        observations.append(int(built.reconstruction.compute_num_observations()))
+    support = support_decision(*observations, holdout=holdout)
+    (T_b, ok_b), (T_a, ok_a) = adjusted
+    both = np.flatnonzero(ok_b & ok_a)
+    if len(both) < max(2, math.ceil(config.guard_min_registered * len(names))):
+        return None, support, f"the bundle adjustments refined {len(both)} of {len(names)} views in common"
+    with torch.no_grad():
+        verdict = consensus_decision(
+            T_b[both], T_a[both], both, baseline, adapted, min_consensus=config.guard_consensus_min_auc,
+            holdout=holdout,
+        )  # fmt: skip
+    if verdict is None:
+        note = f"the bundle adjustments from the two models' cameras disagree (AUC@30 < {config.guard_consensus_min_auc:g})"
+        return None, support, note
+    counts = {"ba_observations_base": observations[0], "ba_observations_adapted": observations[1]}
+    return dataclasses.replace(verdict, **counts), support, ""
 
 
 def _reference_decision(
@@ -170,7 +271,7 @@ SPEC = StageSpec(
     "predict",
     run_predict,
     PredictConfig,
-    ("adapt", "baseline", "filter"),
+    ("adapt", "baseline", "filter", "match", "ingest"),
     optional_upstream=("colmap_reference",),
     narrow=_narrow,
     outputs=("guard.json", "predictions.zarr"),

@@ -17,6 +17,11 @@ Rules (:data:`GuardRule`): ``combined`` (default) accepts the adapted model iff 
 already uses to pick its kept state (:mod:`selfgeom.tta.loop`), so a large gain on one residual
 can outweigh a smaller loss on the other; ``both`` accepts iff neither median gets worse and at
 least one gets strictly better.
+
+Two pose-agreement signals can decide before the held-out residuals (the predict stage chooses):
+:func:`consensus_decision` (the bundle adjustments of the scene's matches from either model's
+cameras, where both reach the same cameras) and :func:`reference_decision` (an independent COLMAP
+reconstruction).
 """
 
 from __future__ import annotations
@@ -42,12 +47,14 @@ __all__ = [
     "GuardDecision",
     "GuardRule",
     "combined_px",
+    "consensus_decision",
     "guard_decision",
     "holdout_residuals",
     "reference_agreement",
     "reference_decision",
     "rule_accepts",
     "split_holdout_pairs",
+    "support_decision",
 ]
 
 
@@ -107,8 +114,11 @@ def holdout_residuals(pairs: Sequence[MatchPair], pred: VFMOutput) -> tuple[torc
 class GuardDecision:
     """The guard's verdict, the signal it used and the numbers it was based on.
 
-    ``signal``: ``holdout`` (held-out medians, px; ``nan`` without matches) or ``reference``
-    (pose AUC@``ref_threshold_deg`` against the COLMAP reference on its registered views)."""
+    ``signal``: ``holdout`` (held-out medians, px; ``nan`` without matches), ``reference`` (pose
+    AUC@``ref_threshold_deg`` against the COLMAP reference on its registered views) or ``consensus``
+    (the same against the two bundle adjustments, :func:`consensus_decision`; ``ref_registered``: the
+    views both adjusted, ``consensus_auc``: their agreement with each other) or ``support`` (which
+    start's adjustment kept more observations, :func:`support_decision`)."""
 
     accepted: bool
     mvc_base: float
@@ -125,6 +135,11 @@ class GuardDecision:
     ref_auc_adapted: float = float("nan")
     ref_registered: int = 0
     ref_threshold_deg: int = 0
+    consensus_auc: float = float("nan")
+    ba_observations_base: int = 0
+    ba_observations_adapted: int = 0
+    """``consensus`` / ``support``: observations each bundle adjustment kept (from the baseline's and the
+    adapted model's cameras)."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -214,11 +229,35 @@ def reference_decision(
     medians of ``holdout`` (if given) are recorded beside the verdict."""
     a_b = reference_agreement(baseline.cam_from_world, reference_cam_from_world, indices, threshold_deg)
     a_a = reference_agreement(adapted.cam_from_world, reference_cam_from_world, indices, threshold_deg)
-    accepted = a_a > a_b
     reason = (
         f"agreement with the COLMAP reference ({len(indices)} registered views, AUC@{threshold_deg}) "
         f"{a_b:.3f} -> {a_a:.3f}"
     )
+    return _pose_verdict("reference", a_b, a_a, reason, len(indices), threshold_deg, holdout)
+
+
+def _pose_verdict(
+    signal: str,
+    a_b: float,
+    a_a: float,
+    reason: str,
+    n_views: int,
+    threshold_deg: int,
+    holdout: GuardDecision | None,
+    **extra: float,
+) -> GuardDecision:
+    """A pose-agreement verdict (accept iff ``a_a > a_b``) with the held-out medians of ``holdout`` beside it."""
+    fields = {
+        "ref_auc_base": a_b,
+        "ref_auc_adapted": a_a,
+        "ref_registered": n_views,
+        "ref_threshold_deg": threshold_deg,
+    }
+    return _verdict(signal, a_a > a_b, reason, holdout, **fields, **extra)
+
+
+def _verdict(signal: str, accepted: bool, reason: str, holdout: GuardDecision | None, **fields: Any) -> GuardDecision:
+    """A verdict of ``signal`` with the held-out medians of ``holdout`` (if any) recorded beside it."""
     logger.info("guard: %s (%s)", "accept" if accepted else "reject", reason)
     nan = float("nan")
     h = holdout
@@ -231,9 +270,65 @@ def reference_decision(
         reason=reason,
         n_pairs=0 if h is None else h.n_pairs,
         n_matches=0 if h is None else h.n_matches,
-        signal="reference",
-        ref_auc_base=a_b,
-        ref_auc_adapted=a_a,
-        ref_registered=len(indices),
-        ref_threshold_deg=threshold_deg,
+        signal=signal,
+        **fields,
     )
+
+
+def consensus_decision(
+    refined_base: np.ndarray,
+    refined_adapted: np.ndarray,
+    indices: np.ndarray,
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    *,
+    min_consensus: float,
+    threshold_deg: int = 30,
+    holdout: GuardDecision | None = None,
+) -> GuardDecision | None:
+    """The bundle-adjustment consensus verdict, or None where the two adjustments disagree.
+
+    ``refined_base`` / ``refined_adapted``: ``(R, 4, 4)`` poses of the views ``indices`` after
+    triangulating and bundle-adjusting the scene's kept matches from the baseline's and from the
+    adapted model's cameras (the export's refinement). Where both starts reach the same cameras (their
+    mutual pose AUC@``threshold_deg`` at least ``min_consensus``) the matches alone determine them, so
+    they serve as a reference that depends on neither model; the adapted model is accepted iff its
+    poses agree with both adjustments better, on average, than the baseline's do (ties rejected).
+    Where they disagree the matches do not pin the cameras down (a weak, sparse scene), and the
+    caller's next signal decides. The medians of ``holdout`` (if given) are recorded beside the verdict.
+    """
+    mutual = reference_agreement(torch.as_tensor(refined_base), refined_adapted, np.arange(len(indices)), threshold_deg)
+    if not mutual >= min_consensus:
+        logger.info(
+            "guard: the bundle adjustments from the two models' cameras disagree (AUC@%d %.3f < %.3f)",
+            threshold_deg, mutual, min_consensus,
+        )  # fmt: skip
+        return None
+
+    def agreement(out: VFMOutput) -> float:
+        return 0.5 * sum(
+            reference_agreement(out.cam_from_world, ref, indices, threshold_deg)
+            for ref in (refined_base, refined_adapted)
+        )
+
+    a_b, a_a = agreement(baseline), agreement(adapted)
+    reason = (
+        f"agreement with the bundle adjustments of the matches ({len(indices)} views; the adjustments from either "
+        f"model's cameras agree at AUC@{threshold_deg} {mutual:.3f}) {a_b:.3f} -> {a_a:.3f}"
+    )
+    return _pose_verdict("consensus", a_b, a_a, reason, len(indices), threshold_deg, holdout, consensus_auc=mutual)
+
+
+def support_decision(
+    observations_base: int, observations_adapted: int, *, holdout: GuardDecision | None = None
+) -> GuardDecision:
+    """Accept ``adapted`` iff the bundle adjustment started from its cameras keeps more observations
+    of the scene's matches within the final limits than the one started from the baseline's (ties
+    rejected): where the two adjustments end in different cameras, the start whose adjustment
+    explains more of the matches lies in the better basin (COLMAP, too, keeps its largest model)."""
+    reason = (
+        "observations kept by the bundle adjustment of the matches from the baseline's vs the adapted model's cameras "
+        f"{observations_base} -> {observations_adapted}"
+    )
+    counts = {"ba_observations_base": observations_base, "ba_observations_adapted": observations_adapted}
+    return _verdict("support", observations_adapted > observations_base, reason, holdout, **counts)

@@ -89,11 +89,20 @@ def test_other_guard_rules_and_signals_are_scored_on_the_recorded_medians():
     assert bench_quality.other_rule_decision(a["guard"], "combined")["accepted"] is True
     assert bench_quality.other_rule_decision({"checked": False}, "both") is None
     lines = [x for x in make_results.other_guard_lines([a, b]) if x]
-    assert lines[0].startswith("`predict.guard_signal = reference`")
+    assert lines[0].startswith("`predict.guard_signal = reference`")  # no consensus verdict: no line of it
     assert "right on 2 (kept 1 gains, dropped 1 losses)" in lines[0]
-    assert "right on 0 (kept 0 gains, dropped 0 losses)" in lines[1]  # both: drops a's gain, keeps b's loss
-    assert "on 1 checked scenes: right on 1" in lines[2]
+    assert lines[1].startswith("Held-out residuals alone")
+    assert "right on 1 (kept 1 gains, dropped 0 losses)" in lines[1]  # combined keeps a's gain and b's loss
+    assert "right on 0 (kept 0 gains, dropped 0 losses)" in lines[2]  # both: drops a's gain, keeps b's loss
+    assert "on 1 checked scenes: right on 1" in lines[3]
     assert make_results._guard_rule([a, b]) == "`combined`"
+    # a consensus verdict is scored on the scenes it decided
+    c = _scene("c", 0.3, 0.5, True, 0.4)
+    c["guard"].update(signal="consensus", mvc_base=1.0, mvc_adapted=2.0, ec_base=1.0, ec_adapted=1.0)
+    lines = [x for x in make_results.other_guard_lines([a, b, c]) if x]
+    assert lines[0].startswith("Bundle-adjustment consensus signal") and "on 1 checked scenes: right on 1" in lines[0]
+    v = bench_quality.suite_summary([a, b, c])["guard_holdout_vs_gt"]
+    assert (v["n_scenes"], v["right"], v["rejected_gain"]) == (3, 1, 1)  # the held-out verdict drops c's gain
 
 
 def test_reference_agreement_below_the_registration_threshold_is_scored_apart():
@@ -103,6 +112,8 @@ def test_reference_agreement_below_the_registration_threshold_is_scored_apart():
     b["guard_reference"] = {"checked": True, "accepted": False, "registered": 12, "views": 12}
     c = _scene("c", 0.3, 0.5, True, 0.4)
     c["guard_reference"] = {"checked": False, "registered": 2, "views": 12}  # too few: no verdict at all
+    for sc in (a, c):  # held-out medians that the combined rule accepts
+        sc["guard"].update(mvc_base=2.0, mvc_adapted=1.0, ec_base=1.0, ec_adapted=1.0)
     signal = bench_quality.with_reference_signal([a, b, c])
     assert [s["guard_signal_reference"]["accepted"] for s in signal] == [True, False, True]  # a, c: held-out
     v = bench_quality.guard_vs_gt(bench_quality.with_reference_any([a, b, c]), guard_key="guard_reference_any")

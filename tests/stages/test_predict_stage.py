@@ -87,7 +87,7 @@ def test_guard_decides_between_adapted_and_baseline(adapted, tmp_path, monkeypat
     layout, scene = _copy(adapted, tmp_path / "run")
     assert read_adapt_result(layout, scene).holdout_pairs, "the fixture scene must have held-out pairs"
     monkeypatch.setattr(predict_module, "guard_decision", _fixed_decision(accepted))
-    run_predict(PredictConfig(), layout, scene)
+    run_predict(PredictConfig(guard_signal="holdout"), layout, scene)
     pred, base = read_predictions(layout, scene, "predict"), read_predictions(layout, scene, "baseline")
     info = _guard(layout, scene)
     assert info["checked"] is True and info["accepted"] is accepted and info["mvc_base"] == 2.0
@@ -105,7 +105,7 @@ def test_guard_decides_between_adapted_and_baseline(adapted, tmp_path, monkeypat
 @pytest.mark.parametrize("rule", ["combined", "both"])
 def test_real_guard_records_its_medians(adapted, tmp_path, rule) -> None:
     layout, scene = _copy(adapted, tmp_path / "run")
-    run_predict(PredictConfig(guard_rule=rule), layout, scene)
+    run_predict(PredictConfig(guard_rule=rule, guard_signal="holdout"), layout, scene)
     info = _guard(layout, scene)
     assert info["checked"] and info["n_pairs"] == len(read_adapt_result(layout, scene).holdout_pairs)
     assert info["n_matches"] > 0 and all(
@@ -130,17 +130,17 @@ def test_guard_file_values_that_are_not_finite_become_null() -> None:
 
 
 def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwise(adapted, tmp_path) -> None:
-    """``guard_signal="reference"`` (default): the COLMAP reference's poses decide where it registered
+    """``guard_signal="reference"``: the COLMAP reference's poses decide where it registered
     enough views, the held-out residuals where it did not or where there is no reference; the
     reference's key enters the stage key; the runner narrows the config when the reference failed."""
     from selfgeom.pipeline.stages import get_spec, narrow_config
     from selfgeom.stages.colmap_reference import ColmapReferenceConfig, run_colmap_reference
 
     layout, scene = _copy(adapted, tmp_path / "run")
-    alone = run_predict(PredictConfig(), layout, scene)  # the default signal, no reference on disk yet
+    alone = run_predict(PredictConfig(guard_signal="reference"), layout, scene)  # no reference on disk yet
     assert _guard(layout, scene)["signal"] == "holdout"
     run_colmap_reference(ColmapReferenceConfig.preset("small-images"), layout, scene)
-    low = run_predict(PredictConfig(guard_min_registered=0.01), layout, scene)
+    low = run_predict(PredictConfig(guard_signal="reference", guard_min_registered=0.01), layout, scene)
     assert low.key != alone.key
     info = _guard(layout, scene)
     assert info["checked"] and info["signal"] == "reference" and info["ref_registered"] >= 1
@@ -160,3 +160,44 @@ def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwis
     assert narrow_config(spec, strict, {"adapt", "colmap_reference"}) is strict
     with pytest.raises(ConfigError, match="guard_min_registered"):
         PredictConfig(guard_min_registered=0.0)
+
+
+def test_consensus_signal_adjusts_from_both_models_and_falls_back(adapted, tmp_path, monkeypatch) -> None:
+    """``guard_signal="consensus"`` (default): the kept matches are bundle-adjusted from the baseline's
+    and from the adapted cameras; the agreement with those adjustments decides, and where they
+    disagree (and no COLMAP reference decides) the observations each adjustment kept do."""
+    from selfgeom.tta import guard as guard_module
+
+    layout, scene = _copy(adapted, tmp_path / "run")
+    n_views = len(read_predictions(layout, scene, "baseline").image_names)
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def spy(refined_base, refined_adapted, indices, baseline, adapted, **kwargs):
+        seen.append((refined_base, refined_adapted, indices))
+        return guard_module.consensus_decision(refined_base, refined_adapted, indices, baseline, adapted, **kwargs)
+
+    monkeypatch.setattr(predict_module, "consensus_decision", spy)
+    run_predict(PredictConfig(), layout, scene)
+    info = _guard(layout, scene)
+    ((T_b, T_a, idx),) = seen
+    assert T_b.shape == T_a.shape == (len(idx), 4, 4) and len(idx) >= 0.8 * n_views
+    assert not np.allclose(T_b, read_predictions(layout, scene, "baseline").cam_from_world[idx])  # adjusted
+    if info["signal"] == "consensus":
+        assert info["consensus_auc"] >= PredictConfig().guard_consensus_min_auc and info["ba_observations_base"] > 0
+        assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
+        assert "bundle adjustments" in info["reason"] and info["ref_registered"] == len(idx)
+    else:
+        assert info["signal"] == "holdout"
+    # adjustments that never agree: the held-out residuals decide
+    # adjustments that disagree: the support verdict (no COLMAP reference here), its counts recorded
+    monkeypatch.setattr(predict_module, "consensus_decision", lambda *a, **k: None)
+    run_predict(PredictConfig(guard_consensus_min_auc=0.5), layout, scene)
+    info = _guard(layout, scene)
+    assert (
+        info["signal"] == "support" and "the bundle adjustments from the two models' cameras disagree" in info["reason"]
+    )
+    assert info["ba_observations_base"] > 0 and info["ba_observations_adapted"] > 0
+    assert info["accepted"] == (info["ba_observations_adapted"] > info["ba_observations_base"])
+    assert info["source"] == ("adapted" if info["accepted"] else "baseline")
+    with pytest.raises(ConfigError, match="guard_consensus_min_auc"):
+        PredictConfig(guard_consensus_min_auc=0.0)

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from selfgeom.geometry.camera import invert_pose, pixel_grid, project_points, transform_points, unproject_pixels
 from selfgeom.geometry.so3 import axis_angle_to_rotmat
 from selfgeom.models.base import VFMOutput
-from selfgeom.tta.guard import guard_decision, holdout_residuals, split_holdout_pairs
+from selfgeom.tta.guard import (
+    GuardDecision,
+    consensus_decision,
+    guard_decision,
+    holdout_residuals,
+    split_holdout_pairs,
+    support_decision,
+)
 from selfgeom.tta.objectives import MatchPair
 
 
@@ -127,3 +135,49 @@ def test_guard_without_matches_rejects() -> None:
     exact, _ = _scene()
     d = guard_decision([], baseline=exact, adapted=exact)
     assert not d.accepted and d.n_matches == 0
+
+
+def _rotated(cam: torch.Tensor, angles_rad: torch.Tensor) -> torch.Tensor:
+    """``cam`` with view ``v`` rotated by ``angles_rad[v]`` about its y axis (view 0 unchanged)."""
+    out = cam.clone()
+    for v, a in enumerate(angles_rad.tolist()):
+        out[v, :3, :3] = axis_angle_to_rotmat(torch.tensor([0.0, a, 0.0], dtype=torch.float64)) @ out[v, :3, :3]
+    return out
+
+
+def test_consensus_keeps_the_model_closer_to_agreeing_adjustments_and_abstains_otherwise() -> None:
+    """Both adjustments at the exact cameras: the model nearer to them is kept, in either order, and
+    an equal one is rejected; adjustments that disagree (one wrong by tens of degrees) decide nothing."""
+    exact, _ = _scene()
+    n = exact.cam_from_world.shape[0]
+    g = torch.Generator().manual_seed(0)
+    far = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.5)
+    near = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.05)
+
+    def out(cam: torch.Tensor) -> VFMOutput:
+        return VFMOutput(cam_from_world=cam, K=exact.K, depth=exact.depth, depth_conf=exact.depth_conf)
+
+    ref = exact.cam_from_world.numpy()
+    idx = np.arange(n)
+    better = consensus_decision(ref, ref, idx, out(far), out(near), min_consensus=0.9)
+    assert better is not None and better.accepted and better.signal == "consensus"
+    assert better.consensus_auc == pytest.approx(1.0) and better.ref_auc_adapted > better.ref_auc_base
+    assert better.ref_registered == n and "bundle adjustments" in better.reason
+    worse = consensus_decision(ref, ref, idx, out(near), out(far), min_consensus=0.9)
+    assert worse is not None and not worse.accepted
+    assert not consensus_decision(ref, ref, idx, out(near), out(near), min_consensus=0.9).accepted  # tie
+    disagree = _rotated(exact.cam_from_world, torch.linspace(0.0, 1.2, n, dtype=torch.float64)).numpy()
+    assert consensus_decision(ref, disagree, idx, out(far), out(near), min_consensus=0.9) is None
+    # a subset of the views: the models are compared on those views only
+    sub = np.array([0, 2])
+    part = consensus_decision(ref[sub], ref[sub], sub, out(far), out(near), min_consensus=0.9)
+    assert part is not None and part.ref_registered == 2
+
+
+def test_support_keeps_the_start_whose_adjustment_kept_more_observations() -> None:
+    held = GuardDecision(False, 2.0, 3.0, 1.0, 1.5, "held-out", 2, 40)
+    more = support_decision(310, 346, holdout=held)
+    assert more.accepted and more.signal == "support" and "310 -> 346" in more.reason
+    assert (more.ba_observations_base, more.ba_observations_adapted) == (310, 346)
+    assert (more.mvc_base, more.n_matches) == (2.0, 40)  # the held-out medians stay on the record
+    assert not support_decision(346, 310).accepted and not support_decision(300, 300).accepted
