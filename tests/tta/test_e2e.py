@@ -13,9 +13,11 @@ re-estimated Huber deltas, 100 iterations):
   least 1.2x and AbsRel at most 0.95x the baseline's. With the recipe of the previous preset (the
   paper's target-source pairs and per-iteration view subsets, 50 iterations) this scene lost pose
   accuracy (0.221 -> 0.092) and the guard rejected it;
-- the no-regression guard is wired in and keeps the adaptation: held-out median MVC 3.30 ->
-  2.16 / 2.65 px and EC 1.01 -> 0.50 / 0.37 px; the written predictions are bit for bit those of
-  its choice;
+- the no-regression guard is wired in and keeps the adaptation: by its default signal, the
+  bundle adjustments of the matches from either model's cameras agree (AUC@30 0.98 between them)
+  and the adapted poses agree better with them (0.18 -> 0.40; one thread, GT AUC@30 0.221 -> 0.483
+  on that machine); the held-out medians fall too (MVC 3.30 -> 2.16 / 2.65 / 3.03 px, EC 1.01 ->
+  0.50 / 0.37 / 0.53 px over three runs); the written predictions are bit for bit those of its choice;
 - breaking the method is caught: with a zero objective every gradient is 0, LoRA's B stays 0, the
   adapted model *is* the baseline (tests/tta/test_loop.py shows zero-B LoRA reproduces it bit for
   bit), and both the AUC@30 and the AbsRel bounds fail.
@@ -124,7 +126,7 @@ def test_self_geometry_end_to_end_on_sg_tiny(tmp_path, capsys) -> None:
     assert final["auc30"] >= AUC30_GAIN * base["auc30"] and base["auc30"] > 0
     assert final["abs_rel"] <= ABS_REL_RATIO * base["abs_rel"]
     assert guard["checked"] and guard["n_matches"] > 0
-    assert guard["accepted"], guard  # the demo scene's adaptation is kept (held-out MVC and EC both fall)
+    assert guard["accepted"], guard  # the demo scene's adaptation is kept
     written = read_predictions(layout, scene, "predict")
     if guard["source"] == "baseline":
         kept = read_predictions(layout, scene, "baseline")
