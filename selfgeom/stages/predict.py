@@ -141,7 +141,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             use, info = adapted, {"checked": False, "accepted": True, "reason": "guard disabled by config"}
         else:
             decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule) if holdout else None
-            consensus, support, note = (
+            consensus, observations, note = (
                 _bundle_decisions(config, layout, scene, baseline, adapted, decision)
                 if config.guard_signal == "consensus"
                 else (None, None, "")
@@ -151,8 +151,8 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             else:
                 if use_reference:
                     decision = _reference_decision(config, layout, scene, names, baseline, adapted, decision)
-                if support is not None and (decision is None or decision.signal == "holdout"):
-                    decision = support
+                if observations is not None and (decision is None or decision.signal == "holdout"):
+                    decision = support_decision(*observations, holdout=decision)
                 if note and decision is not None:  # why the consensus did not decide
                     decision = dataclasses.replace(decision, reason=f"{decision.reason}; {note}")
             if decision is None:
@@ -183,9 +183,10 @@ def _bundle_decisions(
     baseline: VFMOutput,
     adapted: VFMOutput,
     holdout: GuardDecision | None,
-) -> tuple[GuardDecision | None, GuardDecision | None, str]:
-    """The consensus verdict and the support verdict of the two bundle adjustments (module docstring;
-    each None where it cannot decide), and why the consensus did not decide (empty when it did)."""
+) -> tuple[GuardDecision | None, tuple[int, int] | None, str]:
+    """The consensus verdict of the two bundle adjustments (module docstring; None where it does not
+    decide), the observations each kept (for the support verdict; None where one did not run), and
+    why the consensus did not decide (empty when it did)."""
     import numpy as np
     import torch
 
@@ -214,11 +215,11 @@ def _bundle_decisions(
             return None, None, f"the bundle adjustment from the {model} cameras was rejected ({built.rejected})"
         adjusted.append(built.adjusted_poses())
         observations.append(int(built.reconstruction.compute_num_observations()))
-    support = support_decision(*observations, holdout=holdout)
+    counts = (observations[0], observations[1])
     (T_b, ok_b), (T_a, ok_a) = adjusted
     both = np.flatnonzero(ok_b & ok_a)
     if len(both) < max(2, math.ceil(config.guard_min_registered * len(names))):
-        return None, support, f"the bundle adjustments refined {len(both)} of {len(names)} views in common"
+        return None, counts, f"the bundle adjustments refined {len(both)} of {len(names)} views in common"
     with torch.no_grad():
         verdict = consensus_decision(
             T_b[both], T_a[both], both, baseline, adapted, min_consensus=config.guard_consensus_min_auc,
@@ -226,9 +227,8 @@ def _bundle_decisions(
         )  # fmt: skip
     if verdict is None:
         note = f"the bundle adjustments from the two models' cameras disagree (AUC@30 < {config.guard_consensus_min_auc:g})"
-        return None, support, note
-    counts = {"ba_observations_base": observations[0], "ba_observations_adapted": observations[1]}
-    return dataclasses.replace(verdict, **counts), support, ""
+        return None, counts, note
+    return dataclasses.replace(verdict, ba_observations_base=counts[0], ba_observations_adapted=counts[1]), counts, ""
 
 
 def _reference_decision(

@@ -83,6 +83,11 @@ def test_results_sections_render():
     text = "\n".join(make_results.matching_real_section(real))
     assert "## Matching on real scenes" in text and "ALIKED + LightGlue (default)" in text
     assert "1.20 s of CPU per pair (LightGlue 1.10 s per pair" in text and "goal is not met" in text
+    assert "2 torch threads" not in text  # a record without the two-thread row
+    real["rows"][0]["matchers"]["aliked_lightglue_2_threads"] = _matcher_entry(0.9)
+    text = "\n".join(make_results.matching_real_section(real))
+    assert "ALIKED + LightGlue (default), 2 threads" in text  # its table row
+    assert "On both cores (2 torch threads): 0.90 s wall clock per pair" in text and "goal is met on this" in text
     sel = {"auc05": 0.9, "auc15": 0.95, "auc30": 0.97, "registered": 20}
     pairs = {
         "machine": machine,
