@@ -214,9 +214,9 @@ class ExportedModel:
 
     def adjusted_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """``(cam_from_world (N, 4, 4), adjusted (N,) bool)`` of the model's images in order:
-        ``adjusted`` marks the views with at least :data:`MIN_BA_OBSERVATIONS` observations in a kept
-        refinement (none without one): the others kept their output pose, or nearly (the last
-        round's observation counts)."""
+        ``adjusted`` marks the views with at least :data:`MIN_BA_OBSERVATIONS` observations in the
+        final model of a kept refinement (none without one); the others were held fixed in bundle
+        adjustment, so their pose is still (about) the output's."""
         rec = self.reconstruction
         n = rec.num_images()
         _, T = _poses(rec, n)

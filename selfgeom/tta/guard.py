@@ -18,10 +18,11 @@ already uses to pick its kept state (:mod:`selfgeom.tta.loop`), so a large gain 
 can outweigh a smaller loss on the other; ``both`` accepts iff neither median gets worse and at
 least one gets strictly better.
 
-Two pose-agreement signals can decide before the held-out residuals (the predict stage chooses):
-:func:`consensus_decision` (the bundle adjustments of the scene's matches from either model's
-cameras, where both reach the same cameras) and :func:`reference_decision` (an independent COLMAP
-reconstruction).
+Other signals can decide before the held-out residuals (the predict stage chooses and orders them):
+:func:`consensus_decision` (agreement with the bundle adjustments of the scene's matches from either
+model's cameras, where both reach the same cameras), :func:`reference_decision` (agreement with an
+independent COLMAP reconstruction) and :func:`support_decision` (which start's adjustment kept more
+observations, where the adjustments disagree).
 """
 
 from __future__ import annotations

@@ -316,6 +316,8 @@ def test_export_at_1280px_refines_wrong_cameras_and_keeps_tracks(capture: Captur
     before = evaluate_poses(T, capture.cam_from_world).errors.max_deg
     after = evaluate_poses(refined, capture.cam_from_world).errors.max_deg
     assert np.all(after < before) and after.max() < 0.5
+    poses, adjusted = model.adjusted_poses()  # what the guard's consensus signal compares with
+    assert adjusted.all() and np.allclose(poses, refined)
     summary = model.summary()
     assert summary["num_images_with_points"] == 4 and summary["num_points"] == rec.num_points3D()
     assert summary["predicted_cameras"]["cameras"][0]["params"][0] == pytest.approx(1.3 * CAPTURE_FOCAL_PX)
@@ -338,6 +340,7 @@ def test_refinement_that_lowers_epipolar_support_is_rejected(capture: Capture, m
     K = capture.K.copy()
     model = build_model(capture.names, [CAPTURE_HW] * 4, K, capture.cam_from_world, capture.keypoints, capture.pairs)
     assert not model.refined and "epipolar support" in model.rejected
+    assert not model.adjusted_poses()[1].any()  # no kept refinement: no view counts as adjusted
     assert model.reconstruction is model.predicted and model.support_refined < model.support_predicted
     assert any("bundle adjustment rejected" in w for w in model.warnings)
     assert model.reconstruction.num_points3D() >= 50  # the GT cameras alone triangulate a model
