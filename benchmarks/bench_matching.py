@@ -392,28 +392,28 @@ def run_real(root: Path, budget: int, max_side: int, thr: float, only: Sequence[
         matchers[name]["torch_threads"] = threads
         del matcher, feats
     torch.set_num_threads(1)
-    if only and "pycolmap_sift" not in only:
-        out["matchers"] = matchers
-        return out
-    # pycolmap SIFT: extraction at the same long side and budget, exhaustive matching, no verification
-    with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
-        db = Path(tmp) / "db.db"
-        names = [p.name for p in paths]
-        c = time.process_time()
-        t_ext = _colmap_extract(db, paths[0].parent, names, budget, max_image_size=max_side, threads=1)
-        c_ext = time.process_time() - c
-        c = time.process_time()
-        t_match = _colmap_match(db, verify=False, threads=1)
-        c_match = time.process_time() - c
-        kps, col_pairs = _colmap_matches(db, names)
-    by_pair = {(i, j): (a, b) for i, j, a, b in col_pairs}
-    empty = np.zeros(0, np.int64)
-    raw = [(i, j, *by_pair.get((i, j), (empty, empty))) for i, j in pairs]
-    scale = [min(1.0, max_side / max(h)) for h in hw]
-    rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
-    config = {"max_num_features": budget, "max_image_size": max_side, "num_threads": 1, "verification": False}
-    timing = (t_ext, t_match, c_ext, c_match)
-    matchers["pycolmap_sift"] = _matcher_record(config, round(max(hw[0]) * scale[0]), kps, rows, timing, n, len(pairs))
+    if not only or "pycolmap_sift" in only:
+        # pycolmap SIFT: extraction at the same long side and budget, exhaustive matching, no verification
+        with tempfile.TemporaryDirectory(prefix="bench_colmap_real_") as tmp:
+            db = Path(tmp) / "db.db"
+            names = [p.name for p in paths]
+            c = time.process_time()
+            t_ext = _colmap_extract(db, paths[0].parent, names, budget, max_image_size=max_side, threads=1)
+            c_ext = time.process_time() - c
+            c = time.process_time()
+            t_match = _colmap_match(db, verify=False, threads=1)
+            c_match = time.process_time() - c
+            kps, col_pairs = _colmap_matches(db, names)
+        by_pair = {(i, j): (a, b) for i, j, a, b in col_pairs}
+        empty = np.zeros(0, np.int64)
+        raw = [(i, j, *by_pair.get((i, j), (empty, empty))) for i, j in pairs]
+        scale = [min(1.0, max_side / max(h)) for h in hw]
+        rows = _pair_rows(kps, raw, K, T, [thr / s for s in scale], ring)
+        config = {"max_num_features": budget, "max_image_size": max_side, "num_threads": 1, "verification": False}
+        timing = (t_ext, t_match, c_ext, c_match)
+        matchers["pycolmap_sift"] = _matcher_record(
+            config, round(max(hw[0]) * scale[0]), kps, rows, timing, n, len(pairs)
+        )
     out["matchers"] = matchers
     return out
 

@@ -53,7 +53,9 @@ the 10 synthetic and 2 real scenes and the DA3 row; without ``--recon`` and ``--
 minutes; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) about 2 min.
 
 Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
-tables and writes ``benchmarks/results/bench_quality.json``.
+tables and writes ``benchmarks/results/bench_quality.json``. ``--merge PRIMARY OTHER --merge-command
+CMD`` adds the suites of a second run of the same commit (e.g. the real scenes run beside the
+synthetic ones) to the first's record.
 """
 
 from __future__ import annotations
@@ -617,6 +619,23 @@ def run(
     }
 
 
+def merge_runs(primary: Mapping[str, Any], other: Mapping[str, Any], command: str) -> dict[str, Any]:
+    """``primary``'s record with ``other``'s suites added (a second run of the same commit, e.g. the real
+    scenes run apart: ``command``), named in ``merged_from``; the machine and config heads stay primary's."""
+    if primary["machine"].get("git") != other["machine"].get("git"):
+        raise SystemExit(f"--merge: the runs are of different commits ({primary['machine'].get('git')} vs "
+                         f"{other['machine'].get('git')})")  # fmt: skip
+    config = dict(primary["config"])
+    config["real_scenes"] = [*config.get("real_scenes", []), *other["config"].get("real_scenes", [])]
+    merged = {"suites": sorted(other["suites"]), "command": command, "wall_s": other["wall_s"]}
+    return {
+        **primary,
+        "config": config,
+        "suites": {**primary["suites"], **other["suites"]},
+        "merged_from": [*primary.get("merged_from", []), merged],
+    }
+
+
 def matcher_changes(backend: str | None, options: Sequence[str]) -> dict[str, Any]:
     """The MatcherConfig changes of ``--matcher-backend`` and ``--matcher-option FIELD=VALUE`` (JSON values)."""
     changes: dict[str, Any] = {} if backend is None else {"backend": backend}
@@ -666,7 +685,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--work", type=Path, default=C.CACHE / "quality")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--merge", type=Path, nargs=2, metavar=("PRIMARY", "OTHER"), default=None,
+        help="run nothing: write PRIMARY's record with OTHER's suites (a run of the same commit) to --out",
+    )  # fmt: skip
+    parser.add_argument("--merge-command", default="", help="--merge: the command that produced OTHER")
     args = parser.parse_args(argv)
+    if args.merge:
+        primary, other = (json.loads(p.read_text(encoding="utf-8")) for p in args.merge)
+        path = C.write_json("bench_quality", merge_runs(primary, other, args.merge_command), args.out)
+        print(f"wrote {path}")
+        return 0
     matcher = matcher_changes(args.matcher_backend, args.matcher_option)
     threads = C.pin_threads(1)
     n_scenes, iterations = args.scenes, args.iterations

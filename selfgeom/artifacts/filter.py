@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 
 from selfgeom.errors import ArtifactError, SchemaError
+from selfgeom.export.tracks import PairKeypointMatches
 from selfgeom.geometry.conventions import original_to_model_px
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.schemas.artifacts import atomic_write_bytes, read_table, read_table_meta, write_table
@@ -92,6 +93,10 @@ class FilteredMatches:
 
     def usable_pairs(self) -> list[FilteredPair]:
         return [p for p in self.pairs if p.usable]
+
+    def kept_keypoint_matches(self) -> list[PairKeypointMatches]:
+        """The kept matches of the usable pairs as keypoint indices (what a COLMAP model triangulates)."""
+        return [PairKeypointMatches(p.i, p.j, p.idx_i[p.keep], p.idx_j[p.keep]) for p in self.usable_pairs()]
 
     def match_counts(self) -> np.ndarray:
         """``(N, N)`` int64 symmetric count of kept matches per view pair (zero diagonal)."""

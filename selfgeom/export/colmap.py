@@ -220,11 +220,8 @@ class ExportedModel:
         rec = self.reconstruction
         n = rec.num_images()
         _, T = _poses(rec, n)
-        observations = np.zeros(n + 1, np.int64)
-        for point in rec.points3D.values():
-            for el in point.track.elements:
-                observations[el.image_id] += 1
-        adjusted = (observations[1:] >= MIN_BA_OBSERVATIONS) & self.refined
+        observations = _observations_per_image(rec)
+        adjusted = np.array([observations.get(i, 0) >= MIN_BA_OBSERVATIONS for i in range(1, n + 1)]) & self.refined
         return T, adjusted
 
 
@@ -362,10 +359,7 @@ def _bundle_adjust(
     rec: pycolmap.Reconstruction, options: ColmapExportOptions, loss_scale_px: float
 ) -> tuple[str, bool]:
     """One BA of ``rec`` in place (one thread: deterministic); ``(termination, usable)``."""
-    observations = {image_id: 0 for image_id in rec.reg_image_ids()}
-    for point in rec.points3D.values():
-        for el in point.track.elements:
-            observations[el.image_id] += 1
+    observations = _observations_per_image(rec)
     config = pycolmap.BundleAdjustmentConfig()
     adjusted = [i for i in sorted(observations) if observations[i] >= MIN_BA_OBSERVATIONS]
     if len(adjusted) < 2:
@@ -408,8 +402,17 @@ def _mean_track_length(rec: pycolmap.Reconstruction) -> float:
     return float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0
 
 
+def _observations_per_image(rec: pycolmap.Reconstruction) -> dict[int, int]:
+    """Observations (track elements) per registered image id, 0 for an image without points."""
+    observations = {image_id: 0 for image_id in rec.reg_image_ids()}
+    for point in rec.points3D.values():
+        for el in point.track.elements:
+            observations[el.image_id] += 1
+    return observations
+
+
 def _num_images_with_points(rec: pycolmap.Reconstruction) -> int:
-    return len({el.image_id for p in rec.points3D.values() for el in p.track.elements})
+    return sum(count > 0 for count in _observations_per_image(rec).values())
 
 
 def _camera_record(camera: pycolmap.Camera) -> dict[str, Any]:

@@ -46,7 +46,7 @@ from selfgeom.datasets.images import read_image_rgb
 from selfgeom.errors import ArtifactError, ConfigError
 from selfgeom.export.colmap import ColmapExportOptions, build_model, intrinsics_at_original_size, write_model
 from selfgeom.export.ply import fused_point_cloud, write_ply
-from selfgeom.export.tracks import PairKeypointMatches, build_tracks
+from selfgeom.export.tracks import build_tracks
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
 from selfgeom.pipeline.store import StageResult, make_stage_key, run_stage, write_stage_warnings
@@ -118,7 +118,7 @@ def run_export(config: ExportConfig, layout: RunLayout, scene: str) -> StageResu
         image_hw = [(v.height, v.width) for v in manifest.views]
         input_hw = (int(pred.depth.shape[1]), int(pred.depth.shape[2]))
 
-        kept = [PairKeypointMatches(p.i, p.j, p.idx_i[p.keep], p.idx_j[p.keep]) for p in filtered.usable_pairs()]
+        kept = filtered.kept_keypoint_matches()
         num_keypoints = [len(k) for k in matches.keypoints_px]
         tracks = build_tracks(kept, num_keypoints, min_track_length=config.colmap.min_track_length)
         K = intrinsics_at_original_size(pred.K, input_hw, image_hw)

@@ -42,12 +42,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from selfgeom.artifacts.adapt import read_adapt_result
-from selfgeom.artifacts.filter import read_filtered
-from selfgeom.artifacts.ingest import read_manifest
+from selfgeom.artifacts.filter import FilteredMatches, read_filtered
 from selfgeom.artifacts.match import read_matches
 from selfgeom.artifacts.predictions import read_predictions, write_predictions
 from selfgeom.errors import ConfigError
 from selfgeom.models.base import VFMOutput
+from selfgeom.models.inputs import ModelInput
 from selfgeom.models.runtime import AllViewsConfig, keyed_config, parse_model_options, resolve_device
 from selfgeom.pipeline.layout import RunLayout
 from selfgeom.pipeline.spec import StageSpec
@@ -134,7 +134,8 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         adapted = predict_all_views(adapter, inputs, chunk_size=config.chunk_size)
         baseline = read_predictions(layout, scene, "baseline").to_output(device)
         hold_ids = {tuple(p) for p in record.holdout_pairs}
-        pairs = match_pairs(read_filtered(layout, scene), inputs.input_hw, inputs.original_hw)
+        filtered = read_filtered(layout, scene)
+        pairs = match_pairs(filtered, inputs.input_hw, inputs.original_hw)
         holdout = [p for p in pairs if (p.i, p.j) in hold_ids]
         info: dict[str, Any]
         if not config.guard:
@@ -142,7 +143,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
         else:
             decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule) if holdout else None
             consensus, observations, note = (
-                _bundle_decisions(config, layout, scene, baseline, adapted, decision)
+                _bundle_decisions(config, layout, scene, filtered, inputs, baseline, adapted, decision)
                 if config.guard_signal == "consensus"
                 else (None, None, "")
             )
@@ -180,6 +181,8 @@ def _bundle_decisions(
     config: PredictConfig,
     layout: RunLayout,
     scene: str,
+    filtered: FilteredMatches,
+    inputs: ModelInput,
     baseline: VFMOutput,
     adapted: VFMOutput,
     holdout: GuardDecision | None,
@@ -191,15 +194,11 @@ def _bundle_decisions(
     import torch
 
     from selfgeom.export.colmap import ExportDegenerateError, build_model, intrinsics_at_original_size
-    from selfgeom.export.tracks import PairKeypointMatches
 
-    manifest = read_manifest(layout, scene)
     keypoints = read_matches(layout, scene).keypoints_px
-    filtered = read_filtered(layout, scene)
-    kept = [PairKeypointMatches(p.i, p.j, p.idx_i[p.keep], p.idx_j[p.keep]) for p in filtered.usable_pairs()]
-    names = manifest.view_names
-    image_hw = [(v.height, v.width) for v in manifest.views]
-    input_hw = (int(baseline.depth.shape[-2]), int(baseline.depth.shape[-1]))
+    kept = filtered.kept_keypoint_matches()
+    names = filtered.view_names
+    image_hw, input_hw = list(inputs.original_hw), inputs.input_hw
     adjusted: list[tuple[np.ndarray, np.ndarray]] = []
     observations: list[int] = []
     for model, out in (("baseline", baseline), ("adapted", adapted)):

@@ -10,6 +10,7 @@ sys.path.insert(0, str(BENCH))
 
 import bench_quality  # noqa: E402
 import make_results  # noqa: E402
+import pytest
 
 
 def _scene(name: str, base: float, adapted: float, accepted: bool, bound: float) -> dict:
@@ -139,3 +140,23 @@ def test_bound_vs_tta_lines_split_the_scenes():
         sc["metrics"]["free-bound"] = {"pose/auc30": bound}
     (line, _) = make_results.bound_vs_tta_lines([a, b, c])
     assert "above on 1 (a 0.500 vs 0.400)" in line and "below on 1 (b 0.100 vs 0.200)" in line
+
+
+def test_merge_adds_the_other_runs_suites_and_names_it():
+    a, b = _scene("a", 0.2, 0.4, True, 0.5), _scene("b", 0.3, 0.2, True, 0.4)
+    for sc in (a, b):
+        sc["views"] = 12
+    head = {"machine": {"git": {"commit": "c1"}}, "wall_s": 60.0}
+    syn = {**head, "config": {"real_scenes": []}, "suites": {"synthetic": {"scenes": [a]}}}
+    real = {**head, "config": {"real_scenes": ["fountain-P11"]}, "suites": {"real": {"scenes": [b]}}}
+    merged = bench_quality.merge_runs(syn, real, "bench_quality.py --scenes 0")
+    assert list(merged["suites"]) == ["synthetic", "real"] and merged["config"]["real_scenes"] == ["fountain-P11"]
+    assert merged["merged_from"] == [{"suites": ["real"], "command": "bench_quality.py --scenes 0", "wall_s": 60.0}]
+    for suite in merged["suites"].values():
+        suite["summary"] = bench_quality.suite_summary(suite["scenes"])
+    config = {**merged["config"], "views": 12, "synthetic_hw": [192, 256], "tta_preset": "sg-tiny", "iterations": 100,
+              "num_sample_points": 1000, "real_image_scale": 1.0}  # fmt: skip
+    text = "\n".join(make_results.quality_section({**merged, "seeds": [1], "config": config}))
+    assert "The real suite(s) come from the run `bench_quality.py --scenes 0` (wall 1.0 min" in text
+    with pytest.raises(SystemExit, match="different commits"):
+        bench_quality.merge_runs(syn, {**real, "machine": {"git": {"commit": "c2"}}}, "x")

@@ -129,7 +129,9 @@ def test_guard_file_values_that_are_not_finite_become_null() -> None:
     )
 
 
-def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwise(adapted, tmp_path) -> None:
+def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwise(
+    adapted, tmp_path, monkeypatch
+) -> None:
     """``guard_signal="reference"``: the COLMAP reference's poses decide where it registered
     enough views, the held-out residuals where it did not or where there is no reference; the
     reference's key enters the stage key; the runner narrows the config when the reference failed."""
@@ -146,6 +148,10 @@ def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwis
     assert info["checked"] and info["signal"] == "reference" and info["ref_registered"] >= 1
     assert "COLMAP reference" in info["reason"] and info["accepted"] == (info["source"] == "adapted")
     assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
+    with monkeypatch.context() as m:  # consensus whose adjustments disagree: COLMAP decides before support
+        m.setattr(predict_module, "consensus_decision", lambda *a, **k: None)
+        run_predict(PredictConfig(guard_min_registered=0.01), layout, scene)
+        assert _guard(layout, scene)["signal"] == "reference"
     holdout = run_predict(PredictConfig(guard_signal="holdout"), layout, scene)
     assert holdout.key != low.key and _guard(layout, scene)["signal"] == "holdout"
     strict = PredictConfig(guard_signal="reference", guard_min_registered=1.0)
@@ -186,9 +192,8 @@ def test_consensus_signal_adjusts_from_both_models_and_falls_back(adapted, tmp_p
         assert info["consensus_auc"] >= PredictConfig().guard_consensus_min_auc and info["ba_observations_base"] > 0
         assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
         assert "bundle adjustments" in info["reason"] and info["ref_registered"] == len(idx)
-    else:
-        assert info["signal"] == "holdout"
-    # adjustments that never agree: the held-out residuals decide
+    else:  # both adjustments ran (the spy was called) and there is no COLMAP reference: support decides
+        assert info["signal"] == "support"
     # adjustments that disagree: the support verdict (no COLMAP reference here), its counts recorded
     monkeypatch.setattr(predict_module, "consensus_decision", lambda *a, **k: None)
     run_predict(PredictConfig(guard_consensus_min_auc=0.5), layout, scene)
