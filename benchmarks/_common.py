@@ -45,6 +45,14 @@ def record_path(path: str | Path) -> str:
     return os.path.relpath(p, REPO) if p.is_relative_to(REPO.parent) else str(path)
 
 
+SYNTHETIC_MATCHER: dict[str, str] = {"backend": "sift"}
+"""The synthetic suites' pseudo-correspondences (bench_quality's synthetic suite, bench_ablations,
+bench_peers), set over the ``demo`` preset they start from: SIFT. On these small renders sg-tiny +
+Self-Geometry after the guard gains more with SIFT than with ALIKED + LightGlue at the demo's settings
+(bench_quality: +72 % vs +53 % AUC@30; ``--matcher-backend lightglue`` runs the comparison), and every
+recorded suite before the demo switched to ALIKED + LightGlue matched with SIFT."""
+
+
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on
 100000.., the older benchmarks use 200000..200099)."""

@@ -5,7 +5,7 @@ the held-out synthetic suite of :mod:`bench_quality` (seeds 200100.., eval-indoo
 alternating, 12 views at 256x192, 100,000 GT surface samples), cached under ``.cache/benchmarks``.
 
 Protocol: the pipeline (:func:`selfgeom.pipeline.scene.run_scene`) with RunConfig preset ``demo``
-per variant, in one work dir per scene (a variant recomputes only the stages its keys change).
+and SIFT matches (:data:`_common.SYNTHETIC_MATCHER`) per variant, in one work dir per scene (a variant recomputes only the stages its keys change).
 The TTA base is preset ``sg-tiny`` (see its documented deviations from ``paper``) with
 ``--iterations`` (default 10, the preset has 100: stated in the output) and the guard's hold-out
 *off* (every usable pair trains, as the paper); ``predict.guard`` off (the guard would mask a
@@ -221,6 +221,7 @@ def run_scene_variants(
 
     base = RunConfig.preset("demo").replace(
         work_dir=str(work / manifest.scene_id),
+        matcher=C.SYNTHETIC_MATCHER,
         evaluate={"num_sample_points": num_sample_points, "modes": list(C.RECON_MODES if recon else C.FAST_MODES)},
     )
     stages = ("ingest", "baseline", "match", "filter", "select_views", "adapt", "predict", "evaluate")

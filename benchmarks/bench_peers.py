@@ -7,7 +7,7 @@ eval-indoor / eval-outdoor alternating, orbit / walk in turn, ``--views`` 10 vie
 sg-tiny sees 128x96), cached under ``.cache/benchmarks/scenes``.
 
 Protocol, per scene: the pipeline (:func:`selfgeom.pipeline.scene.run_scene`, plain engine) with
-RunConfig preset ``demo``; ingest, baseline, match, filter and select_views once, then per method
+RunConfig preset ``demo`` with SIFT matches (:data:`_common.SYNTHETIC_MATCHER`); ingest, baseline, match, filter and select_views once, then per method
 adapt -> predict (guard off: the model as trained) -> evaluate (pose, Sim(3), depth; no TSDF
 fusion). Each method runs its own preset (:data:`selfgeom.tta.config.TTAConfig.PRESETS`):
 
@@ -55,6 +55,7 @@ def run_scene_methods(manifest: Any, work: Path, methods: dict[str, str], num_sa
 
     base = RunConfig.preset("demo").replace(
         work_dir=str(work / manifest.scene_id),
+        matcher=C.SYNTHETIC_MATCHER,
         evaluate={"num_sample_points": num_sample_points, "modes": list(C.FAST_MODES), "sources": ["baseline"]},
     )
     scene = manifest.scene_id

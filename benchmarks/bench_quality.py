@@ -18,8 +18,9 @@ Suites:
   detects (a DA3 layout with ``--dataset-kind``), each scene as it loads.
 
 Protocol, per scene, the same code users run (:func:`selfgeom.pipeline.scene.run_scene`, plain
-engine) with :class:`~selfgeom.pipeline.config.RunConfig` preset ``demo`` (sg-tiny, SIFT, COLMAP
-``small-images``, evaluation with 100,000 sampled points) but the full TTA preset ``sg-tiny``
+engine) with :class:`~selfgeom.pipeline.config.RunConfig` preset ``demo`` (sg-tiny, COLMAP
+``small-images``, evaluation with 100,000 sampled points) with SIFT matches on the synthetic scenes
+(:data:`_common.SYNTHETIC_MATCHER`; the demo itself matches with ALIKED + LightGlue) but the full TTA preset ``sg-tiny``
 (50 iterations where the demo runs 25; lr 3e-3, LoRA r 16 — the documented deviations from the
 paper's values):
 
@@ -121,7 +122,9 @@ def base_config(
         else TTAConfig.preset("sg-tiny", optim={"iterations": iterations})
     )
     changes["adapt"] = {"tta": tta.to_dict()}
-    if real:
+    if not real:
+        changes["matcher"] = dict(C.SYNTHETIC_MATCHER)
+    else:
         # photographs: the matcher's own defaults, not the demo preset's settings for small synthetic renders
         default = MatcherConfig()
         changes["matcher"] = {

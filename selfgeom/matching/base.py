@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "LIGHTGLUE_ONLY_FIELDS",
     "Backend",
     "FeatureType",
     "Matcher",
@@ -59,6 +60,10 @@ Backend = Literal["sift", "lightglue"]
 FeatureType = Literal["superpoint", "disk", "aliked", "sift"]
 ViewStatus = Literal["ok", "no_keypoints", "few_keypoints"]
 """``few_keypoints``: fewer than ``min_matches`` keypoints (a textureless or blank image)."""
+LIGHTGLUE_ONLY_FIELDS = (
+    "aliked_model", "min_image_side_px", "filter_threshold", "depth_confidence", "width_confidence", "weights_dir",
+)  # fmt: skip
+""":class:`MatcherConfig` fields that only the ``lightglue`` backend reads."""
 PairStatus = Literal["ok", "too_few_matches", "no_matches", "no_keypoints"]
 """``ok``: at least ``min_matches`` matches; ``too_few_matches``: some, kept but not usable;
 ``no_matches``: zero; ``no_keypoints``: a view of the pair has none, so it was not matched."""
@@ -179,8 +184,9 @@ class MatcherConfig(StageConfig):
         chosen = backend or self.backend
         if chosen == "auto":
             raise ConfigError("MatcherConfig.concrete: backend 'auto' is resolved by selfgeom.matching.resolve_matcher")
-        if chosen == "sift":
-            return self.replace(backend="sift", features="sift")
+        if chosen == "sift":  # LightGlue's settings at their defaults: a SIFT run's key does not depend on them
+            unused = {f.name: f.default for f in dataclasses.fields(self) if f.name in LIGHTGLUE_ONLY_FIELDS}
+            return self.replace(backend="sift", features="sift", **unused)
         features = "aliked" if self.features == "auto" else self.features
         return self.replace(backend="lightglue", features=features)
 

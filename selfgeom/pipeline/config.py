@@ -14,8 +14,8 @@ enter any stage key: changing them never recomputes anything.
 
 Presets:
 
-- ``demo``: CPU, sg-tiny, SIFT matches (the method's pseudo-correspondences on small synthetic
-  renders; see the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
+- ``demo``: CPU, sg-tiny, ALIKED + LightGlue matches at settings for small synthetic renders (see
+  the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
   leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
@@ -77,17 +77,20 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
-# The demo's small synthetic renders: SIFT pseudo-correspondences. Measured on the held-out synthetic
-# suite (benchmarks/RESULTS.md, same scenes, model and TTA): sg-tiny + Self-Geometry after the guard
-# gains with SIFT matches and not with ALIKED + LightGlue on the renders enlarged to 512 px, whose kept
-# matches hold more outliers. `selfgeom run` keeps the ALIKED + LightGlue default (real photographs).
+# The demo's small synthetic renders: ALIKED + LightGlue (the default backend, SIFT where its weights are
+# missing) on renders enlarged to 1024 px and LightGlue's match-probability threshold raised to 0.7. At
+# the run defaults (384 px, 0.1) LightGlue links views that see different sides of the room with low
+# scores, and those all-wrong pairs survive the filter; at 0.7 none remain and the kept matches are 2.3x
+# SIFT's correct ones at higher precision (benchmarks/RESULTS.md: demo scene, held-out suite).
+_DEMO_MATCHER: dict[str, Any] = {"min_image_side_px": 1024, "filter_threshold": 0.7}
 _DEMO: dict[str, Any] = {
-    "matcher": {"backend": "sift"},
+    "matcher": _DEMO_MATCHER,
     "adapt": {"tta": _tta("sg-tiny")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
 }
 _FAST: dict[str, Any] = {
+    "matcher": _DEMO_MATCHER,
     "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10})},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 20_000},

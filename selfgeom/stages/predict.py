@@ -16,8 +16,9 @@ Pose-agreement signals decide before the held-out residuals, in this order:
 - ``"reference"`` (and ``consensus`` where the adjustments disagree): the colmap_reference stage's
   poses where COLMAP registered at least ``guard_min_registered`` of the views (pose agreement,
   AUC@30, of baseline vs adapted; :func:`~selfgeom.tta.guard.reference_decision`).
-- ``consensus`` where neither decided but both adjustments ran: the start whose adjustment kept more
-  observations of the matches (:func:`~selfgeom.tta.guard.support_decision`).
+- ``consensus`` where neither decided but both adjustments ran: the adjustment that kept more
+  observations of the matches is the reference, and the model that agrees better with it is kept
+  (:func:`~selfgeom.tta.guard.support_decision`).
 - ``"holdout"`` (and the others where they do not decide): the held-out residuals.
 
 colmap_reference is an optional upstream: without its output (failed, not run, or the
@@ -35,9 +36,10 @@ at the model's input resolution, attribute ``source`` = ``adapted`` or ``baselin
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any, Literal
 
@@ -69,7 +71,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["CODE_VERSION", "SPEC", "PredictConfig", "run_predict"]
 
-CODE_VERSION = "predict-2"
+CODE_VERSION = "predict-3"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -87,8 +89,8 @@ class PredictConfig(AllViewsConfig):
         default="consensus",
         metadata={
             "help": "consensus: agreement with the matches' bundle adjustments from both models' cameras where they "
-            "agree, then reference: with the COLMAP reference where it registered enough views, then the held-out "
-            "residuals"
+            "agree, then reference: with the COLMAP reference where it registered enough views, then (consensus) "
+            "with the adjustment that kept more observations, then the held-out residuals"
         },
     )
     guard_min_registered: float = dataclasses.field(
@@ -142,7 +144,7 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             use, info = adapted, {"checked": False, "accepted": True, "reason": "guard disabled by config"}
         else:
             decision = guard_decision(holdout, baseline, adapted, rule=config.guard_rule) if holdout else None
-            consensus, observations, note = (
+            consensus, support, note = (
                 _bundle_decisions(config, layout, scene, filtered, inputs, baseline, adapted, decision)
                 if config.guard_signal == "consensus"
                 else (None, None, "")
@@ -152,8 +154,8 @@ def run_predict(config: PredictConfig, layout: RunLayout, scene: str) -> StageRe
             else:
                 if use_reference:
                     decision = _reference_decision(config, layout, scene, names, baseline, adapted, decision)
-                if observations is not None and (decision is None or decision.signal == "holdout"):
-                    decision = support_decision(*observations, holdout=decision)
+                if support is not None and (decision is None or decision.signal == "holdout"):
+                    decision = support(holdout=decision)
                 if note and decision is not None:  # why the consensus did not decide
                     decision = dataclasses.replace(decision, reason=f"{decision.reason}; {note}")
             if decision is None:
@@ -186,9 +188,11 @@ def _bundle_decisions(
     baseline: VFMOutput,
     adapted: VFMOutput,
     holdout: GuardDecision | None,
-) -> tuple[GuardDecision | None, tuple[int, int] | None, str]:
+) -> tuple[GuardDecision | None, Callable[..., GuardDecision] | None, str]:
     """The consensus verdict of the two bundle adjustments (module docstring; None where it does not
-    decide), the observations each kept (for the support verdict; None where one did not run), and
+    decide), the support verdict to build where it decides (called with ``holdout=``, the held-out
+    verdict to record beside it, so that only a deciding verdict is logged; None where one adjustment
+    did not run, the observation counts tie or the better-supported one refined too few views), and
     why the consensus did not decide (empty when it did)."""
     import numpy as np
     import torch
@@ -216,9 +220,21 @@ def _bundle_decisions(
         observations.append(int(built.reconstruction.compute_num_observations()))
     counts = (observations[0], observations[1])
     (T_b, ok_b), (T_a, ok_a) = adjusted
+    enough = max(2, math.ceil(config.guard_min_registered * len(names)))
+    support: Callable[..., GuardDecision] | None = None
+    if counts[0] != counts[1]:
+        supported = "adapted" if counts[1] > counts[0] else "baseline"
+        T_s, ok_s = adjusted[1] if supported == "adapted" else adjusted[0]
+        views = np.flatnonzero(ok_s)
+        if len(views) >= enough:
+            support = functools.partial(
+                support_decision, T_s[views], views, baseline, adapted, supported=supported,
+                observations_base=counts[0], observations_adapted=counts[1],
+            )  # fmt: skip
+
     both = np.flatnonzero(ok_b & ok_a)
-    if len(both) < max(2, math.ceil(config.guard_min_registered * len(names))):
-        return None, counts, f"the bundle adjustments refined {len(both)} of {len(names)} views in common"
+    if len(both) < enough:
+        return None, support, f"the bundle adjustments refined {len(both)} of {len(names)} views in common"
     with torch.no_grad():
         verdict = consensus_decision(
             T_b[both], T_a[both], both, baseline, adapted, min_consensus=config.guard_consensus_min_auc,
@@ -226,8 +242,8 @@ def _bundle_decisions(
         )  # fmt: skip
     if verdict is None:
         note = f"the bundle adjustments from the two models' cameras disagree (AUC@30 < {config.guard_consensus_min_auc:g})"
-        return None, counts, note
-    return dataclasses.replace(verdict, ba_observations_base=counts[0], ba_observations_adapted=counts[1]), counts, ""
+        return None, support, note
+    return dataclasses.replace(verdict, ba_observations_base=counts[0], ba_observations_adapted=counts[1]), support, ""
 
 
 def _reference_decision(

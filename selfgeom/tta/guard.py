@@ -21,8 +21,8 @@ least one gets strictly better.
 Other signals can decide before the held-out residuals (the predict stage chooses and orders them):
 :func:`consensus_decision` (agreement with the bundle adjustments of the scene's matches from either
 model's cameras, where both reach the same cameras), :func:`reference_decision` (agreement with an
-independent COLMAP reconstruction) and :func:`support_decision` (which start's adjustment kept more
-observations, where the adjustments disagree).
+independent COLMAP reconstruction) and :func:`support_decision` (agreement with the adjustment that
+kept more observations, where the adjustments disagree).
 """
 
 from __future__ import annotations
@@ -118,8 +118,9 @@ class GuardDecision:
     ``signal``: ``holdout`` (held-out medians, px; ``nan`` without matches), ``reference`` (pose
     AUC@``ref_threshold_deg`` against the COLMAP reference on its registered views) or ``consensus``
     (the same against the two bundle adjustments, :func:`consensus_decision`; ``ref_registered``: the
-    views both adjusted, ``consensus_auc``: their agreement with each other) or ``support`` (which
-    start's adjustment kept more observations, :func:`support_decision`)."""
+    views both adjusted, ``consensus_auc``: their agreement with each other) or ``support`` (the same
+    against the adjustment that kept more observations, :func:`support_decision`; ``ref_registered``:
+    the views it refined)."""
 
     accepted: bool
     mvc_base: float
@@ -321,15 +322,30 @@ def consensus_decision(
 
 
 def support_decision(
-    observations_base: int, observations_adapted: int, *, holdout: GuardDecision | None = None
+    refined: np.ndarray,
+    indices: np.ndarray,
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    *,
+    supported: str,
+    observations_base: int,
+    observations_adapted: int,
+    threshold_deg: int = 30,
+    holdout: GuardDecision | None = None,
 ) -> GuardDecision:
-    """Accept ``adapted`` iff the bundle adjustment started from its cameras keeps more observations
-    of the scene's matches within the final limits than the one started from the baseline's (ties
-    rejected): where the two adjustments end in different cameras, the start whose adjustment
-    explains more of the matches lies in the better basin (COLMAP, too, keeps its largest model)."""
+    """The verdict where the two bundle adjustments end in different cameras: the one that kept more
+    observations of the scene's matches within the final limits (started from the ``supported``
+    model's cameras, ``"baseline"`` or ``"adapted"``) lies in the better basin (COLMAP, too, keeps its
+    largest model) and is the reference; ``adapted`` is accepted iff its poses agree better with it
+    (pose AUC@``threshold_deg`` on the views ``indices`` that adjustment refined; ``refined`` ``(R, 4, 4)``;
+    ties rejected). The better basin does not make its start the better model: an adjustment from the
+    baseline's cameras may keep more observations and still end nearer the adapted model's poses."""
+    a_b = reference_agreement(baseline.cam_from_world, refined, indices, threshold_deg)
+    a_a = reference_agreement(adapted.cam_from_world, refined, indices, threshold_deg)
     reason = (
-        "observations kept by the bundle adjustment of the matches from the baseline's vs the adapted model's cameras "
-        f"{observations_base} -> {observations_adapted}"
+        f"agreement with the bundle adjustment of the matches from the {supported} cameras, which kept more "
+        f"observations ({observations_base} from the baseline's, {observations_adapted} from the adapted's; "
+        f"{len(indices)} views) {a_b:.3f} -> {a_a:.3f}"
     )
     counts = {"ba_observations_base": observations_base, "ba_observations_adapted": observations_adapted}
-    return _verdict("support", observations_adapted > observations_base, reason, holdout, **counts)
+    return _pose_verdict("support", a_b, a_a, reason, len(indices), threshold_deg, holdout, **counts)

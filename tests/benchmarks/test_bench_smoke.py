@@ -55,6 +55,16 @@ def quality(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dic
     return {"cfg": cfg, "scene": scene, "summary": bench_quality.suite_summary([scene])}
 
 
+def test_the_synthetic_suites_match_with_sift_and_real_scenes_with_the_default(tmp_path) -> None:
+    syn = bench_quality.base_config(tmp_path).matcher
+    real = bench_quality.base_config(tmp_path, real=True).matcher
+    comparison = bench_quality.base_config(tmp_path, matcher={"backend": "lightglue"}).matcher
+    assert syn.backend == C.SYNTHETIC_MATCHER["backend"] == "sift"
+    assert (real.backend, real.min_image_side_px, real.filter_threshold) == ("auto", 384, 0.1)
+    # the comparison run keeps the demo preset's settings for small renders
+    assert (comparison.backend, comparison.min_image_side_px, comparison.filter_threshold) == ("lightglue", 1024, 0.7)
+
+
 def test_quality_rows(quality: dict[str, Any]) -> None:
     scene, summary = quality["scene"], quality["summary"]
     for stage in ("baseline", "adapt", "predict", "evaluate"):

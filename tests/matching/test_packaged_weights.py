@@ -72,6 +72,31 @@ def test_default_matcher_is_aliked_lightglue_from_the_package():
     assert matcher.weight_ids["extractor"] == f"aliked-n16.pth:{sha}" and len(sha) == 64
 
 
+@needs_package
+@pytest.mark.parametrize("preset", ["demo", "fast", None])
+def test_the_demo_and_a_plain_run_match_with_aliked_lightglue(preset):
+    """A fresh `make demo` / `selfgeom run` with no matcher options resolves to the packaged ALIKED +
+    LightGlue; the demo presets enlarge the small renders to 1024 px and raise the match threshold."""
+    from selfgeom.pipeline.config import RunConfig
+
+    run = RunConfig.preset(preset) if preset else RunConfig()
+    concrete, reason = resolve_matcher(run.stage_config("match"))
+    assert (concrete.backend, concrete.features) == ("lightglue", "aliked") and "found" in reason
+    small_renders = (concrete.min_image_side_px, concrete.filter_threshold)
+    assert small_renders == ((1024, 0.7) if preset else (384, 0.1))
+
+
+def test_a_sift_run_is_keyed_without_lightglue_settings(no_weights):
+    """The demo's LightGlue settings for small renders leave a SIFT run (chosen, or the fallback) and
+    its match key as they are with the defaults."""
+    from selfgeom.pipeline.config import RunConfig
+
+    demo = RunConfig.preset("demo").stage_config("match")
+    plain = MatcherConfig(backend="sift").concrete()
+    assert resolve_matcher(demo)[0] == plain == demo.replace(backend="sift").concrete()
+    assert MatcherConfig(backend="sift", ratio=0.7).concrete() != plain  # SIFT's own settings still count
+
+
 def test_without_weights_the_default_falls_back_to_sift_with_a_reason(no_weights, caplog):
     with caplog.at_level(logging.WARNING, logger="selfgeom.matching"):
         concrete, reason = resolve_matcher(MatcherConfig())

@@ -546,6 +546,8 @@ def test_camera_head_trains_alone_on_cached_features(tmp_path: Path, pool_dir: P
     assert (tmp_path / "run" / "head_features.safetensors").is_file()
     card = json.loads((tmp_path / "out" / "model_card.json").read_text(encoding="utf-8"))
     assert card["training"]["steps_done"] == 6 and "--head-feature-clips 6" in card["training"]["command"]
+    assert card["training"]["losses"].startswith("the camera head alone") and card["training"]["features_s"] > 0
+    assert "computing the cached features" in (tmp_path / "out" / "model_card.md").read_text(encoding="utf-8")
     # the last checkpoint moved the head's output layer off zero
     ckpt = load_file(str(tmp_path / "run" / CHECKPOINT_FILE))
     assert float(ckpt["model.camera_head.out.2.weight"].abs().sum()) > 0

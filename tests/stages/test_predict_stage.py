@@ -171,7 +171,7 @@ def test_reference_signal_decides_where_colmap_registers_and_falls_back_otherwis
 def test_consensus_signal_adjusts_from_both_models_and_falls_back(adapted, tmp_path, monkeypatch) -> None:
     """``guard_signal="consensus"`` (default): the kept matches are bundle-adjusted from the baseline's
     and from the adapted cameras; the agreement with those adjustments decides, and where they
-    disagree (and no COLMAP reference decides) the observations each adjustment kept do."""
+    disagree (and no COLMAP reference decides) the agreement with the one that kept more observations."""
     from selfgeom.tta import guard as guard_module
 
     layout, scene = _copy(adapted, tmp_path / "run")
@@ -198,11 +198,16 @@ def test_consensus_signal_adjusts_from_both_models_and_falls_back(adapted, tmp_p
     monkeypatch.setattr(predict_module, "consensus_decision", lambda *a, **k: None)
     run_predict(PredictConfig(guard_consensus_min_auc=0.5), layout, scene)
     info = _guard(layout, scene)
-    assert (
-        info["signal"] == "support" and "the bundle adjustments from the two models' cameras disagree" in info["reason"]
-    )
-    assert info["ba_observations_base"] > 0 and info["ba_observations_adapted"] > 0
-    assert info["accepted"] == (info["ba_observations_adapted"] > info["ba_observations_base"])
+    assert "the bundle adjustments from the two models' cameras disagree" in info["reason"]
+    if info["signal"] == "support":  # the adjustment that kept more observations is the reference
+        counts = info["ba_observations_base"], info["ba_observations_adapted"]
+        assert min(counts) > 0 and counts[0] != counts[1]
+        start = "adapted" if counts[1] > counts[0] else "baseline"
+        assert f"bundle adjustment of the matches from the {start} cameras" in info["reason"]
+        assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
+        assert info["ref_registered"] >= 0.8 * n_views
+    else:  # equal counts name no better-supported adjustment: the held-out residuals decide
+        assert info["signal"] == "holdout"
     assert info["source"] == ("adapted" if info["accepted"] else "baseline")
     with pytest.raises(ConfigError, match="guard_consensus_min_auc"):
         PredictConfig(guard_consensus_min_auc=0.0)

@@ -174,10 +174,28 @@ def test_consensus_keeps_the_model_closer_to_agreeing_adjustments_and_abstains_o
     assert part is not None and part.ref_registered == 2
 
 
-def test_support_keeps_the_start_whose_adjustment_kept_more_observations() -> None:
+def test_support_keeps_the_model_nearer_the_better_supported_adjustment() -> None:
+    """The reference is the adjustment that kept more observations, whichever start it came from: an
+    adjustment from the baseline's cameras can still end nearer the adapted model (measured on the
+    sample scene with the sixth sg-tiny release), so the verdict compares poses, not counts."""
+    exact, _ = _scene()
+    n = exact.cam_from_world.shape[0]
+    g = torch.Generator().manual_seed(1)
+    far = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.5)
+    near = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.05)
+
+    def out(cam: torch.Tensor) -> VFMOutput:
+        return VFMOutput(cam_from_world=cam, K=exact.K, depth=exact.depth, depth_conf=exact.depth_conf)
+
     held = GuardDecision(False, 2.0, 3.0, 1.0, 1.5, "held-out", 2, 40)
-    more = support_decision(310, 346, holdout=held)
-    assert more.accepted and more.signal == "support" and "310 -> 346" in more.reason
-    assert (more.ba_observations_base, more.ba_observations_adapted) == (310, 346)
-    assert (more.mvc_base, more.n_matches) == (2.0, 40)  # the held-out medians stay on the record
-    assert not support_decision(346, 310).accepted and not support_decision(300, 300).accepted
+    ref, idx = exact.cam_from_world.numpy(), np.arange(n)
+    counts = {"observations_base": 916, "observations_adapted": 776}
+    kept = support_decision(ref, idx, out(far), out(near), supported="baseline", holdout=held, **counts)
+    assert kept.accepted and kept.signal == "support" and kept.ref_auc_adapted > kept.ref_auc_base
+    assert "from the baseline cameras" in kept.reason and "916 from the baseline's, 776" in kept.reason
+    assert (kept.ba_observations_base, kept.ba_observations_adapted, kept.ref_registered) == (916, 776, n)
+    assert (kept.mvc_base, kept.n_matches) == (2.0, 40)  # the held-out medians stay on the record
+    assert not support_decision(ref, idx, out(near), out(far), supported="adapted", **counts).accepted
+    assert not support_decision(ref, idx, out(near), out(near), supported="adapted", **counts).accepted  # tie
+    sub = np.array([0, 2])  # the views that adjustment refined only
+    assert support_decision(ref[sub], sub, out(far), out(near), supported="adapted", **counts).ref_registered == 2

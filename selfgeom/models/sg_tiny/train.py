@@ -774,6 +774,7 @@ def _train_head(
     _freeze_all_but(model, r"^camera_head\.")
     gen = torch.Generator().manual_seed(cfg.seed)
     features_path = run_dir / FEATURES_FILE
+    features_s = 0.0
     if features_path.is_file():
         flat = load_file(str(features_path))
         batches = [
@@ -781,8 +782,10 @@ def _train_head(
             for b in sorted({int(k.split(".", 1)[0]) for k in flat})
         ]
     else:
+        t_features = time.monotonic()
         pool = load_pool(train_seeds, cfg.pool_dir, **shape)
         batches = _head_features(cfg, model, pool, gen)
+        features_s = time.monotonic() - t_features
         tmp = features_path.with_name(f".tmp-{uuid.uuid4().hex}-{features_path.name}")
         save_file({f"{b}.{k}": v.contiguous() for b, batch in enumerate(batches) for k, v in batch.items()}, str(tmp))
         os.replace(tmp, features_path)
@@ -794,7 +797,7 @@ def _train_head(
     ckpt = run_dir / CHECKPOINT_FILE
     meta: dict[str, Any] = {
         "trajectory_key": cfg.trajectory_key(), "step": 0, "wall_s": 0.0, "history": [], "val": [], "best": None,
-        "done": False,
+        "done": False, "features_s": features_s,
     }  # fmt: skip
     if ckpt.is_file():
         old = _load_checkpoint(ckpt, model, opt, draw)
@@ -1000,7 +1003,8 @@ def _markdown(card: dict[str, Any]) -> str:
         ),
         (
             f"- wall time: {tr['wall_s'] / 60:.1f} min of training on {tr['threads']} CPU thread(s)"
-            f" (+{tr['card_s']:.0f} s model card)"
+            + (f" (+{tr['features_s'] / 60:.1f} min computing the cached features)" if tr.get("features_s") else "")
+            + f" (+{tr['card_s']:.0f} s model card)"
         ),
         f"- data: {tr['data']}",
         f"- losses: {tr['losses']}",
@@ -1055,6 +1059,23 @@ def _kept_sections(md: Path) -> str:
     text = md.read_text(encoding="utf-8")
     at = text.find(f"\n{KEPT_SECTION}\n")
     return "" if at < 0 else text[at + 1 :]
+
+
+def _losses_note(cfg: TrainTinyConfig) -> str:
+    """The model card's description of what was trained on which losses."""
+    schedule = "AdamW with warm-up and cosine decay"
+    if cfg.head_feature_clips:
+        return (
+            f"the camera head alone (every other tensor frozen as loaded from the warm start) on "
+            f"{cfg.head_feature_clips} training clips whose frozen outputs (camera tokens, solved cameras, "
+            "focal) were computed once: pairwise relative rotation geodesic + translation L1 + direction "
+            f"(1-cos) of the corrected cameras, log focal L1; {schedule}"
+        )
+    return (
+        "confidence-weighted scale-invariant log-depth L1 + scene-scale term, pairwise relative "
+        "rotation geodesic + translation L1 + direction (1-cos) of the solved cameras, log focal L1, "
+        f"all-pairs cell match cross-entropy + sub-cell match smooth L1; {schedule}"
+    )
 
 
 def write_model_card(
@@ -1118,6 +1139,7 @@ def write_model_card(
             "best_step": meta["best"]["step"],
             "best_val": meta["best"],
             "wall_s": meta["wall_s"],
+            "features_s": meta.get("features_s"),
             "threads": cfg.threads,
             "card_s": 0.0,
             "data": (
@@ -1127,12 +1149,7 @@ def write_model_card(
                 f"{list(cfg.n_views_choices)} views, stride <= {cfg.max_stride}, random view order; validation "
                 f"seeds {VAL_SEEDS.start}..{VAL_SEEDS.start + cfg.n_val_scenes - 1}"
             ),
-            "losses": (
-                "confidence-weighted scale-invariant log-depth L1 + scene-scale term, pairwise relative "
-                "rotation geodesic + translation L1 + direction (1-cos) of the solved cameras, log focal L1, "
-                "all-pairs cell match cross-entropy + sub-cell match smooth L1; AdamW with warm-up and "
-                "cosine decay"
-            ),
+            "losses": _losses_note(cfg),
             "val_curve": meta["val"],
         },
         "heldout_synthetic": {
