@@ -47,10 +47,10 @@ def record_path(path: str | Path) -> str:
 
 SYNTHETIC_MATCHER: dict[str, str] = {"backend": "sift"}
 """The synthetic suites' pseudo-correspondences (bench_quality's synthetic suite, bench_ablations,
-bench_peers), set over the ``demo`` preset they start from: SIFT. On these small renders sg-tiny +
-Self-Geometry after the guard gains more with SIFT than with ALIKED + LightGlue at the demo's settings
-(bench_quality: +72 % vs +53 % AUC@30; ``--matcher-backend lightglue`` runs the comparison), and every
-recorded suite before the demo switched to ALIKED + LightGlue matched with SIFT."""
+bench_peers), set over the ``demo`` preset they start from so that the suites do not follow a change of
+the demo's matcher: SIFT. On these small renders sg-tiny + Self-Geometry after the guard gains more with
+SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +53 % AUC@30;
+``--matcher-backend lightglue`` with ``--matcher-option`` runs the comparison)."""
 
 
 BENCH_SEED0 = 200100

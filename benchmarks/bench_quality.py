@@ -20,7 +20,7 @@ Suites:
 Protocol, per scene, the same code users run (:func:`selfgeom.pipeline.scene.run_scene`, plain
 engine) with :class:`~selfgeom.pipeline.config.RunConfig` preset ``demo`` (sg-tiny, COLMAP
 ``small-images``, evaluation with 100,000 sampled points) with SIFT matches on the synthetic scenes
-(:data:`_common.SYNTHETIC_MATCHER`; the demo itself matches with ALIKED + LightGlue) but the full TTA preset ``sg-tiny``
+(:data:`_common.SYNTHETIC_MATCHER`) but the full TTA preset ``sg-tiny``
 (50 iterations where the demo runs 25; lr 3e-3, LoRA r 16 — the documented deviations from the
 paper's values):
 

@@ -14,8 +14,8 @@ enter any stage key: changing them never recomputes anything.
 
 Presets:
 
-- ``demo``: CPU, sg-tiny, ALIKED + LightGlue matches at settings for small synthetic renders (see
-  the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
+- ``demo``: CPU, sg-tiny, SIFT matches (the method's pseudo-correspondences on small synthetic
+  renders; see the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
   leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
@@ -77,20 +77,21 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
-# The demo's small synthetic renders: ALIKED + LightGlue (the default backend, SIFT where its weights are
-# missing) on renders enlarged to 1024 px and LightGlue's match-probability threshold raised to 0.7. At
-# the run defaults (384 px, 0.1) LightGlue links views that see different sides of the room with low
-# scores, and those all-wrong pairs survive the filter; at 0.7 none remain and the kept matches are 2.3x
-# SIFT's correct ones at higher precision (benchmarks/RESULTS.md: demo scene, held-out suite).
-_DEMO_MATCHER: dict[str, Any] = {"min_image_side_px": 1024, "filter_threshold": 0.7}
+# The demo's small synthetic renders: SIFT pseudo-correspondences. ALIKED + LightGlue (the run default) needs
+# these renders enlarged to 1024 px and its match threshold raised to 0.7 (at 384 px / 0.1 it links views that
+# see different sides of the room, and those all-wrong pairs survive the filter); even so, the sample scene's
+# adaptation was kept with two torch threads (AUC@30 0.22 -> 0.36) and rejected with one (no gain), where SIFT's
+# is kept with either, and on the held-out suite (benchmarks/RESULTS.md) the guarded gain is +72 % with SIFT and
+# +53 % with ALIKED + LightGlue at those settings. `selfgeom run` keeps the ALIKED + LightGlue default (real
+# photographs, where it finds about three times SIFT's correct matches).
 _DEMO: dict[str, Any] = {
-    "matcher": _DEMO_MATCHER,
+    "matcher": {"backend": "sift"},
     "adapt": {"tta": _tta("sg-tiny")},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
 }
 _FAST: dict[str, Any] = {
-    "matcher": _DEMO_MATCHER,
+    "matcher": {"backend": "sift"},
     "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10})},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 20_000},

@@ -58,10 +58,10 @@ def quality(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dic
 def test_the_synthetic_suites_match_with_sift_and_real_scenes_with_the_default(tmp_path) -> None:
     syn = bench_quality.base_config(tmp_path).matcher
     real = bench_quality.base_config(tmp_path, real=True).matcher
-    comparison = bench_quality.base_config(tmp_path, matcher={"backend": "lightglue"}).matcher
+    options = bench_quality.matcher_changes("lightglue", ["filter_threshold=0.7", "min_image_side_px=1024"])
+    comparison = bench_quality.base_config(tmp_path, matcher=options).matcher
     assert syn.backend == C.SYNTHETIC_MATCHER["backend"] == "sift"
     assert (real.backend, real.min_image_side_px, real.filter_threshold) == ("auto", 384, 0.1)
-    # the comparison run keeps the demo preset's settings for small renders
     assert (comparison.backend, comparison.min_image_side_px, comparison.filter_threshold) == ("lightglue", 1024, 0.7)
 
 

@@ -73,27 +73,24 @@ def test_default_matcher_is_aliked_lightglue_from_the_package():
 
 
 @needs_package
-@pytest.mark.parametrize("preset", ["demo", "fast", None])
-def test_the_demo_and_a_plain_run_match_with_aliked_lightglue(preset):
-    """A fresh `make demo` / `selfgeom run` with no matcher options resolves to the packaged ALIKED +
-    LightGlue; the demo presets enlarge the small renders to 1024 px and raise the match threshold."""
+def test_a_plain_run_matches_with_aliked_lightglue_and_the_demo_with_sift():
+    """`selfgeom run` with no matcher options resolves to the packaged ALIKED + LightGlue; the demo presets
+    choose SIFT for their small renders (the comment on the presets says why)."""
     from selfgeom.pipeline.config import RunConfig
 
-    run = RunConfig.preset(preset) if preset else RunConfig()
-    concrete, reason = resolve_matcher(run.stage_config("match"))
+    concrete, reason = resolve_matcher(RunConfig().stage_config("match"))
     assert (concrete.backend, concrete.features) == ("lightglue", "aliked") and "found" in reason
-    small_renders = (concrete.min_image_side_px, concrete.filter_threshold)
-    assert small_renders == ((1024, 0.7) if preset else (384, 0.1))
+    for preset in ("demo", "fast"):
+        concrete, reason = resolve_matcher(RunConfig.preset(preset).stage_config("match"))
+        assert (concrete.backend, reason) == ("sift", "configured")
 
 
 def test_a_sift_run_is_keyed_without_lightglue_settings(no_weights):
-    """The demo's LightGlue settings for small renders leave a SIFT run (chosen, or the fallback) and
-    its match key as they are with the defaults."""
-    from selfgeom.pipeline.config import RunConfig
-
-    demo = RunConfig.preset("demo").stage_config("match")
+    """LightGlue settings leave a SIFT run (chosen, or the fallback of ``auto``) and its match key as
+    they are with the defaults."""
+    tuned = MatcherConfig(min_image_side_px=1024, filter_threshold=0.7, depth_confidence=-1)
     plain = MatcherConfig(backend="sift").concrete()
-    assert resolve_matcher(demo)[0] == plain == demo.replace(backend="sift").concrete()
+    assert resolve_matcher(tuned)[0] == plain == tuned.replace(backend="sift").concrete()
     assert MatcherConfig(backend="sift", ratio=0.7).concrete() != plain  # SIFT's own settings still count
 
 
