@@ -49,7 +49,7 @@ SYNTHETIC_MATCHER: dict[str, str] = {"backend": "sift"}
 """The synthetic suites' pseudo-correspondences (bench_quality's synthetic suite, bench_ablations,
 bench_peers), set over the ``demo`` preset they start from so that the suites do not follow a change of
 the demo's matcher: SIFT. On these small renders sg-tiny + Self-Geometry after the guard gains more with
-SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +53 % AUC@30;
+SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +55 % AUC@30;
 ``--matcher-backend lightglue`` with ``--matcher-option`` runs the comparison)."""
 
 

@@ -82,7 +82,7 @@ _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 # see different sides of the room, and those all-wrong pairs survive the filter); even so, the sample scene's
 # adaptation was kept with two torch threads (AUC@30 0.22 -> 0.36) and rejected with one (no gain), where SIFT's
 # is kept with either, and on the held-out suite (benchmarks/RESULTS.md) the guarded gain is +72 % with SIFT and
-# +53 % with ALIKED + LightGlue at those settings. `selfgeom run` keeps the ALIKED + LightGlue default (real
+# +55 % with ALIKED + LightGlue at those settings. `selfgeom run` keeps the ALIKED + LightGlue default (real
 # photographs, where it finds about three times SIFT's correct matches).
 _DEMO: dict[str, Any] = {
     "matcher": {"backend": "sift"},
