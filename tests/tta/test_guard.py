@@ -145,57 +145,55 @@ def _rotated(cam: torch.Tensor, angles_rad: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _far_and_near(seed: int) -> tuple[VFMOutput, VFMOutput, VFMOutput]:
+    """The exact scene and two models of it: views turned by up to 0.5 rad (far) and 0.05 rad (near)."""
+    exact, _ = _scene()
+    n = exact.cam_from_world.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    models = []
+    for scale in (0.5, 0.05):
+        cam = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * scale)
+        models.append(VFMOutput(cam_from_world=cam, K=exact.K, depth=exact.depth, depth_conf=exact.depth_conf))
+    return exact, models[0], models[1]
+
+
 def test_consensus_keeps_the_model_closer_to_agreeing_adjustments_and_abstains_otherwise() -> None:
     """Both adjustments at the exact cameras: the model nearer to them is kept, in either order, and
     an equal one is rejected; adjustments that disagree (one wrong by tens of degrees) decide nothing."""
-    exact, _ = _scene()
+    exact, far, near = _far_and_near(0)
     n = exact.cam_from_world.shape[0]
-    g = torch.Generator().manual_seed(0)
-    far = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.5)
-    near = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.05)
-
-    def out(cam: torch.Tensor) -> VFMOutput:
-        return VFMOutput(cam_from_world=cam, K=exact.K, depth=exact.depth, depth_conf=exact.depth_conf)
-
     ref = exact.cam_from_world.numpy()
     idx = np.arange(n)
-    better = consensus_decision(ref, ref, idx, out(far), out(near), min_consensus=0.9)
+    better = consensus_decision(ref, ref, idx, far, near, min_consensus=0.9)
     assert better is not None and better.accepted and better.signal == "consensus"
     assert better.consensus_auc == pytest.approx(1.0) and better.ref_auc_adapted > better.ref_auc_base
     assert better.ref_registered == n and "bundle adjustments" in better.reason
-    worse = consensus_decision(ref, ref, idx, out(near), out(far), min_consensus=0.9)
+    worse = consensus_decision(ref, ref, idx, near, far, min_consensus=0.9)
     assert worse is not None and not worse.accepted
-    assert not consensus_decision(ref, ref, idx, out(near), out(near), min_consensus=0.9).accepted  # tie
+    assert not consensus_decision(ref, ref, idx, near, near, min_consensus=0.9).accepted  # tie
     disagree = _rotated(exact.cam_from_world, torch.linspace(0.0, 1.2, n, dtype=torch.float64)).numpy()
-    assert consensus_decision(ref, disagree, idx, out(far), out(near), min_consensus=0.9) is None
+    assert consensus_decision(ref, disagree, idx, far, near, min_consensus=0.9) is None
     # a subset of the views: the models are compared on those views only
     sub = np.array([0, 2])
-    part = consensus_decision(ref[sub], ref[sub], sub, out(far), out(near), min_consensus=0.9)
+    part = consensus_decision(ref[sub], ref[sub], sub, far, near, min_consensus=0.9)
     assert part is not None and part.ref_registered == 2
 
 
 def test_support_keeps_the_model_nearer_the_better_supported_adjustment() -> None:
     """The reference is the adjustment that kept more observations, whichever start it came from: an
     adjustment from the baseline's cameras can still end nearer the adapted model (measured on the
-    sample scene with the sixth sg-tiny release), so the verdict compares poses, not counts."""
-    exact, _ = _scene()
+    sample scene with a camera-head sg-tiny), so the verdict compares poses, not counts."""
+    exact, far, near = _far_and_near(1)
     n = exact.cam_from_world.shape[0]
-    g = torch.Generator().manual_seed(1)
-    far = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.5)
-    near = _rotated(exact.cam_from_world, torch.rand(n, generator=g, dtype=torch.float64) * 0.05)
-
-    def out(cam: torch.Tensor) -> VFMOutput:
-        return VFMOutput(cam_from_world=cam, K=exact.K, depth=exact.depth, depth_conf=exact.depth_conf)
-
     held = GuardDecision(False, 2.0, 3.0, 1.0, 1.5, "held-out", 2, 40)
     ref, idx = exact.cam_from_world.numpy(), np.arange(n)
     counts = {"observations_base": 916, "observations_adapted": 776}
-    kept = support_decision(ref, idx, out(far), out(near), supported="baseline", holdout=held, **counts)
+    kept = support_decision(ref, idx, far, near, supported="baseline", holdout=held, **counts)
     assert kept.accepted and kept.signal == "support" and kept.ref_auc_adapted > kept.ref_auc_base
     assert "from the baseline cameras" in kept.reason and "916 from the baseline's, 776" in kept.reason
     assert (kept.ba_observations_base, kept.ba_observations_adapted, kept.ref_registered) == (916, 776, n)
     assert (kept.mvc_base, kept.n_matches) == (2.0, 40)  # the held-out medians stay on the record
-    assert not support_decision(ref, idx, out(near), out(far), supported="adapted", **counts).accepted
-    assert not support_decision(ref, idx, out(near), out(near), supported="adapted", **counts).accepted  # tie
+    assert not support_decision(ref, idx, near, far, supported="adapted", **counts).accepted
+    assert not support_decision(ref, idx, near, near, supported="adapted", **counts).accepted  # tie
     sub = np.array([0, 2])  # the views that adjustment refined only
-    assert support_decision(ref[sub], sub, out(far), out(near), supported="adapted", **counts).ref_registered == 2
+    assert support_decision(ref[sub], sub, far, near, supported="adapted", **counts).ref_registered == 2
