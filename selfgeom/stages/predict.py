@@ -218,18 +218,17 @@ def _bundle_decisions(
             return None, None, f"the bundle adjustment from the {model} cameras was rejected ({built.rejected})"
         adjusted.append(built.adjusted_poses())
         observations.append(int(built.reconstruction.compute_num_observations()))
-    counts = (observations[0], observations[1])
+    n_base, n_adapted = observations
     (T_b, ok_b), (T_a, ok_a) = adjusted
     enough = max(2, math.ceil(config.guard_min_registered * len(names)))
     support: Callable[..., GuardDecision] | None = None
-    if counts[0] != counts[1]:
-        supported = "adapted" if counts[1] > counts[0] else "baseline"
-        T_s, ok_s = adjusted[1] if supported == "adapted" else adjusted[0]
+    if n_base != n_adapted:
+        T_s, ok_s = adjusted[int(n_adapted > n_base)]  # the better-supported adjustment
         views = np.flatnonzero(ok_s)
         if len(views) >= enough:
             support = functools.partial(
-                support_decision, T_s[views], views, baseline, adapted, supported=supported,
-                observations_base=counts[0], observations_adapted=counts[1],
+                support_decision, T_s[views], views, baseline, adapted, observations_base=n_base,
+                observations_adapted=n_adapted,
             )  # fmt: skip
 
     both = np.flatnonzero(ok_b & ok_a)
@@ -243,7 +242,7 @@ def _bundle_decisions(
     if verdict is None:
         note = f"the bundle adjustments from the two models' cameras disagree (AUC@30 < {config.guard_consensus_min_auc:g})"
         return None, support, note
-    return dataclasses.replace(verdict, ba_observations_base=counts[0], ba_observations_adapted=counts[1]), support, ""
+    return dataclasses.replace(verdict, ba_observations_base=n_base, ba_observations_adapted=n_adapted), support, ""
 
 
 def _reference_decision(

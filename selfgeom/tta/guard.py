@@ -229,13 +229,28 @@ def reference_decision(
     """Accept ``adapted`` iff its poses agree better with the reference's than the baseline's do
     (pose AUC@``threshold_deg`` on the registered views ``indices``, ties rejected). The held-out
     medians of ``holdout`` (if given) are recorded beside the verdict."""
+    return _agreement_verdict(
+        "reference", f"agreement with the COLMAP reference ({len(indices)} registered views, AUC@{threshold_deg})",
+        reference_cam_from_world, indices, baseline, adapted, threshold_deg, holdout,
+    )  # fmt: skip
+
+
+def _agreement_verdict(
+    signal: str,
+    describe: str,
+    reference_cam_from_world: np.ndarray,
+    indices: np.ndarray,
+    baseline: VFMOutput,
+    adapted: VFMOutput,
+    threshold_deg: int,
+    holdout: GuardDecision | None,
+    **extra: float,
+) -> GuardDecision:
+    """The :func:`_pose_verdict` of both models' agreement with one reference (``describe`` opens its reason)."""
     a_b = reference_agreement(baseline.cam_from_world, reference_cam_from_world, indices, threshold_deg)
     a_a = reference_agreement(adapted.cam_from_world, reference_cam_from_world, indices, threshold_deg)
-    reason = (
-        f"agreement with the COLMAP reference ({len(indices)} registered views, AUC@{threshold_deg}) "
-        f"{a_b:.3f} -> {a_a:.3f}"
-    )
-    return _pose_verdict("reference", a_b, a_a, reason, len(indices), threshold_deg, holdout)
+    reason = f"{describe} {a_b:.3f} -> {a_a:.3f}"
+    return _pose_verdict(signal, a_b, a_a, reason, len(indices), threshold_deg, holdout, **extra)
 
 
 def _pose_verdict(
@@ -327,25 +342,25 @@ def support_decision(
     baseline: VFMOutput,
     adapted: VFMOutput,
     *,
-    supported: str,
     observations_base: int,
     observations_adapted: int,
     threshold_deg: int = 30,
     holdout: GuardDecision | None = None,
 ) -> GuardDecision:
-    """The verdict where the two bundle adjustments end in different cameras: the one that kept more
-    observations of the scene's matches within the final limits (started from the ``supported``
-    model's cameras, ``"baseline"`` or ``"adapted"``) lies in the better basin (COLMAP, too, keeps its
-    largest model) and is the reference; ``adapted`` is accepted iff its poses agree better with it
-    (pose AUC@``threshold_deg`` on the views ``indices`` that adjustment refined; ``refined`` ``(R, 4, 4)``;
-    ties rejected). The better basin does not make its start the better model: an adjustment from the
-    baseline's cameras may keep more observations and still end nearer the adapted model's poses."""
-    a_b = reference_agreement(baseline.cam_from_world, refined, indices, threshold_deg)
-    a_a = reference_agreement(adapted.cam_from_world, refined, indices, threshold_deg)
-    reason = (
-        f"agreement with the bundle adjustment of the matches from the {supported} cameras, which kept more "
+    """The verdict where the two bundle adjustments end in different cameras: ``refined`` ``(R, 4, 4)``
+    is the one that kept more observations of the scene's matches within the final limits (the
+    adapted model's start iff ``observations_adapted > observations_base``), which lies in the better
+    basin (COLMAP, too, keeps its largest model) and is the reference; ``adapted`` is accepted iff its
+    poses agree better with it (pose AUC@``threshold_deg`` on the views ``indices`` that adjustment
+    refined; ties rejected). The better basin does not make its start the better model: an adjustment
+    from the baseline's cameras may keep more observations and still end nearer the adapted model's poses."""
+    start = "adapted" if observations_adapted > observations_base else "baseline"
+    describe = (
+        f"agreement with the bundle adjustment of the matches from the {start} cameras, which kept more "
         f"observations ({observations_base} from the baseline's, {observations_adapted} from the adapted's; "
-        f"{len(indices)} views) {a_b:.3f} -> {a_a:.3f}"
+        f"{len(indices)} views)"
     )
     counts = {"ba_observations_base": observations_base, "ba_observations_adapted": observations_adapted}
-    return _pose_verdict("support", a_b, a_a, reason, len(indices), threshold_deg, holdout, **counts)
+    return _agreement_verdict(
+        "support", describe, refined, indices, baseline, adapted, threshold_deg, holdout, **counts
+    )

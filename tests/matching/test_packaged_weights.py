@@ -4,6 +4,7 @@ an exact-GT homography pair. Tests that need the package skip without it."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -13,6 +14,7 @@ import torch
 from selfgeom.errors import BadInputError
 from selfgeom.matching import MatcherConfig, create_matcher, resolve_matcher, weights
 from selfgeom.matching.aliked import aliked_features
+from selfgeom.matching.base import LIGHTGLUE_ONLY_FIELDS
 from selfgeom.matching.lightglue import LightGlueMatcher
 from selfgeom.matching.sift import SiftMatcher
 
@@ -92,6 +94,7 @@ def test_a_sift_run_is_keyed_without_lightglue_settings(no_weights):
     plain = MatcherConfig(backend="sift").concrete()
     assert resolve_matcher(tuned)[0] == plain == tuned.replace(backend="sift").concrete()
     assert MatcherConfig(backend="sift", ratio=0.7).concrete() != plain  # SIFT's own settings still count
+    assert set(LIGHTGLUE_ONLY_FIELDS) <= {f.name for f in dataclasses.fields(MatcherConfig)}  # no misspelt name
 
 
 def test_without_weights_the_default_falls_back_to_sift_with_a_reason(no_weights, caplog):

@@ -194,20 +194,39 @@ def test_consensus_signal_adjusts_from_both_models_and_falls_back(adapted, tmp_p
         assert "bundle adjustments" in info["reason"] and info["ref_registered"] == len(idx)
     else:  # both adjustments ran (the spy was called) and there is no COLMAP reference: support decides
         assert info["signal"] == "support"
-    # adjustments that disagree: the support verdict (no COLMAP reference here), its counts recorded
+    # adjustments that disagree: the support verdict where one adjustment kept more observations (no
+    # COLMAP reference here); on this small scene both may keep the same, and then the held-out residuals decide
     monkeypatch.setattr(predict_module, "consensus_decision", lambda *a, **k: None)
     run_predict(PredictConfig(guard_consensus_min_auc=0.5), layout, scene)
     info = _guard(layout, scene)
     assert "the bundle adjustments from the two models' cameras disagree" in info["reason"]
-    if info["signal"] == "support":  # the adjustment that kept more observations is the reference
-        counts = info["ba_observations_base"], info["ba_observations_adapted"]
-        assert min(counts) > 0 and counts[0] != counts[1]
-        start = "adapted" if counts[1] > counts[0] else "baseline"
-        assert f"bundle adjustment of the matches from the {start} cameras" in info["reason"]
-        assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
-        assert info["ref_registered"] >= 0.8 * n_views
-    else:  # equal counts name no better-supported adjustment: the held-out residuals decide
-        assert info["signal"] == "holdout"
+    assert info["signal"] == (
+        "support" if info["ba_observations_base"] != info["ba_observations_adapted"] else "holdout"
+    )
+    # fewer observations in the adjustment from the adapted cameras: the baseline's is the reference
+    from selfgeom.export import colmap as colmap_module
+
+    build = colmap_module.build_model
+    built_models: list = []
+
+    def adapted_start_keeps_fewer(*args, **kwargs):
+        built = build(*args, **kwargs)
+        built_models.append(built)
+        if len(built_models) == 2:  # the adjustment from the adapted cameras
+            rec, base_obs = built.reconstruction, built_models[0].reconstruction.compute_num_observations()
+            while rec.compute_num_observations() >= base_obs:
+                rec.delete_point3D(min(rec.point3D_ids()))
+        return built
+
+    monkeypatch.setattr(colmap_module, "build_model", adapted_start_keeps_fewer)
+    run_predict(PredictConfig(guard_consensus_min_auc=0.4), layout, scene)  # a new key: the stage runs again
+    info = _guard(layout, scene)
+    assert (
+        info["signal"] == "support" and "bundle adjustment of the matches from the baseline cameras" in info["reason"]
+    )
+    assert info["ba_observations_base"] > info["ba_observations_adapted"] > 0
+    assert info["accepted"] == (info["ref_auc_adapted"] > info["ref_auc_base"])
+    assert info["ref_registered"] >= 0.8 * n_views
     assert info["source"] == ("adapted" if info["accepted"] else "baseline")
     with pytest.raises(ConfigError, match="guard_consensus_min_auc"):
         PredictConfig(guard_consensus_min_auc=0.0)

@@ -188,12 +188,14 @@ def test_support_keeps_the_model_nearer_the_better_supported_adjustment() -> Non
     held = GuardDecision(False, 2.0, 3.0, 1.0, 1.5, "held-out", 2, 40)
     ref, idx = exact.cam_from_world.numpy(), np.arange(n)
     counts = {"observations_base": 916, "observations_adapted": 776}
-    kept = support_decision(ref, idx, far, near, supported="baseline", holdout=held, **counts)
+    kept = support_decision(ref, idx, far, near, holdout=held, **counts)
     assert kept.accepted and kept.signal == "support" and kept.ref_auc_adapted > kept.ref_auc_base
     assert "from the baseline cameras" in kept.reason and "916 from the baseline's, 776" in kept.reason
     assert (kept.ba_observations_base, kept.ba_observations_adapted, kept.ref_registered) == (916, 776, n)
     assert (kept.mvc_base, kept.n_matches) == (2.0, 40)  # the held-out medians stay on the record
-    assert not support_decision(ref, idx, near, far, supported="adapted", **counts).accepted
-    assert not support_decision(ref, idx, near, near, supported="adapted", **counts).accepted  # tie
+    assert not support_decision(ref, idx, near, far, **counts).accepted
+    assert not support_decision(ref, idx, near, near, **counts).accepted  # tie
     sub = np.array([0, 2])  # the views that adjustment refined only
-    assert support_decision(ref[sub], sub, far, near, supported="adapted", **counts).ref_registered == 2
+    assert support_decision(ref[sub], sub, far, near, **counts).ref_registered == 2
+    more_adapted = {"observations_base": 776, "observations_adapted": 916}
+    assert "from the adapted cameras" in support_decision(ref, idx, far, near, **more_adapted).reason

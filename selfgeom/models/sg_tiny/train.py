@@ -1063,17 +1063,16 @@ def _kept_sections(md: Path) -> str:
 
 def _losses_note(cfg: TrainTinyConfig) -> str:
     """The model card's description of what was trained on which losses."""
+    cameras = "pairwise relative rotation geodesic + translation L1 + direction (1-cos) of the {} cameras, log focal L1"
     schedule = "AdamW with warm-up and cosine decay"
     if cfg.head_feature_clips:
         return (
             f"the camera head alone (every other tensor frozen as loaded from the warm start) on "
             f"{cfg.head_feature_clips} training clips whose frozen outputs (camera tokens, solved cameras, "
-            "focal) were computed once: pairwise relative rotation geodesic + translation L1 + direction "
-            f"(1-cos) of the corrected cameras, log focal L1; {schedule}"
+            f"focal) were computed once: {cameras.format('corrected')}; {schedule}"
         )
     return (
-        "confidence-weighted scale-invariant log-depth L1 + scene-scale term, pairwise relative "
-        "rotation geodesic + translation L1 + direction (1-cos) of the solved cameras, log focal L1, "
+        f"confidence-weighted scale-invariant log-depth L1 + scene-scale term, {cameras.format('solved')}, "
         f"all-pairs cell match cross-entropy + sub-cell match smooth L1; {schedule}"
     )
 
