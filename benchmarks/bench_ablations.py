@@ -26,6 +26,11 @@ labelled against GT with :func:`selfgeom.matching.quality.label_scene_matches` (
 reprojection of ``x_i`` is visible in ``j`` within 2 px of ``x_j``, occlusion test 3 %; matches
 without GT depth are unknown and left out of precision). The re-filter inside TTA is not scored.
 
+Noise floor: blocks ``noise`` / ``noise-fan`` run ``ours`` / ``fan-ours`` with TTA seeds 1 and 2
+(:data:`SEEDS`; the LoRA initialisation and the FAN sampler change, nothing else); the spread of
+their scores is the floor for the blocks that sample views the same way (:data:`NOISE_BLOCKS`): a
+block whose variants all lie within it is marked "not distinguishable".
+
 Metrics: AUC@1/3/30, F1 w/ p. and w/o p. (the paper's ablation columns) and depth AbsRel, mean
 over scenes. "Ordering": per block, variants ranked by the mean of the five paper columns, ours
 vs the paper's (VGGT on ETH3D); differences are listed, and a block whose scores all lie within
@@ -94,6 +99,12 @@ VARIANTS: tuple[tuple[str, str, str, str | None, str | None, tuple[float, ...] |
     ("fan-order", "fan-ours", "A: sequential (Ours)", None, None, (0.07, 0.27, 0.83, 0.47, 0.60)),
     ("fan-order", "order-asc", "B: asc. match count", "order-asc", None, (0.06, 0.26, 0.82, 0.47, 0.59)),
     ("fan-order", "order-desc", "C: desc. match count", "order-desc", None, (0.07, 0.26, 0.82, 0.45, 0.61)),
+    ("noise", "ours", "TTA seed 0 (Ours)", None, None, None),
+    ("noise", "ours-seed1", "TTA seed 1", None, None, None),
+    ("noise", "ours-seed2", "TTA seed 2", None, None, None),
+    ("noise-fan", "fan-ours", "TTA seed 0 (Ours, FAN)", None, None, None),
+    ("noise-fan", "fan-ours-seed1", "TTA seed 1", None, None, None),
+    ("noise-fan", "fan-ours-seed2", "TTA seed 2", None, None, None),
 )
 PAPER_FILTER_QUALITY = {
     "filter-raw": (0.39, 1.00, 0.73),
@@ -102,11 +113,21 @@ PAPER_FILTER_QUALITY = {
     "ours": (0.63, 0.88, 0.75),
 }
 """Paper's filtering table, Precision / Recall / F1 (its Raw F1 0.73 is as printed)."""
-FAN_VARIANTS = frozenset({"fan-ours", "bin30", "bin45", "fixed-target", "dynamic-target", "order-asc", "order-desc"})
+FAN_VARIANTS = frozenset(
+    {"fan-ours", "bin30", "bin45", "fixed-target", "dynamic-target", "order-asc", "order-desc"}
+    | {"fan-ours-seed1", "fan-ours-seed2"}
+)
 """Variants of the FAN blocks: they sample one source view per SO(3) bin per iteration (the paper's
 ANS), where the sg-tiny preset shows every view every iteration and bins and orders would not matter."""
+SEEDS = {"ours-seed1": 1, "ours-seed2": 2, "fan-ours-seed1": 1, "fan-ours-seed2": 2}
+"""The noise blocks' variants: ``ours`` / ``fan-ours`` with another TTA seed (LoRA's initial A, the
+FAN sampler), every other variant seed 0."""
+NOISE_BLOCKS = {"noise": ("losses", "gd", "filtering"), "noise-fan": ("fan-bins", "fan-target", "fan-order")}
+"""Noise block -> the paper blocks whose variants it shares its sampling with: the score spread of
+the same variant over seeds is the floor below which those blocks' orderings say nothing."""
 TIE_TOL = 0.005
-"""Score spread within a block below which its variants count as not distinguishable."""
+"""Score spread within a block below which its variants count as not distinguishable (with a noise
+block run, the larger of this and its spread)."""
 SMALL_VARIANTS = ("ours", "no-ec", "gd-none", "filter-raw", "fan-ours", "bin30", "fixed-target", "order-asc")
 
 
@@ -120,16 +141,22 @@ def variant_specs(names: Sequence[str] | None = None) -> dict[str, tuple[str | N
 
 
 def variant_config(
-    base: Any, tta_preset: str | None, filter_preset: str | None, iterations: int, *, fan: bool = False
+    base: Any,
+    tta_preset: str | None,
+    filter_preset: str | None,
+    iterations: int,
+    *,
+    fan: bool = False,
+    seed: int = 0,
 ) -> Any:
-    """``base`` RunConfig with the sg-tiny TTA at ``iterations``, no hold-out, plus the variant's
-    overrides (``fan``: one source view per bin per iteration, :data:`FAN_VARIANTS`)."""
+    """``base`` RunConfig with the sg-tiny TTA at ``iterations``, no hold-out, TTA ``seed``, plus the
+    variant's overrides (``fan``: one source view per bin per iteration, :data:`FAN_VARIANTS`)."""
     from selfgeom.matching.filtering import FilterConfig
     from selfgeom.stages.filter import FilterStageConfig
     from selfgeom.stages.select_views import SelectViewsConfig
     from selfgeom.tta.config import TTAConfig
 
-    tta = TTAConfig.preset("sg-tiny", optim={"iterations": iterations}, guard={"enabled": False})
+    tta = TTAConfig.preset("sg-tiny", optim={"iterations": iterations}, guard={"enabled": False}, seed=seed)
     if fan:
         tta = tta.replace(fan={"views_per_bin": 1})
     if tta_preset is not None:
@@ -228,7 +255,9 @@ def run_scene_variants(
     out: dict[str, Any] = {"scene": manifest.scene_id, "variants": {}}
     first = True
     for name, (tta_preset, filter_preset) in variants.items():
-        cfg = variant_config(base, tta_preset, filter_preset, iterations, fan=name in FAN_VARIANTS)
+        cfg = variant_config(
+            base, tta_preset, filter_preset, iterations, fan=name in FAN_VARIANTS, seed=SEEDS.get(name, 0)
+        )
         sources = ["baseline", "predict"] if first else ["predict"]
         cfg = cfg.replace(evaluate={"sources": sources})
         run = C.run_pipeline(cfg, manifest, stages)
@@ -292,6 +321,7 @@ def summarise(scenes: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> d
             quality[name] = pooled_filter_quality(fq)
         conflict[name] = C.mean(r.get("adapt", {}).get("grad_conflict_share") for r in recs)
     blocks: dict[str, Any] = {}
+    floors: dict[str, float] = {}
     for block in dict.fromkeys(v[0] for v in VARIANTS):
         rows = [v for v in VARIANTS if v[0] == block and v[1] in variants]
         if not rows:  # none of this block's variants was run (e.g. --small)
@@ -318,12 +348,23 @@ def summarise(scenes: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> d
             ],
             "order_ours": ours_order,
             "order_paper": paper_order,
-            "same_best": bool(ours_order) and ours_order[0] == paper_order[0],
+            "noise": block in NOISE_BLOCKS,
+            "same_best": bool(ours_order) and bool(paper_order) and ours_order[0] == paper_order[0],
             "same_order": [n for n in ours_order if n in paper_order] == paper_order,
             "score_spread": spread,
-            "distinguishable": spread > TIE_TOL,
         }
+        if block in NOISE_BLOCKS and len(scores) > 1:
+            floors.update(dict.fromkeys(NOISE_BLOCKS[block], spread))
+    for block, b in blocks.items():
+        b["noise_floor"] = floors.get(block)
+        b["distinguishable"] = b["score_spread"] > max(TIE_TOL, floors.get(block, 0.0))
     return {"means": means, "filter_quality": quality, "grad_conflict_share": conflict, "blocks": blocks}
+
+
+def tie_line(block: Mapping[str, Any]) -> str:
+    """What a block's spread was compared with: its noise floor (the same variant over TTA seeds) or :data:`TIE_TOL`."""
+    floor = block.get("noise_floor")
+    return f"the noise floor {floor:.4f}" if floor is not None and floor > TIE_TOL else f"{TIE_TOL}"
 
 
 def print_summary(summary: Mapping[str, Any], iterations: int, n_scenes: int) -> None:
@@ -351,10 +392,14 @@ def print_summary(summary: Mapping[str, Any], iterations: int, n_scenes: int) ->
                 ]
             )
         C.print_table(f"ablation {block} ({n_scenes} scenes, {iterations} TTA iterations)", headers, rows)
-        if not b["same_order"]:
+        if b["noise"]:
+            print(f"  noise floor (score spread over TTA seeds): {b['score_spread']:.4f}")
+        elif not b["same_order"]:
             print(f"  ordering differs: ours {' > '.join(b['order_ours'])}; paper {' > '.join(b['order_paper'])}")
             if not b["distinguishable"]:
-                print(f"  (all scores within {b['score_spread']:.4f} < {TIE_TOL}: not distinguishable on these scenes)")
+                print(
+                    f"  (all scores within {b['score_spread']:.4f} < {tie_line(b)}: not distinguishable on these scenes)"
+                )
     q = summary["filter_quality"]
     if q:
         rows = filter_quality_rows(q)

@@ -20,17 +20,20 @@ Suites:
 Protocol, per scene, the same code users run (:func:`selfgeom.pipeline.scene.run_scene`, plain
 engine) with :class:`~selfgeom.pipeline.config.RunConfig` preset ``demo`` (sg-tiny, COLMAP
 ``small-images``, evaluation with 100,000 sampled points) with SIFT matches on the synthetic scenes
-(:data:`_common.SYNTHETIC_MATCHER`) but the full TTA preset ``sg-tiny``
-(50 iterations where the demo runs 25; lr 3e-3, LoRA r 16 — the documented deviations from the
-paper's values):
+(:data:`_common.SYNTHETIC_MATCHER`) and the TTA preset ``sg-tiny`` (100 iterations, lr 3e-3,
+LoRA r 16 and the other documented deviations from the paper's values):
 
 1. every stage but export with ``predict.guard = false``: rows *baseline*, *+Self-Geometry*
-   (the adapted model as trained, i.e. on the ~80 % of usable pairs the guard's split leaves for
-   training — the paper trains on all pairs), and *COLMAP*;
+   (the adapted model as trained, i.e. without the pairs the guard holds out, none of them the
+   target's — the paper trains on all pairs), and *COLMAP*;
 2. ``predict`` and ``evaluate`` again with ``predict.guard = true``: row *+SG + guard* (the
    baseline's predictions whenever the guard rejects; its decision is recorded). The guard's
    GT-free decisions are then scored against GT AUC@30 (:func:`guard_vs_gt`: gains kept, losses
    dropped, and the GT-picked better of baseline and +SG per scene, the bound for any guard).
+   Row *free-parameter bound*: :func:`free_parameter_bound`, the same objective over free per-view
+   pose, focal and depth from the baseline's and the adapted model's predictions; cached in the
+   work dir by what it reads (:func:`_bound_cache_path`), so a rerun that changes only the guard
+   skips it.
 3. ``adapt``, ``predict`` (guard off) and ``evaluate`` again with the paper's LoRA rank 64 /
    alpha 64 and lr 5e-5 in place of the preset's r 16 / lr 3e-3, all else equal: row *+SG, paper
    lr 5e-5 / r 64*, the measurement behind that deviation (``--no-paper-hp`` skips it).
@@ -48,10 +51,9 @@ with the change in % vs the baseline; means are unweighted over scenes (per suit
 colmap_reference stage), each stage's compute time from its marker (``duration_s``: the run that
 made the current output, also when this run reused it). torch runs on 1 thread.
 
-Runtime (2 shared cores, scenes, matches and baselines cached): the recorded run (``--recon``, all
-three passes, so both adaptations and three evaluations with TSDF fusion per scene) took 24 min for
-the 10 synthetic and 2 real scenes and the DA3 row; without ``--recon`` and ``--no-paper-hp`` a few
-minutes; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) about 2 min.
+Runtime (2 shared cores, one torch thread): the recorded synthetic suite (``--no-paper-hp``, no
+``--recon``) took about an hour from scratch; with the adaptations cached (a guard change) 17 min,
+16 of them the bound (~1.5 min per scene), which is now cached too; the real scenes 17-26 min fresh; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) a few minutes.
 
 Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
 tables and writes ``benchmarks/results/bench_quality.json``. ``--merge PRIMARY OTHER --merge-command
@@ -264,6 +266,9 @@ def free_parameter_bound(
     from selfgeom.tta.bound import best_of_starts
     from selfgeom.tta.objectives import TTAScene
 
+    cache = _bound_cache_path(config, layout, scene, adapted is not None)
+    if cache is not None and cache.is_file():
+        return {**json.loads(cache.read_text(encoding="utf-8")), "cached": C.record_path(cache)}
     try:
         adapter = get_adapter(config.adapt.model, weights=weights_path(config.adapt.model, config.adapt.weights))
         inputs, images, names = load_scene_inputs(layout, scene, adapter)
@@ -305,7 +310,7 @@ def free_parameter_bound(
         }
         for name, r in found.results.items()
     }
-    return {
+    out = {
         "metrics": metrics,
         "seconds": seconds,
         "metric_start": res.metric_start,
@@ -313,6 +318,47 @@ def free_parameter_bound(
         "start": found.chosen,
         "starts": per_start,
     }
+    if cache is not None:
+        from selfgeom.schemas.artifacts import atomic_write_bytes
+
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(cache, json.dumps(out, indent=1).encode())
+    return out
+
+
+BOUND_MODULES = ("tta/bound.py", "tta/losses.py", "tta/objectives.py", "tta/robust.py", "tta/gd.py", "tta/dwa.py")
+"""Sources of the bound's optimisation, whose text is part of its cache key."""
+
+
+def _bound_cache_path(config: Any, layout: Any, scene: str, with_adapted: bool) -> Path | None:
+    """Where the bound of ``scene`` is cached in the work dir, keyed by what it reads (the baseline's and
+    the filter's stage keys and, with the adapted start, the adapt stage's key and the predict config
+    less its guard fields), the TTA and bound configs, the evaluation modes and the sources of
+    :data:`BOUND_MODULES`; None without those markers. A rerun that changes only the guard reuses it
+    (the bound takes about 2 min per suite scene)."""
+    import hashlib
+
+    import selfgeom
+    from selfgeom.pipeline.store import read_marker
+
+    keys = []
+    for stage in ("baseline", "filter", *(("adapt",) if with_adapted else ())):
+        marker = read_marker(layout, scene, stage)
+        if marker is None:
+            return None
+        keys.append(marker.key)
+    src = Path(selfgeom.__file__).parent
+    parts = {
+        "stage_keys": keys,
+        "tta": config.adapt.tta.to_dict(),
+        "predict": {k: v for k, v in config.predict.to_dict().items() if not k.startswith("guard")},
+        "bound": FreeParameterConfig().to_dict(),
+        "modes": [m for m in config.evaluate.modes if not m.startswith("recon")],
+        "eval_preset": config.evaluate.preset,
+        "code": [hashlib.sha256((src / m).read_bytes()).hexdigest() for m in BOUND_MODULES],
+    }
+    digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+    return Path(layout.root) / "_bound" / f"{scene}-{digest}.json"
 
 
 def other_rule_decision(guard: Mapping[str, Any] | None, rule: str) -> dict[str, Any] | None:

@@ -383,6 +383,8 @@ def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, A
 
 
 def ablation_section(d: Mapping[str, Any]) -> list[str]:
+    from bench_ablations import tie_line
+
     cfg = d["config"]
     s = d["summary"]
     out = [
@@ -427,13 +429,20 @@ def ablation_section(d: Mapping[str, Any]) -> list[str]:
                 ]
             )
         out += [f"### {block}", "", C.markdown_table(["variant", *cols, "AbsRel", "AbsRel med.", "score"], rows), ""]
+        if b.get("noise"):
+            floor_for = ", ".join(k for k, v in s["blocks"].items() if v.get("noise_floor") == b["score_spread"])
+            out += [f"Noise floor: the same variant over TTA seeds spreads {b['score_spread']:.4f} ({floor_for}).", ""]
+            continue
         verdict = (
             "same order as the paper"
             if b["same_order"]
             else f"**order differs**: ours {' > '.join(b['order_ours'])}; paper {' > '.join(b['order_paper'])}"
         )
         if not b["same_order"] and not b.get("distinguishable", True):
-            verdict += f" (but every score lies within {b['score_spread']:.4f}: not distinguishable on these scenes)"
+            verdict += (
+                f" (but every score lies within {b['score_spread']:.4f} < {tie_line(b)}: not distinguishable on "
+                "these scenes)"
+            )
         out += [f"Ordering: {verdict}.", ""]
     q = s.get("filter_quality") or {}
     if q:
@@ -827,19 +836,23 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
             )
     a = data.get("bench_ablations")
     if a:
-        blocks = a["summary"]["blocks"]
+        blocks = {k: b for k, b in a["summary"]["blocks"].items() if not b.get("noise")}
         diff = [k for k, b in blocks.items() if not b["same_order"]]
         flat = [k for k, b in blocks.items() if not b.get("distinguishable", True)]
         best = [k for k, b in blocks.items() if not b["same_best"]]
+        floors = {k: b["noise_floor"] for k, b in blocks.items() if b.get("noise_floor") is not None}
         out.append(
             f"- Ablations ({len(a['scenes'])} scenes, {a['config']['iterations']} iterations): ranking differs "
             f"from the paper's in {len(diff)} of {len(blocks)} blocks ({', '.join(diff) or 'none'}); the best "
             f"variant differs in {', '.join(best) or 'none'}."
         )
+        if floors:
+            spreads = ", ".join(f"{k} {blocks[k]['score_spread']:.4f} (floor {v:.4f})" for k, v in floors.items())
+            out.append(f"  - score spread per block vs the same variant's spread over TTA seeds: {spreads}.")
         if flat:
             out.append(
-                f"  - not distinguishable (score spread < 0.005): {', '.join(flat)}; the variants barely move "
-                "sg-tiny on these scenes."
+                f"  - not distinguishable (score spread within the noise floor or < 0.005): {', '.join(flat)}; on "
+                "these scenes their orderings say nothing."
             )
         for k in best:
             b = blocks[k]

@@ -87,6 +87,21 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     assert bound["starts"][bound["start"]]["pose/auc30"] == scene["metrics"]["free-bound"]["pose/auc30"]
 
 
+def test_the_bound_is_cached_by_what_it_reads(quality: dict[str, Any], tiny_manifest: Any) -> None:
+    """A rerun that changes only the guard reuses the bound; a TTA change or another adapt key does not."""
+    cfg, scene = quality["cfg"], tiny_manifest.scene_id
+    layout = cfg.layout()
+    first = bench_quality.free_parameter_bound(cfg, layout, scene, tiny_manifest)
+    assert "cached" not in first and set(first["starts"]) == {"baseline"}
+    guard_only = cfg.replace(predict={"guard_rule": "combined", "guard_signal": "holdout"})
+    again = bench_quality.free_parameter_bound(guard_only, layout, scene, tiny_manifest)
+    assert again.pop("cached").endswith(".json") and again == first
+    path = bench_quality._bound_cache_path(cfg, layout, scene, False)
+    lr = cfg.replace(adapt={"tta": cfg.adapt.tta.replace(optim={"lr": 2 * cfg.adapt.tta.optim.lr}).to_dict()})
+    assert bench_quality._bound_cache_path(lr, layout, scene, False) != path
+    assert bench_quality._bound_cache_path(cfg, layout, scene, True) not in (None, path)  # keyed by the adapt stage
+
+
 def _guard_scene(base: float | None, adapted: float | None, accepted: bool, checked: bool = True) -> dict[str, Any]:
     return {
         "metrics": {
@@ -120,15 +135,24 @@ def test_guard_vs_gt_counts_each_decision() -> None:
 
 @pytest.fixture(scope="module")
 def ablations(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    variants = bench_ablations.variant_specs(["ours", "filter-raw"])
+    variants = bench_ablations.variant_specs(["ours", "filter-raw", "ours-seed1"])
     res = bench_ablations.run_scene_variants(tiny_manifest, tmp_path_factory.mktemp("abl"), variants, 1, 2000)
     return {"scene": res, "summary": bench_ablations.summarise([res], list(variants)), "variants": variants}
 
 
 def test_ablation_variants(ablations: dict[str, Any]) -> None:
     res, summary = ablations["scene"], ablations["summary"]
-    assert set(res["variants"]) == {"ours", "filter-raw"}
+    assert set(res["variants"]) == {"ours", "filter-raw", "ours-seed1"}
     assert all(v["ok"] for v in res["variants"].values())
+    assert res["variants"]["ours-seed1"]["stages"]["adapt"]["state"] == "done"  # another seed: a new adapt key
+    noise = summary["blocks"]["noise"]
+    assert noise["noise"] and set(noise["order_ours"]) == {"ours", "ours-seed1"} and noise["order_paper"] == []
+    for block in bench_ablations.NOISE_BLOCKS["noise"]:  # the floor of the blocks that sample views alike
+        assert summary["blocks"][block]["noise_floor"] == noise["score_spread"]
+    assert (
+        noise["noise_floor"] is None
+        and bench_ablations.variant_config(RunConfig(), None, None, 3, seed=2).adapt.tta.seed == 2
+    )
     raw = summary["filter_quality"]["filter-raw"]
     assert raw["n_kept"] == raw["n_raw"] > 0 and raw["recall"] == 1.0  # raw keeps every match
     ours = summary["filter_quality"]["ours"]
