@@ -52,6 +52,11 @@ the demo's matcher: SIFT. On these small renders sg-tiny + Self-Geometry after t
 SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +55 % AUC@30;
 ``--matcher-backend lightglue`` with ``--matcher-option`` runs the comparison)."""
 
+ALIKED_SMALL_RENDERS: dict[str, Any] = {"backend": "lightglue", "filter_threshold": 0.7, "min_image_side_px": 1024}
+"""ALIKED + LightGlue as it works on the small synthetic renders (enlarged to 1024 px, match probability
+threshold 0.7; at the run default's 384 px / 0.1 it links views that see different sides of a room):
+the comparison runs' setting (bench_quality ``--matcher-option``, bench_demo_matchers)."""
+
 
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on
