@@ -504,6 +504,28 @@ def peers_section(d: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def demo_matchers_section(d: Mapping[str, Any]) -> list[str]:
+    from bench_demo_matchers import SUMMARY_HEADERS, seed_rows, summary_rows
+
+    cfg = d["config"]
+    matchers = "; ".join(f"{k}: {v}" for k, v in cfg["matchers"].items())
+    return [
+        "## Demo scene over TTA seeds, per matcher (bench_demo_matchers)",
+        "",
+        (
+            f"Machine: {_machine_line(d)}. The demo run config on the sample scene ({cfg['scene']}), TTA preset "
+            f"sg-tiny with {cfg['iterations']} iterations, TTA seeds {d['seeds']} (LoRA initialisation and the "
+            f"guard's hold-out split), {cfg['torch_threads']} torch thread; matchers: {matchers}. +SG: the adapted "
+            f"model, guard off; target: guarded AUC@30 >= {cfg['gain_target']}x the baseline's."
+        ),
+        "",
+        C.markdown_table(SUMMARY_HEADERS, summary_rows(d["summary"])),
+        "",
+        C.markdown_table(["seed", *d["per_matcher"]], seed_rows(d["per_matcher"])),
+        "",
+    ]
+
+
 def pipeline_section(d: Mapping[str, Any]) -> list[str]:
     from bench_pipeline import PAPER_COMPLEXITY_MIN, stage_rows
 
@@ -933,6 +955,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         ("bench_peers", peers_section),
         ("bench_tta_cost", cost_section),
         ("bench_pipeline", pipeline_section),
+        ("bench_demo_matchers", demo_matchers_section),
     )
     for name, fn in sections:
         if name in data:
@@ -957,6 +980,7 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_peers",
         "bench_tta_cost",
         "bench_pipeline",
+        "bench_demo_matchers",
         "bench_gpu_adapt",
         "bench_vfm_cpu",
         "bench_synthetic",

@@ -23,6 +23,7 @@ sys.path.insert(0, str(BENCH))
 
 import _common as C
 import bench_ablations
+import bench_demo_matchers
 import bench_gpu_adapt
 import bench_pipeline
 import bench_quality
@@ -161,6 +162,54 @@ def test_ablation_variants(ablations: dict[str, Any]) -> None:
     cfg = bench_ablations.variant_config(RunConfig(), "gd-bidirectional", None, 3)
     assert cfg.adapt.tta.gd == "bidirectional" and cfg.adapt.tta.optim.iterations == 3
     assert cfg.adapt.tta.lora.r == 16 and not cfg.adapt.tta.guard.enabled
+
+
+@pytest.fixture(scope="module")
+def demo_seeds(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    work = tmp_path_factory.mktemp("demo_seeds") / "sift"
+    configs = [bench_demo_matchers.seed_config(work, bench_demo_matchers.MATCHERS["sift"], s, 1) for s in (0, 1)]
+    rows = [bench_demo_matchers.run_seed(cfg, tiny_manifest) for cfg in configs]
+    return {"configs": configs, "rows": rows}
+
+
+def test_demo_matchers_rows_and_summary(demo_seeds: dict[str, Any], tmp_path: Path) -> None:
+    cfg, rows = demo_seeds["configs"][1], demo_seeds["rows"]
+    assert (cfg.adapt.tta.seed, cfg.adapt.tta.optim.iterations, cfg.matcher.backend) == (1, 1, "sift")
+    assert [r["seed"] for r in rows] == [0, 1]
+    assert all(set(r["failed"]) <= {"colmap_reference"} for r in rows)  # COLMAP gives up on this tiny scene
+    assert rows[0]["baseline"] == rows[1]["baseline"]  # the seed changes only the adaptation
+    for r in rows:
+        assert isinstance(r["kept"], bool) and r["reason"] and r["adapt_s"] > 0, r
+        expected = r["self-geometry"] if r["kept"] else r["baseline"]
+        assert r["self-geometry+guard"]["pose/auc30"] == pytest.approx(expected["pose/auc30"])
+    s = bench_demo_matchers.summarise(rows)
+    raw = [r["self-geometry"]["pose/auc30"] for r in rows]
+    assert s["seeds"] == 2 and s["raw_auc30_min"] == min(raw) and s["raw_auc30_max"] == max(raw)
+    assert s["kept"] == sum(r["kept"] for r in rows)
+    base = s["baseline_auc30"]
+    guarded = [r["self-geometry+guard"]["pose/auc30"] for r in rows]
+    assert s["meets_target"] == sum(g >= bench_demo_matchers.GAIN * base for g in guarded)
+    assert bench_demo_matchers.summarise([]) == {"seeds": 0}
+    # one record per matcher, merged: both matchers' rows, the summary recomputed
+    record = {"benchmark": "bench_demo_matchers", "small": False, "seeds": [0, 1], "wall_s": 1.0}
+    config = {"matchers": {"sift": {}}, "scene": "x", "iterations": 1, "torch_threads": 1, "gain_target": 1.1}
+    record |= {"machine": C.machine_record(), "config": config}
+    other = {**record, "config": {**record["config"], "matchers": {"aliked-lightglue": {}}}}
+    paths = []
+    for name, rec in (("sift", record), ("aliked-lightglue", other)):
+        paths.append(C.write_json("x", {**rec, "per_matcher": {name: rows}, "summary": {}}, tmp_path / f"{name}.json"))
+    assert bench_demo_matchers.merge(paths, tmp_path / "merged.json") == 0
+    merged = json.loads((tmp_path / "merged.json").read_text())
+    assert set(merged["per_matcher"]) == set(merged["config"]["matchers"]) == {"sift", "aliked-lightglue"}
+    assert merged["summary"]["aliked-lightglue"]["kept"] == s["kept"]
+    table = bench_demo_matchers.seed_rows(merged["per_matcher"])
+    assert [r[0] for r in table] == ["0", "1"] and all(len(r) == 3 for r in table)
+    foreign = {**other, "machine": {**other["machine"], "git": {"commit": "0" * 40}}}
+    paths[1].write_text(json.dumps({**foreign, "per_matcher": {"aliked-lightglue": rows}, "summary": {}}))
+    with pytest.raises(SystemExit, match="other commits"):
+        bench_demo_matchers.merge(paths, tmp_path / "merged2.json")
+    section = "\n".join(make_results.demo_matchers_section(merged))
+    assert section.startswith("## Demo scene over TTA seeds") and "| aliked-lightglue | 2 |" in section
 
 
 @pytest.fixture(scope="module")
