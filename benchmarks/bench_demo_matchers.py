@@ -188,7 +188,7 @@ def merge(paths: Sequence[Path], out: Path | None) -> int:
         **first["config"],
         "matchers": {k: v for r in records for k, v in r["config"]["matchers"].items()},
     }
-    head["merged_from"] = [{"path": C.record_path(p), "wall_s": r["wall_s"]} for p, r in zip(paths, records)]
+    head["merged_from"] = [{"file": Path(p).name, "wall_s": r["wall_s"]} for p, r in zip(paths, records)]
     summary = {name: summarise(rows) for name, rows in per_matcher.items()}
     path = C.write_json(
         "bench_demo_matchers",

@@ -2,7 +2,7 @@
 
 What runs: :func:`selfgeom.demo.run_demo` (what ``selfgeom demo`` runs: environment report,
 geometry self-check, every stage on the shipped sample scene ``data/sample_scene`` — 12 views
-192x144, sg-tiny, SIFT, TTA preset ``sg-tiny`` with the demo's 25 iterations, COLMAP ``small-images``,
+192x144, sg-tiny, SIFT, TTA preset ``sg-tiny`` (100 iterations), COLMAP ``small-images``,
 evaluation with 100,000 sampled points — then the HTML report and the summary table) in a fresh
 work dir, then the same command again, which finds every stage key unchanged and skips it.
 ``--iterations`` overrides the TTA iterations (stated in the output).
@@ -11,7 +11,8 @@ Per-stage seconds come from the scene's run record (``_logs/run.json``) of the f
 complexity split follows the paper's table (Init = LightGlue matching + filtering, FAN, GDO =
 the 50-iteration TTA, Total): Init = our match + filter stages + the loop's own init (LoRA
 injection, guard split, Huber deltas), FAN = select_views + the loop's sampler set-up, GDO = the
-loop's iterations (``gdo_s``, 25 here where the paper runs 50), from the adapt stage's ``result.json`` timings. The paper measured
+loop's iterations (``gdo_s``, the preset's 100 here where the paper runs 50), from the adapt stage's
+``result.json`` timings. The paper measured
 DA3 / VGGT / pi3 on an RTX PRO 6000 GPU on ETH3D; these are sg-tiny on this CPU.
 
 Runtime (2 shared cores): the first run takes a few minutes (adapt and evaluate dominate), the

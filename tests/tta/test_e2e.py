@@ -8,7 +8,8 @@ re-estimated Huber deltas, 100 iterations):
 
 - the method improves the model's poses and depth against GT: pose AUC@30 0.221 -> 0.391 with one
   torch thread and 0.221 -> 0.340 with two (the trajectory of an adaptation is chaotic in the
-  last bits of its floats, so threads and CPUs land on different states of similar quality), and
+  last bits of its floats, so threads and CPUs land on different states of similar quality; over six
+  TTA seeds with one thread, benchmarks/bench_demo_matchers.py: 0.285-0.672, every one kept), and
   depth AbsRel (Sim(3)-aligned, DA3 protocol) 0.427 -> 0.319 / 0.339. The bounds: AUC@30 at
   least 1.2x and AbsRel at most 0.95x the baseline's. With the recipe of the previous preset (the
   paper's target-source pairs and per-iteration view subsets, 50 iterations) this scene lost pose
