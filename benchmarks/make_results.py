@@ -802,6 +802,31 @@ def _mean_delta(summary: Mapping[str, Any], row: str, label: str) -> float | Non
     return C.delta_pct(summary[row]["metrics"].get(key), summary["baseline"]["metrics"].get(key))
 
 
+def _beyond_seed_range(blocks: Mapping[str, Any]) -> list[str]:
+    """Per noise block, the paper blocks' variants whose score lies outside ``ours``' range over TTA seeds."""
+    from bench_ablations import NOISE_BLOCKS
+
+    out = []
+    for noise, members in NOISE_BLOCKS.items():
+        if noise not in blocks:
+            continue
+        seeds = [r["score_ours"] for r in blocks[noise]["rows"] if r["score_ours"] is not None]
+        lo, hi = min(seeds), max(seeds)
+        ours = blocks[noise]["rows"][0]["variant"]
+        beyond = [
+            f"{r['variant']} {r['score_ours']:.4f}"
+            for b in members
+            if b in blocks
+            for r in blocks[b]["rows"]
+            if r["variant"] != ours and r["score_ours"] is not None and not lo <= r["score_ours"] <= hi
+        ]
+        out.append(
+            f"  - {', '.join(members)}: `{ours}` scores {lo:.4f}-{hi:.4f} over TTA seeds; outside that range: "
+            f"{', '.join(beyond) or 'none'} (the other variants are within the seeds' spread)."
+        )
+    return out
+
+
 def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
     out = ["## Where we differ from the paper (computed from the numbers above)", ""]
     q = data.get("bench_quality")
@@ -871,6 +896,7 @@ def differences_section(data: Mapping[str, Mapping[str, Any]]) -> list[str]:
         if floors:
             spreads = ", ".join(f"{k} {blocks[k]['score_spread']:.4f} (floor {v:.4f})" for k, v in floors.items())
             out.append(f"  - score spread per block vs the same variant's spread over TTA seeds: {spreads}.")
+            out += _beyond_seed_range(a["summary"]["blocks"])
         if flat:
             out.append(
                 f"  - not distinguishable (score spread within the noise floor or < 0.005): {', '.join(flat)}; on "

@@ -324,6 +324,8 @@ def test_make_results_renders_every_section(
     ):
         assert heading in text, heading
     assert "Not run: no GPU" in text and "sg-tiny (baseline)" in text
+    assert "- losses, gd, filtering: `ours` scores" in text and "over TTA seeds; outside that range:" in text
+    assert "Noise floor: the same variant over TTA seeds spreads" in text
     assert "guard vs GT pose/auc30 on 1 checked scenes" in text or "guard vs GT: no checked scene" in text
     assert "(measured AUC@30, synthetic: baseline" in text and "the paper's values" in text
     # only the section measured with other weights says so, right under its heading
