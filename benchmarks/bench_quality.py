@@ -53,7 +53,8 @@ made the current output, also when this run reused it). torch runs on 1 thread.
 
 Runtime (2 shared cores, one torch thread): the recorded synthetic suite (``--no-paper-hp``, no
 ``--recon``) took about an hour from scratch; with the adaptations cached (a guard change) 17 min,
-16 of them the bound (~1.5 min per scene), which is now cached too; the real scenes 17-26 min fresh; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) a few minutes.
+16 of them the bound (~1.5 min per scene), which is now cached too; the real scenes 17-26 min
+fresh; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) a few minutes.
 
 Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
 tables and writes ``benchmarks/results/bench_quality.json``. ``--merge PRIMARY OTHER --merge-command
@@ -321,20 +322,20 @@ def free_parameter_bound(
     if cache is not None:
         from selfgeom.schemas.artifacts import atomic_write_bytes
 
-        cache.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(cache, json.dumps(out, indent=1).encode())
     return out
 
 
-BOUND_MODULES = ("tta/bound.py", "tta/losses.py", "tta/objectives.py", "tta/robust.py", "tta/gd.py", "tta/dwa.py")
-"""Sources of the bound's optimisation, whose text is part of its cache key."""
+BOUND_SOURCES = ("tta", "geometry", "eval")
+"""Subpackages of selfgeom whose sources (the bound's objective, its geometry and the scoring) are part
+of the bound's cache key."""
 
 
 def _bound_cache_path(config: Any, layout: Any, scene: str, with_adapted: bool) -> Path | None:
     """Where the bound of ``scene`` is cached in the work dir, keyed by what it reads (the baseline's and
     the filter's stage keys and, with the adapted start, the adapt stage's key and the predict config
     less its guard fields), the TTA and bound configs, the evaluation modes and the sources of
-    :data:`BOUND_MODULES`; None without those markers. A rerun that changes only the guard reuses it
+    :data:`BOUND_SOURCES`; None without those markers. A rerun that changes only the guard reuses it
     (the bound takes about 2 min per suite scene)."""
     import hashlib
 
@@ -355,7 +356,9 @@ def _bound_cache_path(config: Any, layout: Any, scene: str, with_adapted: bool) 
         "bound": FreeParameterConfig().to_dict(),
         "modes": [m for m in config.evaluate.modes if not m.startswith("recon")],
         "eval_preset": config.evaluate.preset,
-        "code": [hashlib.sha256((src / m).read_bytes()).hexdigest() for m in BOUND_MODULES],
+        "code": [
+            hashlib.sha256(f.read_bytes()).hexdigest() for d in BOUND_SOURCES for f in sorted((src / d).rglob("*.py"))
+        ],
     }
     digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
     return Path(layout.root) / "_bound" / f"{scene}-{digest}.json"
