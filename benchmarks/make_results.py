@@ -383,7 +383,7 @@ def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, A
 
 
 def ablation_section(d: Mapping[str, Any]) -> list[str]:
-    from bench_ablations import tie_line
+    from bench_ablations import NOISE_BLOCKS, tie_line
 
     cfg = d["config"]
     s = d["summary"]
@@ -430,7 +430,7 @@ def ablation_section(d: Mapping[str, Any]) -> list[str]:
             )
         out += [f"### {block}", "", C.markdown_table(["variant", *cols, "AbsRel", "AbsRel med.", "score"], rows), ""]
         if b.get("noise"):
-            floor_for = ", ".join(k for k, v in s["blocks"].items() if v.get("noise_floor") == b["score_spread"])
+            floor_for = ", ".join(NOISE_BLOCKS[block])
             out += [f"Noise floor: the same variant over TTA seeds spreads {b['score_spread']:.4f} ({floor_for}).", ""]
             continue
         verdict = (
@@ -811,6 +811,8 @@ def _beyond_seed_range(blocks: Mapping[str, Any]) -> list[str]:
         if noise not in blocks:
             continue
         seeds = [r["score_ours"] for r in blocks[noise]["rows"] if r["score_ours"] is not None]
+        if len(seeds) < 2:
+            continue
         lo, hi = min(seeds), max(seeds)
         ours = blocks[noise]["rows"][0]["variant"]
         beyond = [
