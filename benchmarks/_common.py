@@ -333,6 +333,13 @@ def scene_metrics(layout: Any, scene: str) -> dict[str, dict[str, float]]:
     return out
 
 
+def evaluated_metrics(run: Mapping[str, Any], layout: Any, scene: str) -> dict[str, dict[str, float]]:
+    """:func:`scene_metrics` when ``run`` (a :func:`run_pipeline` result) left an evaluate output, else
+    ``{}`` (a failed upstream stage, e.g. the COLMAP reference, drops only its own rows)."""
+    done = run["stages"].get("evaluate", {}).get("state") in ("done", "skipped")
+    return scene_metrics(layout, scene) if done else {}
+
+
 def metric_cells(metrics: Mapping[str, float] | None, base: Mapping[str, float] | None = None) -> list[str]:
     """The :data:`METRIC_COLUMNS` cells of one row, with the change vs ``base`` in %."""
     cells = []

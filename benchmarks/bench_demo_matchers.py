@@ -61,11 +61,6 @@ def seed_config(work_dir: Path, matcher: Mapping[str, Any], seed: int, iteration
     )
 
 
-def _evaluated(run: Mapping[str, Any]) -> bool:
-    """The run's evaluate stage has an output (a failed COLMAP reference only drops its own row)."""
-    return run["stages"].get("evaluate", {}).get("state") in ("done", "skipped")
-
-
 def run_seed(config: Any, manifest: Any) -> dict[str, Any]:
     """One seed: the unguarded and the guarded pass on the sample scene; metrics and the guard's decision."""
     from selfgeom.pipeline.stages import STAGE_ORDER
@@ -73,11 +68,11 @@ def run_seed(config: Any, manifest: Any) -> dict[str, Any]:
     scene, layout = manifest.scene_id, config.layout()
     t0 = time.perf_counter()
     run1 = C.run_pipeline(config.replace(predict={"guard": False}), manifest, [s for s in STAGE_ORDER if s != "export"])
-    raw = C.scene_metrics(layout, scene) if _evaluated(run1) else {}
+    raw = C.evaluated_metrics(run1, layout, scene)
     run2 = C.run_pipeline(
         config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]}), manifest, ("predict", "evaluate")
     )
-    guarded = C.scene_metrics(layout, scene).get("self-geometry") if _evaluated(run2) else None
+    guarded = C.evaluated_metrics(run2, layout, scene).get("self-geometry")
     guard_path = layout.guard(scene)
     guard = json.loads(guard_path.read_text(encoding="utf-8")) if guard_path.is_file() else {}
 

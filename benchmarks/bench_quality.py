@@ -159,17 +159,13 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
     run1 = C.run_pipeline(unguarded, manifest, stages)
     # Compute time of each stage's current output (its marker), whether this run computed or reused it.
     compute_s = {st: C.stage_compute_s(layout, scene, st) for st in stages}
-    m1 = (
-        C.scene_metrics(layout, scene) if run1["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
-    )
+    m1 = C.evaluated_metrics(run1, layout, scene)
     # while the predict stage holds the unguarded adapted predictions
     reference_guard = reference_guard_decision(layout, scene)
     adapted = unguarded_predictions(layout, scene)
     guarded = config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]})
     run2 = C.run_pipeline(guarded, manifest, ("predict", "evaluate"))
-    m2 = (
-        C.scene_metrics(layout, scene) if run2["stages"].get("evaluate", {}).get("state") in ("done", "skipped") else {}
-    )
+    m2 = C.evaluated_metrics(run2, layout, scene)
     guard_path = layout.guard(scene)
     guard = json.loads(guard_path.read_text()) if guard_path.is_file() else None
     try:
@@ -195,8 +191,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             adapt={"tta": config.adapt.tta.replace(**PAPER_HP).to_dict()}, evaluate={"sources": ["predict"]}
         )
         run3 = C.run_pipeline(paper, manifest, ("adapt", "predict", "evaluate"))
-        if run3["stages"].get("evaluate", {}).get("state") in ("done", "skipped"):
-            m3 = C.scene_metrics(layout, scene)
+        m3 = C.evaluated_metrics(run3, layout, scene)
         paper_s = {st: C.stage_compute_s(layout, scene, st) for st in SG_STAGES}
 
     def secs(names: Sequence[str]) -> float | None:
