@@ -33,7 +33,9 @@ LoRA r 16 and the other documented deviations from the paper's values):
    Row *free-parameter bound*: :func:`free_parameter_bound`, the same objective over free per-view
    pose, focal and depth from the baseline's and the adapted model's predictions; cached in the
    work dir by what it reads (:func:`_bound_cache_path`), so a rerun that changes only the guard
-   skips it.
+   skips it. Rows *exported (BA)*: the export stage and its evaluation (:data:`EXPORT_ROWS`), poses
+   only (a COLMAP model has no depth): the guarded run's COLMAP output, and the same export of the
+   baseline's cameras.
 3. ``adapt``, ``predict`` (guard off) and ``evaluate`` again with the paper's LoRA rank 64 /
    alpha 64 and lr 5e-5 in place of the preset's r 16 / lr 3e-3, all else equal: row *+SG, paper
    lr 5e-5 / r 64*, the measurement behind that deviation (``--no-paper-hp`` skips it).
@@ -79,15 +81,30 @@ import _common as C
 from selfgeom.stages.predict import PredictConfig
 from selfgeom.tta.bound import FreeParameterConfig
 
-ROWS = ("baseline", "self-geometry", "self-geometry+guard", "self-geometry-paper-hp", "free-bound", "colmap")
+ROWS = (
+    "baseline",
+    "self-geometry",
+    "self-geometry+guard",
+    "self-geometry-paper-hp",
+    "free-bound",
+    "export-baseline",
+    "export",
+    "colmap",
+)
 ROW_LABELS = {
     "baseline": "sg-tiny (baseline)",
     "self-geometry": "+Self-Geometry",
     "self-geometry+guard": "+SG + guard",
     "self-geometry-paper-hp": "+SG, paper lr 5e-5 / r 64",
     "free-bound": "free-parameter bound",
+    "export-baseline": "baseline, exported (BA)",
+    "export": "+SG + guard, exported (BA)",
     "colmap": "COLMAP",
 }
+EXPORT_ROWS = {"export-baseline": "baseline", "export": "predict"}
+"""The export rows and the export stage's ``source`` of each: the COLMAP model `selfgeom run` writes
+(the guard's kept cameras after bundle adjustment on the filtered matches) and the same adjustment
+from the baseline's cameras, which says what the TTA adds to that model."""
 REFERENCE_MIN_REGISTERED: float = PredictConfig().guard_min_registered
 """The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the
 views (the predict stage's default)."""
@@ -179,6 +196,15 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         }
     except OSError:
         adapt_info = None
+    exported, export_runs, export_s = {}, {}, {}
+    for row, source in EXPORT_ROWS.items():
+        run = C.run_pipeline(
+            guarded.replace(export={"source": source}, evaluate={"sources": ["export"]}),
+            manifest,
+            ("export", "evaluate"),
+        )
+        exported[row], export_runs[row] = C.evaluated_metrics(run, layout, scene).get("export"), run
+        export_s[row] = C.stage_compute_s(layout, scene, "export")
     try:
         bound = free_parameter_bound(config, layout, scene, manifest, adapted=adapted)
     except Exception as exc:  # noqa: BLE001 - the scene's other rows are kept; the error is recorded
@@ -207,6 +233,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
             "self-geometry+guard": m2.get("self-geometry"),
             "self-geometry-paper-hp": m3.get("self-geometry"),
             "free-bound": (bound or {}).get("metrics"),
+            **exported,
             "colmap": m1.get("colmap"),
         },
         "time_s": {
@@ -217,6 +244,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
                 float(sum(paper_s.values())) if paper_hp and None not in paper_s.values() else None
             ),
             "free-bound": (bound or {}).get("seconds"),
+            **export_s,
             "colmap": secs(["colmap_reference"]),
             "evaluate": secs(["evaluate"]),
         },
@@ -226,8 +254,20 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         "bound": {k: v for k, v in (bound or {}).items() if k != "metrics"} or None,
         "adapt": adapt_info,
         "stage_compute_s": compute_s,
-        "stages": {"pass1": run1["stages"], "pass2": run2["stages"], "pass3": run3["stages"]},
-        "failed": sorted({n for run in (run1, run2, run3) for n, r in run["stages"].items() if r["state"] == "failed"}),
+        "stages": {
+            "pass1": run1["stages"],
+            "pass2": run2["stages"],
+            **{row: run["stages"] for row, run in export_runs.items()},
+            "pass3": run3["stages"],
+        },
+        "failed": sorted(
+            {
+                n
+                for run in (run1, run2, *export_runs.values(), run3)
+                for n, r in run["stages"].items()
+                if r["state"] == "failed"
+            }
+        ),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -572,7 +612,7 @@ def table_rows(summary: Mapping[str, Any], da3: Mapping[str, Any] | None = None)
         r = summary[row]
         if not r["n_scenes"]:
             continue
-        cells = C.metric_cells(r["metrics"], None if row in ("baseline", "colmap") else base)
+        cells = C.metric_cells(r["metrics"], None if row in ABSOLUTE_ROWS else base)
         rows.append([ROW_LABELS[row], str(r["n_scenes"]), *cells, C.fmt(r["time_s"], 1)])
     if da3 is not None and "error" not in da3:
         rows.append(
@@ -599,6 +639,9 @@ def guard_vs_gt_line(v: Mapping[str, Any]) -> str:
         f"{C.fmt(v['oracle'])}"
     )
 
+
+ABSOLUTE_ROWS = ("baseline", "colmap")
+"""Rows printed without the change vs the baseline."""
 
 HEADERS = ["method", "scenes", *[c[0] for c in C.METRIC_COLUMNS], "time/scene s"]
 

@@ -139,7 +139,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
                     [
                         ROW_LABELS[key],
                         r["n_scenes"],
-                        *_cells(r["metrics"], None if key in ("baseline", "colmap") else base),
+                        *_cells(r["metrics"], None if key in bench_quality.ABSOLUTE_ROWS else base),
                         C.fmt(r["time_s"], 1),
                     ]
                 )
@@ -169,6 +169,7 @@ def quality_section(d: Mapping[str, Any]) -> list[str]:
         out += other_guard_lines(suite["scenes"])
         out += acceptance_lines(s, suite["scenes"])
         out += bound_vs_tta_lines(suite["scenes"])
+        out += export_lines(suite["scenes"])
         per = []
         for sc in suite["scenes"]:
             m = sc["metrics"]
@@ -229,6 +230,32 @@ def bound_vs_tta_lines(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc
         f"below on {side(below)}.",
         "",
     ]
+
+
+def export_lines(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc30") -> list[str]:
+    """What the TTA adds to the exported COLMAP model: per scene, the export of the guard's kept cameras
+    against the same bundle adjustment from the baseline's, and both against the model's own cameras."""
+    rows = [
+        (
+            sc["scene"],
+            *(((sc["metrics"].get(r) or {}).get(key)) for r in ("export", "export-baseline", "self-geometry+guard")),
+        )
+        for sc in scenes
+    ]
+    rows = [r for r in rows if None not in r]
+    if not rows:
+        return []
+    higher = [f"{n} {C.fmt(e)} vs {C.fmt(b)}" for n, e, b, _ in rows if C.fmt(e) != C.fmt(b) and e > b]
+    lower = [f"{n} {C.fmt(e)} vs {C.fmt(b)}" for n, e, b, _ in rows if C.fmt(e) != C.fmt(b) and e < b]
+    worse = [f"{n} {C.fmt(e)} vs {C.fmt(g)}" for n, e, _, g in rows if C.fmt(e) != C.fmt(g) and e < g]
+    line = (
+        f"Exported models (bundle adjustment on the filtered matches), {key} on {len(rows)} scenes: from the kept "
+        f"cameras {C.fmt(C.mean(r[1] for r in rows))}, from the baseline's {C.fmt(C.mean(r[2] for r in rows))}; "
+        f"higher from the kept on {len(higher)} ({'; '.join(higher) or '-'}), lower on {len(lower)} "
+        f"({'; '.join(lower) or '-'}), equal on {len(rows) - len(higher) - len(lower)}. The export is below the "
+        f"kept model's own cameras on {len(worse)} ({'; '.join(worse) or '-'})."
+    )
+    return [line, ""]
 
 
 def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, Any]]) -> list[str]:

@@ -51,7 +51,10 @@ def tiny_manifest(tmp_path_factory: pytest.TempPathFactory) -> Any:
 @pytest.fixture(scope="module")
 def quality(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("quality")
-    cfg = bench_quality.base_config(work, iterations=1, num_sample_points=2000)
+    # the tiny scene's matches triangulate ~20 points: below the export's default floor of 50
+    cfg = bench_quality.base_config(work, iterations=1, num_sample_points=2000).replace(
+        export={"colmap": {"min_points": 10}}
+    )
     scene = bench_quality.run_scene_rows(cfg, tiny_manifest)
     return {"cfg": cfg, "scene": scene, "summary": bench_quality.suite_summary([scene])}
 
@@ -77,11 +80,18 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     guarded = scene["metrics"]["self-geometry+guard"]
     expected = scene["metrics"]["self-geometry"] if scene["guard"]["source"] == "adapted" else base
     assert guarded["pose/auc30"] == pytest.approx(expected["pose/auc30"])
+    for row, source in bench_quality.EXPORT_ROWS.items():  # the export stage of each source, then its evaluation
+        assert scene["stages"][row]["export"]["state"] == "done", (row, scene["stages"][row])
+        assert 0.0 <= scene["metrics"][row]["pose/auc30"] <= 1.0 and "depth/abs_rel" not in scene["metrics"][row]
+    if scene["guard"]["source"] == "baseline":  # the guard kept the baseline: both exports adjust its cameras
+        assert scene["metrics"]["export"] == scene["metrics"]["export-baseline"]
     assert scene["stages"]["pass3"]["adapt"]["state"] == "done"  # the paper's lr / rank: a new adapt key
     assert 0.0 <= scene["metrics"]["self-geometry-paper-hp"]["pose/auc30"] <= 1.0
     rows = bench_quality.table_rows(summary)
     assert rows[0][0] == bench_quality.ROW_LABELS["baseline"] and len(rows[0]) == len(bench_quality.HEADERS)
-    assert bench_quality.ROW_LABELS["self-geometry-paper-hp"] in [r[0] for r in rows]
+    labels = [r[0] for r in rows]
+    assert bench_quality.ROW_LABELS["self-geometry-paper-hp"] in labels
+    assert {bench_quality.ROW_LABELS[r] for r in bench_quality.EXPORT_ROWS} <= set(labels)
     assert summary["baseline"]["time_s"] > 0
     bound = scene["bound"]  # refined from both starts; the kept one's record is the row's
     assert set(bound["starts"]) == {"baseline", "adapted"}
@@ -327,6 +337,7 @@ def test_make_results_renders_every_section(
     assert "- losses, gd, filtering: `ours` scores" in text and "over TTA seeds; outside that range:" in text
     assert "Noise floor: the same variant over TTA seeds spreads" in text
     assert "guard vs GT pose/auc30 on 1 checked scenes" in text or "guard vs GT: no checked scene" in text
+    assert "Exported models (bundle adjustment on the filtered matches), pose/auc30 on 1 scenes" in text
     assert "(measured AUC@30, synthetic: baseline" in text and "the paper's values" in text
     # only the section measured with other weights says so, right under its heading
     assert text.count("**Stale:**") == 1 and "- Stale (measured with other sg-tiny weights" in text
