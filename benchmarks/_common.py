@@ -57,6 +57,28 @@ ALIKED_SMALL_RENDERS: dict[str, Any] = {"backend": "lightglue", "filter_threshol
 threshold 0.7; at the run default's 384 px / 0.1 it links views that see different sides of a room):
 the comparison runs' setting (bench_quality ``--matcher-option``, bench_demo_matchers)."""
 
+EXPORT_ROWS: dict[str, str] = {"export-baseline": "baseline", "export": "predict"}
+"""The export rows and the export stage's ``source`` of each: the COLMAP model `selfgeom run` writes
+(the guard's kept cameras after bundle adjustment on the filtered matches) and the same adjustment
+from the baseline's cameras, which says what the TTA adds to that model."""
+
+
+def export_metrics(config: Any, manifest: Any) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Per :data:`EXPORT_ROWS` row: the export stage of its source with ``config`` (the predict stage
+    already run) and the evaluation of the exported model (poses only; None where a stage failed);
+    also each row's :func:`run_pipeline` result and export compute time."""
+    metrics, runs, seconds = {}, {}, {}
+    layout, scene = config.layout(), manifest.scene_id
+    for row, source in EXPORT_ROWS.items():
+        run = run_pipeline(
+            config.replace(export={"source": source}, evaluate={"sources": ["export"]}),
+            manifest,
+            ("export", "evaluate"),
+        )
+        metrics[row], runs[row] = evaluated_metrics(run, layout, scene).get("export"), run
+        seconds[row] = stage_compute_s(layout, scene, "export")
+    return metrics, runs, seconds
+
 
 BENCH_SEED0 = 200100
 """First generator seed of this session's suites (sg-tiny trains on 0..9999, validates/tests on

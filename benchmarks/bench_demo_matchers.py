@@ -10,9 +10,12 @@ matcher, so the match, filter and baseline stages run once.
 
 Per seed: every stage but export with ``predict.guard`` off (row *+SG*: the adapted model), then
 ``predict`` and ``evaluate`` with the guard on (kept or not, the signal that decided; row *+SG +
-guard*). Metrics: DA3-protocol pose AUC@3 / AUC@30 and depth AbsRel against the scene's GT.
+guard*), then the export stage of the guarded predictions and of the baseline's (rows *exported*:
+the COLMAP model the demo writes, and the same bundle adjustment from the frozen model's cameras).
+Metrics: DA3-protocol pose AUC@3 / AUC@30 and depth AbsRel against the scene's GT.
 Summary per matcher: the mean, minimum and maximum of +SG's AUC@30, the seeds the guard kept, the
-seeds whose guarded AUC@30 is at least 1.1x the baseline's (the demo's target), the guarded mean.
+seeds whose guarded AUC@30 is at least 1.1x the baseline's (the demo's target), the guarded mean,
+and the exported models' AUC@30.
 
 Runtime (one torch thread, 2 shared cores): about 4-5 min per seed and matcher (the adaptation's
 100 iterations), plus the match stage once per matcher (SIFT seconds, ALIKED + LightGlue about a
@@ -73,6 +76,7 @@ def run_seed(config: Any, manifest: Any) -> dict[str, Any]:
         config.replace(predict={"guard": True}, evaluate={"sources": ["predict"]}), manifest, ("predict", "evaluate")
     )
     guarded = C.evaluated_metrics(run2, layout, scene).get("self-geometry")
+    exported, export_runs, _ = C.export_metrics(config.replace(predict={"guard": True}), manifest)
     guard_path = layout.guard(scene)
     guard = json.loads(guard_path.read_text(encoding="utf-8")) if guard_path.is_file() else {}
 
@@ -84,12 +88,15 @@ def run_seed(config: Any, manifest: Any) -> dict[str, Any]:
         "baseline": pick(raw.get("baseline")),
         "self-geometry": pick(raw.get("self-geometry")),
         "self-geometry+guard": pick(guarded),
+        **{row: pick(m) for row, m in exported.items()},
         "kept": guard.get("accepted"),
         "signal": guard.get("signal"),
         "reason": guard.get("reason"),
         "adapt_s": C.stage_compute_s(layout, scene, "adapt"),
         "match_s": C.stage_compute_s(layout, scene, "match"),
-        "failed": sorted({n for r in (run1, run2) for n, s in r["stages"].items() if s["state"] == "failed"}),
+        "failed": sorted(
+            {n for r in (run1, run2, *export_runs.values()) for n, s in r["stages"].items() if s["state"] == "failed"}
+        ),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -114,6 +121,11 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "meets_target": sum(g >= GAIN * base for g in guarded),
         "guarded_auc30_mean": C.mean(guarded),
         "guarded_auc30_min": min(guarded),
+        **{
+            f"{row}_auc30_{stat}": f(v) if (v := [r[row]["pose/auc30"] for r in ok if r.get(row)]) else None
+            for row in C.EXPORT_ROWS
+            for stat, f in (("mean", C.mean), ("min", min), ("max", max))
+        },
     }
 
 
@@ -122,7 +134,7 @@ def summary_rows(summary: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
     rows = []
     for name, s in summary.items():
         if not s.get("seeds"):
-            rows.append([name, "0", *["-"] * 6])
+            rows.append([name, "0", *["-"] * (len(SUMMARY_HEADERS) - 2)])
             continue
         base = s["baseline_auc30"]
         rows.append(
@@ -135,6 +147,12 @@ def summary_rows(summary: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
                 f"{s['meets_target']} of {s['seeds']}",
                 f"{C.fmt_delta(s['guarded_auc30_mean'], base)} (min {C.fmt(s['guarded_auc30_min'])})",
                 f"{C.fmt(s['baseline_abs_rel'])} -> {C.fmt(s['raw_abs_rel_mean'])}",
+                *(
+                    "-"
+                    if s.get(f"{row}_auc30_mean") is None
+                    else f"{C.fmt(s[f'{row}_auc30_mean'])} ({C.fmt(s[f'{row}_auc30_min'])}-{C.fmt(s[f'{row}_auc30_max'])})"
+                    for row in ("export", "export-baseline")
+                ),
             ]
         )
     return rows
@@ -149,6 +167,8 @@ SUMMARY_HEADERS = [
     f">= {GAIN}x baseline after the guard",
     "+SG + guard AUC@30 mean",
     "AbsRel baseline -> +SG mean",
+    "exported (BA) AUC@30 mean (min-max)",
+    "exported from the baseline's cameras",
 ]
 
 

@@ -33,7 +33,7 @@ LoRA r 16 and the other documented deviations from the paper's values):
    Row *free-parameter bound*: :func:`free_parameter_bound`, the same objective over free per-view
    pose, focal and depth from the baseline's and the adapted model's predictions; cached in the
    work dir by what it reads (:func:`_bound_cache_path`), so a rerun that changes only the guard
-   skips it. Rows *exported (BA)*: the export stage and its evaluation (:data:`EXPORT_ROWS`), poses
+   skips it. Rows *exported (BA)*: the export stage and its evaluation (:data:`_common.EXPORT_ROWS`), poses
    only (a COLMAP model has no depth): the guarded run's COLMAP output, and the same export of the
    baseline's cameras.
 3. ``adapt``, ``predict`` (guard off) and ``evaluate`` again with the paper's LoRA rank 64 /
@@ -101,10 +101,6 @@ ROW_LABELS = {
     "export": "+SG + guard, exported (BA)",
     "colmap": "COLMAP",
 }
-EXPORT_ROWS = {"export-baseline": "baseline", "export": "predict"}
-"""The export rows and the export stage's ``source`` of each: the COLMAP model `selfgeom run` writes
-(the guard's kept cameras after bundle adjustment on the filtered matches) and the same adjustment
-from the baseline's cameras, which says what the TTA adds to that model."""
 REFERENCE_MIN_REGISTERED: float = PredictConfig().guard_min_registered
 """The COLMAP-agreement guard signal is scored on scenes whose reference registered this share of the
 views (the predict stage's default)."""
@@ -196,15 +192,7 @@ def run_scene_rows(config: Any, manifest: Any, *, paper_hp: bool = True) -> dict
         }
     except OSError:
         adapt_info = None
-    exported, export_runs, export_s = {}, {}, {}
-    for row, source in EXPORT_ROWS.items():
-        run = C.run_pipeline(
-            guarded.replace(export={"source": source}, evaluate={"sources": ["export"]}),
-            manifest,
-            ("export", "evaluate"),
-        )
-        exported[row], export_runs[row] = C.evaluated_metrics(run, layout, scene).get("export"), run
-        export_s[row] = C.stage_compute_s(layout, scene, "export")
+    exported, export_runs, export_s = C.export_metrics(guarded, manifest)
     try:
         bound = free_parameter_bound(config, layout, scene, manifest, adapted=adapted)
     except Exception as exc:  # noqa: BLE001 - the scene's other rows are kept; the error is recorded

@@ -80,7 +80,7 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     guarded = scene["metrics"]["self-geometry+guard"]
     expected = scene["metrics"]["self-geometry"] if scene["guard"]["source"] == "adapted" else base
     assert guarded["pose/auc30"] == pytest.approx(expected["pose/auc30"])
-    for row, source in bench_quality.EXPORT_ROWS.items():  # the export stage of each source, then its evaluation
+    for row in C.EXPORT_ROWS:  # the export stage of each source, then its evaluation
         assert scene["stages"][row]["export"]["state"] == "done", (row, scene["stages"][row])
         assert 0.0 <= scene["metrics"][row]["pose/auc30"] <= 1.0 and "depth/abs_rel" not in scene["metrics"][row]
     if scene["guard"]["source"] == "baseline":  # the guard kept the baseline: both exports adjust its cameras
@@ -91,7 +91,7 @@ def test_quality_rows(quality: dict[str, Any]) -> None:
     assert rows[0][0] == bench_quality.ROW_LABELS["baseline"] and len(rows[0]) == len(bench_quality.HEADERS)
     labels = [r[0] for r in rows]
     assert bench_quality.ROW_LABELS["self-geometry-paper-hp"] in labels
-    assert {bench_quality.ROW_LABELS[r] for r in bench_quality.EXPORT_ROWS} <= set(labels)
+    assert {bench_quality.ROW_LABELS[r] for r in C.EXPORT_ROWS} <= set(labels)
     assert summary["baseline"]["time_s"] > 0
     bound = scene["bound"]  # refined from both starts; the kept one's record is the row's
     assert set(bound["starts"]) == {"baseline", "adapted"}
@@ -177,7 +177,13 @@ def test_ablation_variants(ablations: dict[str, Any]) -> None:
 @pytest.fixture(scope="module")
 def demo_seeds(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("demo_seeds") / "sift"
-    configs = [bench_demo_matchers.seed_config(work, bench_demo_matchers.MATCHERS["sift"], s, 1) for s in (0, 1)]
+    configs = [
+        # the export's point floor lowered to what the tiny scene triangulates (as in the quality fixture)
+        bench_demo_matchers.seed_config(work, bench_demo_matchers.MATCHERS["sift"], s, 1).replace(
+            export={"colmap": {"min_points": 10}}
+        )
+        for s in (0, 1)
+    ]
     rows = [bench_demo_matchers.run_seed(cfg, tiny_manifest) for cfg in configs]
     return {"configs": configs, "rows": rows}
 
@@ -192,6 +198,9 @@ def test_demo_matchers_rows_and_summary(demo_seeds: dict[str, Any], tmp_path: Pa
         assert isinstance(r["kept"], bool) and r["reason"] and r["adapt_s"] > 0, r
         expected = r["self-geometry"] if r["kept"] else r["baseline"]
         assert r["self-geometry+guard"]["pose/auc30"] == pytest.approx(expected["pose/auc30"])
+        assert all(0.0 <= r[row]["pose/auc30"] <= 1.0 for row in C.EXPORT_ROWS), r
+        if not r["kept"]:  # both exports adjust the baseline's cameras
+            assert r["export"] == r["export-baseline"]
     s = bench_demo_matchers.summarise(rows)
     raw = [r["self-geometry"]["pose/auc30"] for r in rows]
     assert s["seeds"] == 2 and s["raw_auc30_min"] == min(raw) and s["raw_auc30_max"] == max(raw)
@@ -199,6 +208,9 @@ def test_demo_matchers_rows_and_summary(demo_seeds: dict[str, Any], tmp_path: Pa
     base = s["baseline_auc30"]
     guarded = [r["self-geometry+guard"]["pose/auc30"] for r in rows]
     assert s["meets_target"] == sum(g >= bench_demo_matchers.GAIN * base for g in guarded)
+    assert s["export_auc30_mean"] == pytest.approx(C.mean(r["export"]["pose/auc30"] for r in rows))
+    table = bench_demo_matchers.summary_rows({"sift": s, "none": {"seeds": 0}})
+    assert [len(r) for r in table] == [len(bench_demo_matchers.SUMMARY_HEADERS)] * 2
     assert bench_demo_matchers.summarise([]) == {"seeds": 0}
     # one record per matcher, merged: both matchers' rows, the summary recomputed
     record = {"benchmark": "bench_demo_matchers", "small": False, "seeds": [0, 1], "wall_s": 1.0}
