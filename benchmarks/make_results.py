@@ -72,6 +72,7 @@ def _weights_digest(d: Mapping[str, Any]) -> str | None:
             cwd=C.REPO,
             capture_output=True,
             timeout=30,
+            check=False,  # a commit without the file is answered below
         )
     except (OSError, subprocess.SubprocessError):
         return None
@@ -84,8 +85,10 @@ def stale_note(d: Mapping[str, Any], shipped: str | None) -> list[str]:
     if shipped is None or digest is None or digest == shipped:
         return []
     return [
-        f"**Stale:** measured with other sg-tiny weights (sha256 `{digest[:12]}`) than the shipped ones "
-        f"(`{shipped[:12]}`); rerun this benchmark for the current model.",
+        (
+            f"**Stale:** measured with other sg-tiny weights (sha256 `{digest[:12]}`) than the shipped ones "
+            f"(`{shipped[:12]}`); rerun this benchmark for the current model."
+        ),
         "",
     ]
 
@@ -226,8 +229,10 @@ def bound_vs_tta_lines(scenes: Sequence[Mapping[str, Any]], key: str = "pose/auc
         return f"{len(names)} ({'; '.join(names)})" if names else "0"
 
     return [
-        f"Free-parameter bound vs +Self-Geometry (unguarded), {key} per scene: the bound is above on {side(above)}, "
-        f"below on {side(below)}.",
+        (
+            f"Free-parameter bound vs +Self-Geometry (unguarded), {key} per scene: the bound is above on {side(above)}, "
+            f"below on {side(below)}."
+        ),
         "",
     ]
 
@@ -284,8 +289,10 @@ def acceptance_lines(summary: Mapping[str, Any], scenes: Sequence[Mapping[str, A
         f"share of the free-parameter bound's AUC@30 gain reached: {C.fmt(rec)} (target >= 0.5)"
         if rec is not None
         else "no free-parameter bound gain to compare with",
-        f"guard right on {gvg.get('right', '-')} of {gvg.get('n_scenes', '-')} "
-        f"(ties {gvg.get('ties', 0)}; target >= 8 of 10)",
+        (
+            f"guard right on {gvg.get('right', '-')} of {gvg.get('n_scenes', '-')} "
+            f"(ties {gvg.get('ties', 0)}; target >= 8 of 10)"
+        ),
     ]
     return ["Targets, after the guard: " + "; ".join(p for p in parts if p) + ".", ""]
 
@@ -328,19 +335,19 @@ def other_guard_lines(scenes: Sequence[Mapping[str, Any]]) -> list[str]:
         )
     ]
     signals = (
-        ("guard_consensus", "Bundle-adjustment consensus signal (scored only where the adjustments from both "
-         "models' cameras agreed and it decided)"),
-        ("guard_support", "Bundle-adjustment support signal (which start's adjustment kept more observations; scored "
-         "only where it decided: the adjustments disagreed and no COLMAP reference decided)"),
-        ("guard_signal_reference", f"`predict.guard_signal = reference` (the COLMAP-agreement verdict where the "
-         f"reference registered {share}, the held-out one elsewhere)"),
-        ("guard_holdout", "Held-out residuals alone (`predict.guard_signal = holdout`, rule `combined`, on the "
-         "recorded medians)"),
-        ("guard_both", "The `both` rule (neither held-out median may rise; the default before `combined`) on the "
-         "same medians"),
+        ("guard_consensus", ("Bundle-adjustment consensus signal (scored only where the adjustments from both "
+         "models' cameras agreed and it decided)")),
+        ("guard_support", ("Bundle-adjustment support signal (which start's adjustment kept more observations; scored "
+         "only where it decided: the adjustments disagreed and no COLMAP reference decided)")),
+        ("guard_signal_reference", (f"`predict.guard_signal = reference` (the COLMAP-agreement verdict where the "
+         f"reference registered {share}, the held-out one elsewhere)")),
+        ("guard_holdout", ("Held-out residuals alone (`predict.guard_signal = holdout`, rule `combined`, on the "
+         "recorded medians)")),
+        ("guard_both", ("The `both` rule (neither held-out median may rise; the default before `combined`) on the "
+         "same medians")),
         ("guard_reference", f"COLMAP-agreement signal (scored only where the reference registered {share})"),
-        ("guard_reference_any", "COLMAP-agreement signal wherever the reference registered 3 or more views "
-         f"(a measurement of the {share} threshold, not a guard setting)"),
+        ("guard_reference_any", ("COLMAP-agreement signal wherever the reference registered 3 or more views "
+         f"(a measurement of the {share} threshold, not a guard setting)")),
     )  # fmt: skip
     below = any((sc.get("guard_reference") or {}).get("below_threshold") for sc in scenes)
     out = []
@@ -672,12 +679,14 @@ def matching_real_section(d: Mapping[str, Any]) -> list[str]:
     out = [
         "## Matching on real scenes (bench_matching, real suite)",
         "",
-        f"{_machine_line(d)}. All pairs, {cfg['keypoints']} keypoints per view (fast preset: 1024), long side at "
-        f"most {cfg['max_side_px']} px (fast: 640), one torch / COLMAP thread. Correct: GT Sampson error <= "
-        f"{cfg['threshold_px_at_extraction_resolution']:g} px at the extraction resolution; recall: correct / "
-        "keypoints of the view with fewer (no GT depth); wide: view gap >= "
-        f"{cfg['wide_gap']}. s/pair: extraction of every view plus matching of every pair, per pair (wall clock); "
-        "CPU s/pair: the same in CPU seconds of the process, one thread (what a free core takes).",
+        (
+            f"{_machine_line(d)}. All pairs, {cfg['keypoints']} keypoints per view (fast preset: 1024), long side at "
+            f"most {cfg['max_side_px']} px (fast: 640), one torch / COLMAP thread. Correct: GT Sampson error <= "
+            f"{cfg['threshold_px_at_extraction_resolution']:g} px at the extraction resolution; recall: correct / "
+            "keypoints of the view with fewer (no GT depth); wide: view gap >= "
+            f"{cfg['wide_gap']}. s/pair: extraction of every view plus matching of every pair, per pair (wall clock); "
+            "CPU s/pair: the same in CPU seconds of the process, one thread (what a free core takes)."
+        ),
         "",
     ]
     headers = [
@@ -770,12 +779,14 @@ def pairs_section(d: Mapping[str, Any]) -> list[str]:
     return [
         f"## Long captures (bench_pairs, matcher config: {preset})",
         "",
-        f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk). "
-        f"Pair selection {p['mode']} ({p['reason']}): {p['n_pairs']} of "
-        f"{p['n_pairs_all']} pairs, recall {C.fmt(r['selection_recall']['recall'])} of the {r['pairs_true']} "
-        f"overlapping pairs; the match stage took {r['match_stage_s']:.0f} s wall clock, "
-        f"{r.get('match_stage_cpu_s', float('nan')):.0f} s of CPU (goal {r['goal_s']:.0f} s). Poses on "
-        "the subset (every n-th view) from pycolmap SfM with the GT intrinsics, DA3 pose AUC:",
+        (
+            f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk). "
+            f"Pair selection {p['mode']} ({p['reason']}): {p['n_pairs']} of "
+            f"{p['n_pairs_all']} pairs, recall {C.fmt(r['selection_recall']['recall'])} of the {r['pairs_true']} "
+            f"overlapping pairs; the match stage took {r['match_stage_s']:.0f} s wall clock, "
+            f"{r.get('match_stage_cpu_s', float('nan')):.0f} s of CPU (goal {r['goal_s']:.0f} s). Poses on "
+            "the subset (every n-th view) from pycolmap SfM with the GT intrinsics, DA3 pose AUC:"
+        ),
         "",
         C.markdown_table(["matches", "pairs", "registered", "AUC@5", "AUC@15", "AUC@30"], rows),
         "",
