@@ -55,8 +55,9 @@ made the current output, also when this run reused it). torch runs on 1 thread.
 
 Runtime (2 shared cores, one torch thread): the recorded synthetic suite (``--no-paper-hp``, no
 ``--recon``) took about an hour from scratch; with the adaptations cached (a guard change) 1048 s,
-954 of them the bound, and with the bound cached too 91 s (the same figures); the real scenes
-17-26 min fresh; ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) a few minutes.
+954 of them the bound, and with the bound cached too 91 s (the same figures; 115 s with the
+export rows, which add two bundle adjustments per scene); the real scenes 17-26 min fresh (4.7 min
+with the adaptations cached); ``--small`` (2 synthetic scenes, templeSparseRing only, 10 TTA iterations) a few minutes.
 
 Usage: ``python benchmarks/bench_quality.py [--small] [--scenes 10] [--dataset DIR]``. Prints the
 tables and writes ``benchmarks/results/bench_quality.json``. ``--merge PRIMARY OTHER --merge-command
