@@ -393,7 +393,7 @@ def matcher_comparison_section(default: Mapping[str, Any], other: Mapping[str, A
         scenes = [runs[k] for k in common]
         summary = bench_quality.suite_summary(scenes)
         base = summary["baseline"]["metrics"]
-        for key in ("baseline", "self-geometry", "self-geometry+guard", "free-bound"):
+        for key in ("baseline", "self-geometry", "self-geometry+guard", "free-bound", *C.EXPORT_ROWS):
             r = summary[key]
             if r["n_scenes"]:
                 cells = _cells(r["metrics"], None if key == "baseline" else base)
