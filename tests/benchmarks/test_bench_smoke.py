@@ -42,6 +42,9 @@ TINY = {
     "gt_points": 5000,
 }
 
+TINY_EXPORT = {"colmap": {"min_points": 10}}
+"""The export's point floor lowered to what the tiny scene's matches triangulate (~20 points; default 50)."""
+
 
 @pytest.fixture(scope="module")
 def tiny_manifest(tmp_path_factory: pytest.TempPathFactory) -> Any:
@@ -51,10 +54,7 @@ def tiny_manifest(tmp_path_factory: pytest.TempPathFactory) -> Any:
 @pytest.fixture(scope="module")
 def quality(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("quality")
-    # the tiny scene's matches triangulate ~20 points: below the export's default floor of 50
-    cfg = bench_quality.base_config(work, iterations=1, num_sample_points=2000).replace(
-        export={"colmap": {"min_points": 10}}
-    )
+    cfg = bench_quality.base_config(work, iterations=1, num_sample_points=2000).replace(export=TINY_EXPORT)
     scene = bench_quality.run_scene_rows(cfg, tiny_manifest)
     return {"cfg": cfg, "scene": scene, "summary": bench_quality.suite_summary([scene])}
 
@@ -178,10 +178,7 @@ def test_ablation_variants(ablations: dict[str, Any]) -> None:
 def demo_seeds(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("demo_seeds") / "sift"
     configs = [
-        # the export's point floor lowered to what the tiny scene triangulates (as in the quality fixture)
-        bench_demo_matchers.seed_config(work, bench_demo_matchers.MATCHERS["sift"], s, 1).replace(
-            export={"colmap": {"min_points": 10}}
-        )
+        bench_demo_matchers.seed_config(work, bench_demo_matchers.MATCHERS["sift"], s, 1).replace(export=TINY_EXPORT)
         for s in (0, 1)
     ]
     rows = [bench_demo_matchers.run_seed(cfg, tiny_manifest) for cfg in configs]
