@@ -50,6 +50,7 @@ __all__ = [
     "TooFewMatchesError",
     "ViewFeatures",
     "ViewStatus",
+    "cover_isolated_views",
     "load_image_rgb",
     "resize_for_extraction",
     "resolve_device",
@@ -65,7 +66,8 @@ LIGHTGLUE_ONLY_FIELDS = (
 )  # fmt: skip
 """:class:`MatcherConfig` fields that only the ``lightglue`` backend reads."""
 PairStatus = Literal["ok", "too_few_matches", "no_matches", "no_keypoints"]
-"""``ok``: at least ``min_matches`` matches; ``too_few_matches``: some, kept but not usable;
+"""``ok``: at least ``min_matches`` matches, or kept by the coverage rule (its reason says so);
+``too_few_matches``: some, kept but not usable;
 ``no_matches``: zero; ``no_keypoints``: a view of the pair has none, so it was not matched."""
 
 
@@ -138,6 +140,14 @@ class MatcherConfig(StageConfig):
     min_matches: int = 15
     """A pair with fewer matches is recorded as ``too_few_matches`` (and a view with fewer
     keypoints as ``few_keypoints``)."""
+    cover_min_matches: int = 10
+    """Coverage (beyond the paper): a view none of whose pairs reaches ``min_matches`` keeps its
+    ``cover_pairs`` best pairs with at least this many matches as usable (status ``ok``, reason
+    ``coverage``), so it still takes part in the filter stage, the TTA and the export's bundle
+    adjustment instead of keeping the network's pose unrefined; the filter stage's EC / MVC check and
+    its own floor still apply. 0: off (a pair floor alone)."""
+    cover_pairs: int = 2
+    """At most this many pairs are kept per view by the coverage rule (the most matches first)."""
     min_pairs: int = 1
     """A scene with fewer usable pairs fails with :class:`TooFewMatchesError`."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -163,6 +173,11 @@ class MatcherConfig(StageConfig):
             raise ConfigError(f"MatcherConfig.filter_threshold must be in [0, 1), got {self.filter_threshold}")
         if self.batch_size < 1 or self.min_matches < 1 or self.min_pairs < 0:
             raise ConfigError("MatcherConfig: batch_size and min_matches must be >= 1, min_pairs >= 0")
+        if not 0 <= self.cover_min_matches <= self.min_matches or self.cover_pairs < 1:
+            raise ConfigError(
+                f"MatcherConfig: need 0 <= cover_min_matches <= min_matches ({self.min_matches}) and cover_pairs >= 1, "
+                f"got {self.cover_min_matches}, {self.cover_pairs}"
+            )
         for name in ("max_image_side_px", "min_image_side_px"):
             value = getattr(self, name)
             if value is not None and value < 16:
@@ -273,6 +288,9 @@ class SceneMatches:
             "pairs_not_ok": [
                 {"i": p.i, "j": p.j, "status": p.status, "reason": p.reason} for p in self.pairs if p.status != "ok"
             ],
+            "pairs_covered": [
+                {"i": p.i, "j": p.j, "reason": p.reason} for p in self.pairs if p.status == "ok" and p.reason
+            ],
         }
 
 
@@ -287,6 +305,35 @@ class TooFewMatchesError(BadInputError):
             fix="check the images for texture and overlap, lower min_matches / min_pairs, "
             "or use another matcher backend",
         )
+
+
+def cover_isolated_views(pairs: Sequence[PairMatches], num_views: int, config: MatcherConfig) -> list[PairMatches]:
+    """``pairs`` with the coverage rule of ``config`` applied (see ``MatcherConfig.cover_min_matches``):
+    for every view with no ``ok`` pair, its best ``too_few_matches`` pairs that have at least
+    ``cover_min_matches`` matches become ``ok`` with a ``coverage`` reason. Views are taken in index
+    order and a rescued pair counts for both of its views; ties go to the lower pair index."""
+    out = list(pairs)
+    if config.cover_min_matches == 0:
+        return out
+    covered = {v for p in out if p.status == "ok" for v in (p.i, p.j)}
+    for v in range(num_views):
+        if v in covered:
+            continue
+        candidates = [
+            k
+            for k, p in enumerate(out)
+            if v in (p.i, p.j) and p.status == "too_few_matches" and p.num_matches >= config.cover_min_matches
+        ]
+        candidates.sort(key=lambda k: (-out[k].num_matches, k))
+        for k in candidates[: config.cover_pairs]:
+            p = out[k]
+            reason = (
+                f"coverage: view {v} has no pair with >= min_matches={config.min_matches}; "
+                f"{p.num_matches} >= cover_min_matches={config.cover_min_matches}"
+            )
+            out[k] = dataclasses.replace(p, status="ok", reason=reason)
+            covered.update((p.i, p.j))
+    return out
 
 
 def resolve_device(device: str) -> torch.device:
@@ -440,6 +487,7 @@ class Matcher(abc.ABC):
             else:
                 status_p, reason = "ok", ""
             out.append(PairMatches(i, j, idx_i, idx_j, sc, status_p, reason))
+        out = cover_isolated_views(out, len(images), cfg)
         result = SceneMatches(
             scene=scene,
             view_names=tuple(names),
