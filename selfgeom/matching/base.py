@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "COVER_MIN_MATCHES_LIGHTGLUE",
     "LIGHTGLUE_ONLY_FIELDS",
     "Backend",
     "FeatureType",
@@ -65,6 +66,8 @@ LIGHTGLUE_ONLY_FIELDS = (
     "aliked_model", "min_image_side_px", "filter_threshold", "depth_confidence", "width_confidence", "weights_dir",
 )  # fmt: skip
 """:class:`MatcherConfig` fields that only the ``lightglue`` backend reads."""
+COVER_MIN_MATCHES_LIGHTGLUE = 10
+"""The coverage rule's floor for LightGlue backends when ``MatcherConfig.cover_min_matches`` is ``None``."""
 PairStatus = Literal["ok", "too_few_matches", "no_matches", "no_keypoints"]
 """``ok``: at least ``min_matches`` matches, or kept by the coverage rule (its reason says so);
 ``too_few_matches``: some, kept but not usable;
@@ -140,12 +143,15 @@ class MatcherConfig(StageConfig):
     min_matches: int = 15
     """A pair with fewer matches is recorded as ``too_few_matches`` (and a view with fewer
     keypoints as ``few_keypoints``)."""
-    cover_min_matches: int = 10
+    cover_min_matches: int | None = None
     """Coverage (beyond the paper): a view none of whose pairs reaches ``min_matches`` keeps its
     ``cover_pairs`` best pairs with at least this many matches as usable (status ``ok``, reason
     ``coverage``), so it still takes part in the filter stage, the TTA and the export's bundle
     adjustment instead of keeping the network's pose unrefined; the filter stage's EC / MVC check and
-    its own floor still apply. 0: off (a pair floor alone)."""
+    its own floor still apply. 0: off. ``None``: :data:`COVER_MIN_MATCHES_LIGHTGLUE` for LightGlue, off
+    for SIFT (measured against GT: the rescued pairs of the sample scene with ALIKED + LightGlue had
+    24 of 27 matches correct, SIFT's on two held-out suite scenes 12 of 70, and the filter stage kept
+    them all)."""
     cover_pairs: int = 2
     """At most this many pairs are kept per view by the coverage rule (the most matches first)."""
     min_pairs: int = 1
@@ -173,7 +179,7 @@ class MatcherConfig(StageConfig):
             raise ConfigError(f"MatcherConfig.filter_threshold must be in [0, 1), got {self.filter_threshold}")
         if self.batch_size < 1 or self.min_matches < 1 or self.min_pairs < 0:
             raise ConfigError("MatcherConfig: batch_size and min_matches must be >= 1, min_pairs >= 0")
-        if not 0 <= self.cover_min_matches <= self.min_matches or self.cover_pairs < 1:
+        if not 0 <= self.coverage_floor() <= self.min_matches or self.cover_pairs < 1:
             raise ConfigError(
                 f"MatcherConfig: need 0 <= cover_min_matches <= min_matches ({self.min_matches}) and cover_pairs >= 1, "
                 f"got {self.cover_min_matches}, {self.cover_pairs}"
@@ -201,9 +207,18 @@ class MatcherConfig(StageConfig):
             raise ConfigError("MatcherConfig.concrete: backend 'auto' is resolved by selfgeom.matching.resolve_matcher")
         if chosen == "sift":  # LightGlue's settings at their defaults: a SIFT run's key does not depend on them
             unused = {f.name: f.default for f in dataclasses.fields(self) if f.name in LIGHTGLUE_ONLY_FIELDS}
-            return self.replace(backend="sift", features="sift", **unused)
-        features = "aliked" if self.features == "auto" else self.features
-        return self.replace(backend="lightglue", features=features)
+            resolved = self.replace(backend="sift", features="sift", **unused)
+        else:
+            features = "aliked" if self.features == "auto" else self.features
+            resolved = self.replace(backend="lightglue", features=features)
+        return resolved.replace(cover_min_matches=resolved.coverage_floor())
+
+    def coverage_floor(self) -> int:
+        """``cover_min_matches`` with ``None`` resolved for this backend (``auto`` counts as LightGlue; never
+        above ``min_matches``)."""
+        if self.cover_min_matches is not None:
+            return self.cover_min_matches
+        return 0 if self.backend == "sift" else min(COVER_MIN_MATCHES_LIGHTGLUE, self.min_matches)
 
     def extraction_scale(self, hw: tuple[int, int]) -> float:
         """Resize factor of an ``hw`` image before extraction: ``image_scale``, raised (LightGlue only) so
@@ -310,26 +325,25 @@ class TooFewMatchesError(BadInputError):
 def cover_isolated_views(pairs: Sequence[PairMatches], num_views: int, config: MatcherConfig) -> list[PairMatches]:
     """``pairs`` with the coverage rule of ``config`` applied (see ``MatcherConfig.cover_min_matches``):
     for every view with no ``ok`` pair, its best ``too_few_matches`` pairs that have at least
-    ``cover_min_matches`` matches become ``ok`` with a ``coverage`` reason. Views are taken in index
+    ``config.coverage_floor()`` matches become ``ok`` with a ``coverage`` reason. Views are taken in index
     order and a rescued pair counts for both of its views; ties go to the lower pair index."""
     out = list(pairs)
-    if config.cover_min_matches == 0:
+    floor = config.coverage_floor()
+    if floor == 0:
         return out
     covered = {v for p in out if p.status == "ok" for v in (p.i, p.j)}
     for v in range(num_views):
         if v in covered:
             continue
         candidates = [
-            k
-            for k, p in enumerate(out)
-            if v in (p.i, p.j) and p.status == "too_few_matches" and p.num_matches >= config.cover_min_matches
+            k for k, p in enumerate(out) if v in (p.i, p.j) and p.status == "too_few_matches" and p.num_matches >= floor
         ]
         candidates.sort(key=lambda k: (-out[k].num_matches, k))
         for k in candidates[: config.cover_pairs]:
             p = out[k]
             reason = (
                 f"coverage: view {v} has no pair with >= min_matches={config.min_matches}; "
-                f"{p.num_matches} >= cover_min_matches={config.cover_min_matches}"
+                f"{p.num_matches} >= cover_min_matches={floor}"
             )
             out[k] = dataclasses.replace(p, status="ok", reason=reason)
             covered.update((p.i, p.j))

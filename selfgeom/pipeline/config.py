@@ -81,9 +81,10 @@ _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 # these renders enlarged to 1024 px and its match threshold raised to 0.7 (at 384 px / 0.1 it links views that
 # see different sides of the room, and those all-wrong pairs survive the filter); even so, over six TTA seeds of
 # the sample scene (benchmarks/bench_demo_matchers.py, one torch thread) the guard kept SIFT's adaptation on 6 of 6
-# (mean AUC@30 0.22 -> 0.48, +118 %) and ALIKED + LightGlue's on 5 of 6 (0.40, +80 %; seed 0, the demo's, gains
-# nothing and is dropped), and on the held-out suite (benchmarks/RESULTS.md) the guarded gain is +72 % with SIFT
-# and +55 % with ALIKED + LightGlue at those settings. `selfgeom run` keeps the ALIKED + LightGlue default (real
+# (mean AUC@30 0.22 -> 0.48, +118 %, every seed >= +10 %) and ALIKED + LightGlue's on 5 of 6 (0.38, +72 %; seed 0,
+# the demo's, +5 %), and on the held-out suite (benchmarks/RESULTS.md) the guarded gain is +72 % with SIFT and
+# +55 % with ALIKED + LightGlue at those settings. ALIKED + LightGlue's exported model is the better one there
+# (0.92 on every seed vs SIFT's 0.65-0.72). `selfgeom run` keeps the ALIKED + LightGlue default (real
 # photographs, where it finds about three times SIFT's correct matches).
 _DEMO: dict[str, Any] = {
     "matcher": {"backend": "sift"},

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from selfgeom.errors import ConfigError
-from selfgeom.matching.base import MatcherConfig, PairMatches, cover_isolated_views
+from selfgeom.matching.base import COVER_MIN_MATCHES_LIGHTGLUE, MatcherConfig, PairMatches, cover_isolated_views
 
 
 def _pair(i: int, j: int, m: int, floor: int = 15) -> PairMatches:
@@ -45,10 +45,16 @@ def test_views_with_an_ok_pair_and_rescued_pairs_count_for_both_views():
     assert st == {(0, 1): "ok", (1, 2): "too_few_matches", (2, 3): "ok", (0, 2): "too_few_matches"}
 
 
-def test_off_and_validation():
+def test_off_backend_defaults_and_validation():
     pairs = [_pair(0, 1, 80), _pair(0, 2, 12)]
     assert _status(cover_isolated_views(pairs, 3, MatcherConfig(cover_min_matches=0)))[(0, 2)] == "too_few_matches"
-    assert _status(cover_isolated_views(pairs, 3, MatcherConfig()))[(0, 2)] == "ok"
+    # the default: on for LightGlue (and auto, which resolves to it when its weights are found), off for SIFT
+    for backend, status in (("lightglue", "ok"), ("auto", "ok"), ("sift", "too_few_matches")):
+        assert _status(cover_isolated_views(pairs, 3, MatcherConfig(backend=backend)))[(0, 2)] == status
+    assert MatcherConfig().concrete("lightglue").cover_min_matches == COVER_MIN_MATCHES_LIGHTGLUE
+    assert MatcherConfig().concrete("sift").cover_min_matches == 0
+    assert MatcherConfig(backend="sift", cover_min_matches=12).concrete().cover_min_matches == 12  # explicit wins
+    assert MatcherConfig(min_matches=6).coverage_floor() == 6  # never above the pair floor: a no-op there
     with pytest.raises(ConfigError, match="cover_min_matches"):
         MatcherConfig(cover_min_matches=20)  # above the pair floor
     with pytest.raises(ConfigError, match="cover_pairs"):
