@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "COVERAGE_REASON",
     "COVER_MIN_MATCHES_LIGHTGLUE",
     "LIGHTGLUE_ONLY_FIELDS",
     "Backend",
@@ -68,6 +69,8 @@ LIGHTGLUE_ONLY_FIELDS = (
 """:class:`MatcherConfig` fields that only the ``lightglue`` backend reads."""
 COVER_MIN_MATCHES_LIGHTGLUE = 10
 """The coverage rule's floor for LightGlue backends when ``MatcherConfig.cover_min_matches`` is ``None``."""
+COVERAGE_REASON = "coverage"
+"""How the reason of a pair made usable by the coverage rule begins."""
 PairStatus = Literal["ok", "too_few_matches", "no_matches", "no_keypoints"]
 """``ok``: at least ``min_matches`` matches, or kept by the coverage rule (its reason says so);
 ``too_few_matches``: some, kept but not usable;
@@ -150,7 +153,7 @@ class MatcherConfig(StageConfig):
     adjustment instead of keeping the network's pose unrefined; the filter stage's EC / MVC check and
     its own floor still apply. 0: off. ``None``: :data:`COVER_MIN_MATCHES_LIGHTGLUE` for LightGlue, off
     for SIFT (measured against GT: the rescued pairs of the sample scene with ALIKED + LightGlue had
-    24 of 27 matches correct, SIFT's on two held-out suite scenes 12 of 70, and the filter stage kept
+    24 of 27 matches correct, SIFT's on two held-out suite scenes 12 of 69, and the filter stage kept
     them all)."""
     cover_pairs: int = 2
     """At most this many pairs are kept per view by the coverage rule (the most matches first)."""
@@ -304,7 +307,9 @@ class SceneMatches:
                 {"i": p.i, "j": p.j, "status": p.status, "reason": p.reason} for p in self.pairs if p.status != "ok"
             ],
             "pairs_covered": [
-                {"i": p.i, "j": p.j, "reason": p.reason} for p in self.pairs if p.status == "ok" and p.reason
+                {"i": p.i, "j": p.j, "reason": p.reason}
+                for p in self.pairs
+                if p.status == "ok" and p.reason.startswith(COVERAGE_REASON)
             ],
         }
 
@@ -342,7 +347,7 @@ def cover_isolated_views(pairs: Sequence[PairMatches], num_views: int, config: M
         for k in candidates[: config.cover_pairs]:
             p = out[k]
             reason = (
-                f"coverage: view {v} has no pair with >= min_matches={config.min_matches}; "
+                f"{COVERAGE_REASON}: view {v} has no pair with >= min_matches={config.min_matches}; "
                 f"{p.num_matches} >= cover_min_matches={floor}"
             )
             out[k] = dataclasses.replace(p, status="ok", reason=reason)
