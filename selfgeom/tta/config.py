@@ -145,12 +145,21 @@ class GuardConfig(StageConfig):
     """Share of the usable pairs held out of training (whole pairs, at least one)."""
     min_usable_pairs: int = 3
     """Below this many usable pairs nothing is held out and the guard is off (reason recorded)."""
+    min_train_pairs_per_view: int = 0
+    """A pair is not held out when that would leave one of its views with fewer training pairs than
+    this (a view whose every pair is held out gets no supervision, and its pose drifts); the next
+    pair of the seeded order is taken instead, so fewer may be held out. 0 (default, as before):
+    any pair may be held out. On the sample scene with ALIKED + LightGlue, 1 turned the two TTA seeds
+    whose hold-out starved a view from AUC@30 0.232 / 0.158 (kept / dropped) into 0.523 / 0.460 (both
+    kept); not yet measured on the held-out suite, hence off."""
 
     def validate(self) -> None:
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ConfigError(f"GuardConfig.holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
         if self.min_usable_pairs < 2:
             raise ConfigError("GuardConfig.min_usable_pairs must be >= 2 (one pair must stay for training)")
+        if self.min_train_pairs_per_view < 0:
+            raise ConfigError(f"GuardConfig.min_train_pairs_per_view must be >= 0, got {self.min_train_pairs_per_view}")
 
 
 _SG_TINY: dict[str, Any] = {
@@ -177,7 +186,12 @@ class TTAConfig(StageConfig):
     PRESETS: ClassVar[Mapping[str, Mapping[str, Any]]] = {
         "paper": {},
         "sg-tiny": _SG_TINY,
-        "smoke": {**_SG_TINY, "optim": {**_SG_TINY["optim"], "iterations": 4}, "checkpoint_every": 2, "select_every": 2},
+        "smoke": {
+            **_SG_TINY,
+            "optim": {**_SG_TINY["optim"], "iterations": 4},
+            "checkpoint_every": 2,
+            "select_every": 2,
+        },
         "no-mvc": {"losses": {"use_mvc": False}},
         "no-ec": {"losses": {"use_ec": False}},
         "gd-none": {"gd": "none"},

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -70,13 +71,16 @@ def split_holdout_pairs(
     *,
     min_pairs: int = 3,
     protected_view: int | None = None,
+    min_train_per_view: int = 0,
 ) -> tuple[list[MatchPair], list[MatchPair]]:
     """``(train, holdout)``: ``max(1, round(fraction * n))`` whole pairs held out, chosen by a seeded
     permutation of the pairs sorted by ``(i, j)``; nothing is held out when ``n < min_pairs``.
 
     ``protected_view`` (the target, when training supervises only target-source pairs) is never
     in a held-out pair, so the hold-out takes nothing the loop would train on; the share is then
-    of the other pairs. Both lists keep the ``(i, j)`` order."""
+    of the other pairs. A pair whose hold-out would leave one of its views with fewer than
+    ``min_train_per_view`` training pairs is skipped for the next one of the permutation (so fewer
+    may be held out). Both lists keep the ``(i, j)`` order."""
     ordered = sorted(pairs, key=lambda p: (p.i, p.j))
     n = len(ordered)
     if n < min_pairs:
@@ -86,7 +90,16 @@ def split_holdout_pairs(
         return ordered, []
     k = min(n - 1, len(candidates), max(1, round(fraction * len(candidates))))
     rng = np.random.default_rng(seed)
-    chosen = {candidates[c] for c in rng.permutation(len(candidates))[:k].tolist()}
+    degree = Counter(v for p in ordered for v in (p.i, p.j))
+    chosen: set[int] = set()
+    for c in rng.permutation(len(candidates)).tolist():
+        if len(chosen) == k:
+            break
+        p = ordered[candidates[c]]
+        if min(degree[p.i], degree[p.j]) - 1 < min_train_per_view:
+            continue
+        chosen.add(candidates[c])
+        degree.subtract((p.i, p.j))
     train = [p for idx, p in enumerate(ordered) if idx not in chosen]
     hold = [p for idx, p in enumerate(ordered) if idx in chosen]
     return train, hold

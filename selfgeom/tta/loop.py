@@ -422,9 +422,19 @@ def run_tta(
         # with target-source supervision only, held-out target pairs would be lost to training
         protected = target if config.supervision == "target" and config.fan.target != "dynamic" else None
         train, hold = split_holdout_pairs(
-            usable, gc.holdout_fraction, config.seed, min_pairs=gc.min_usable_pairs, protected_view=protected
+            usable,
+            gc.holdout_fraction,
+            config.seed,
+            min_pairs=gc.min_usable_pairs,
+            protected_view=protected,
+            min_train_per_view=gc.min_train_pairs_per_view,
         )
         guard_note = f"{len(hold)} of {len(usable)} usable pairs held out"
+        if not hold:
+            guard_note = (
+                f"guard disabled: no pair can be held out without leaving a view with fewer than "
+                f"{gc.min_train_pairs_per_view} training pairs"
+            )
     else:
         train, hold = sorted(usable, key=lambda p: (p.i, p.j)), []
         guard_note = (

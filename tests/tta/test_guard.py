@@ -44,6 +44,31 @@ def test_split_is_deterministic_whole_pairs_and_sized() -> None:
     assert len(split_holdout_pairs(pairs[:3], 0.9, seed=0)[0]) == 1  # one pair always stays for training
 
 
+def test_split_can_keep_every_view_supervised() -> None:
+    # a chain 0-1-2-3-4 plus a dense block among 5..8: every chain view has one or two pairs
+    z = torch.zeros(3, 2)
+    links = [(0, 1), (1, 2), (2, 3), (3, 4)] + [(i, j) for i in range(5, 9) for j in range(i + 1, 9)] + [(4, 5)]
+    pairs = [MatchPair(i=i, j=j, uv_i=z, uv_j=z, keep=torch.ones(3, dtype=torch.bool)) for i, j in links]
+    key = lambda ps: [(p.i, p.j) for p in ps]
+    starved_any = False
+    for seed in range(40):
+        train0, hold0 = split_holdout_pairs(pairs, 0.3, seed=seed)
+        train, hold = split_holdout_pairs(pairs, 0.3, seed=seed, min_train_per_view=1)
+        degree = {v: sum(v in (p.i, p.j) for p in train) for v in range(9)}
+        assert min(degree.values()) >= 1  # no view loses all its training pairs
+        assert 1 <= len(hold) <= len(hold0) and not set(key(train)) & set(key(hold))
+        assert (0, 1) not in key(hold)  # view 0's only pair
+        starved0 = min(sum(v in (p.i, p.j) for p in train0) for v in range(9)) == 0
+        starved_any |= starved0
+        if not starved0 and len(hold) == len(hold0):  # nothing to protect: the same split as without the rule
+            assert key(hold) == key(hold0)
+    assert starved_any  # the plain split does starve a view on some seeds (what the option prevents)
+    # 0 (the default) is the plain split
+    assert key(split_holdout_pairs(pairs, 0.3, seed=5, min_train_per_view=0)[1]) == key(
+        split_holdout_pairs(pairs, 0.3, seed=5)[1]
+    )
+
+
 def _scene(seed: int = 0) -> tuple[VFMOutput, list[MatchPair]]:
     """Three cameras looking at a plane 4 m away; exact matches from depth."""
     g = torch.Generator().manual_seed(seed)

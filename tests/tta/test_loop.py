@@ -185,6 +185,19 @@ def test_guard_split_never_trains_on_holdout(synth) -> None:
         assert r["n_matches"] == sum(kept[p] for p in pairs if p not in held)
 
 
+def test_guard_split_keeps_views_supervised_when_asked(synth) -> None:
+    # the synthetic scene: 4 views, all 6 pairs usable (3 per view); the paper preset protects the target's
+    # pairs, so the hold-out draws from the 3 among the other views: at 0.9 all 3 without the rule, which
+    # leaves those views one (target) pair each; with the rule only one
+    plain, _ = _run(synth, _config(guard={"enabled": True, "holdout_fraction": 0.9}))
+    res, _ = _run(synth, _config(guard={"enabled": True, "holdout_fraction": 0.9, "min_train_pairs_per_view": 2}))
+    assert len(plain.holdout_pairs) == 3 and min(sum(v in p for p in plain.train_pairs) for v in range(4)) == 1
+    assert len(res.holdout_pairs) == 1 and len(res.holdout_pairs) + len(res.train_pairs) == 6
+    assert all(sum(v in p for p in res.train_pairs) >= 2 for v in range(4))
+    none, _ = _run(synth, _config(guard={"enabled": True, "min_train_pairs_per_view": 3}))
+    assert none.holdout_pairs == [] and len(none.train_pairs) == 6 and "guard disabled" in none.guard_note
+
+
 def test_in_process_resume_equals_uninterrupted(synth, tmp_path, monkeypatch) -> None:
     full, _ = _run(synth, _config())
 
