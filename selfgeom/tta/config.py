@@ -149,9 +149,11 @@ class GuardConfig(StageConfig):
     """A pair is not held out when that would leave one of its views with fewer training pairs than
     this (a view whose every pair is held out gets no supervision, and its pose drifts); the next
     pair of the seeded order is taken instead, so fewer may be held out. 0 (default, as before):
-    any pair may be held out. On the sample scene with ALIKED + LightGlue, 1 turned the two TTA seeds
-    whose hold-out starved a view from AUC@30 0.232 / 0.158 (kept / dropped) into 0.523 / 0.460 (both
-    kept); not yet measured on the held-out suite, hence off."""
+    any pair may be held out. Measured with 1 (one run each, only where the split changes): on the
+    sample scene with ALIKED + LightGlue the two TTA seeds whose hold-out starved a view went from
+    AUC@30 0.232 / 0.158 (kept / dropped) to 0.523 / 0.460 (both kept); with SIFT the one changed seed
+    fell from 0.488 to 0.302, and the three changed held-out suite scenes (SIFT, unguarded) moved
+    0.115 -> 0.130, 0.097 -> 0.090, 0.022 -> 0.016. Off until the benchmarks show it over seeds."""
 
     def validate(self) -> None:
         if not 0.0 < self.holdout_fraction < 1.0:
