@@ -76,7 +76,8 @@ def test_match_images_applies_the_rule_and_storage_keeps_the_reason(tmp_path):
     assert (best.i, best.j) == (0, 1) and best.num_matches >= 50
     # view 2 (unrelated texture) joins only through its own rescued pair, if one reaches the floor
     assert all(p.reason.startswith("coverage: view") for p in sm.usable_pairs())
-    assert {(p.i, p.j) for p in sm.usable_pairs()} - {(0, 1)} <= {(0, 2), (1, 2)}
+    others = [p for p in sm.usable_pairs() if (p.i, p.j) != (0, 1)]
+    assert len(others) <= cfg.cover_pairs and all(p.reason.startswith("coverage: view 2") for p in others)
     assert best.status == "ok" and best.reason.startswith("coverage: view 0")
     assert {"i": 0, "j": 1, "reason": best.reason} in sm.summary()["pairs_covered"]
     write_scene_matches(tmp_path, sm, stage_key="k")
