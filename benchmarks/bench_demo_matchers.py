@@ -3,7 +3,7 @@
 Why: an adaptation's trajectory is chaotic in the last bits of its floats (another TTA seed, torch
 thread count or CPU lands on another state), so one run per matcher says little about which
 pseudo-correspondences the demo should adapt on. This runs the demo's run config (RunConfig preset
-``demo``: sg-tiny, TTA preset ``sg-tiny``, COLMAP ``small-images``) on the shipped sample scene
+``demo``: sg-tiny, TTA preset ``sg-tiny`` with the demo's guard split, COLMAP ``small-images``) on the shipped sample scene
 (``data/sample_scene``: 12 views, 192x144, exact GT) once per TTA seed (the LoRA initialisation and
 the guard's hold-out split change, nothing else) and matcher (:data:`MATCHERS`), in one work dir per
 matcher, so the match, filter and baseline stages run once.
@@ -51,15 +51,16 @@ GAIN = 1.1
 
 
 def seed_config(work_dir: Path, matcher: Mapping[str, Any], seed: int, iterations: int | None) -> Any:
-    """The demo RunConfig with ``matcher``, TTA ``seed`` (and ``iterations``), pose and depth evaluation."""
+    """The demo RunConfig (its TTA settings, guard split included) with ``matcher``, TTA ``seed`` (and
+    ``iterations``), pose and depth evaluation."""
     from selfgeom.pipeline.config import RunConfig
-    from selfgeom.tta.config import TTAConfig
 
+    demo = RunConfig.preset("demo")
     changes: dict[str, Any] = {"seed": seed} | ({} if iterations is None else {"optim": {"iterations": iterations}})
-    return RunConfig.preset("demo").replace(
+    return demo.replace(
         work_dir=str(work_dir),
         matcher=dict(matcher),
-        adapt={"tta": TTAConfig.preset("sg-tiny", **changes).to_dict()},
+        adapt={"tta": demo.adapt.tta.replace(**changes).to_dict()},
         evaluate={"modes": list(C.FAST_MODES)},
     )
 

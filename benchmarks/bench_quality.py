@@ -132,7 +132,7 @@ def base_config(
         "work_dir": str(work_dir),
         "evaluate": {"num_sample_points": num_sample_points, "modes": modes},
     }
-    # The method's own sg-tiny preset (50 iterations); the demo preset shortens it to fit a quick demo.
+    # The method's own sg-tiny preset (not the demo's: its guard keeps a training pair per view).
     tta = (
         TTAConfig.preset("sg-tiny")
         if iterations is None

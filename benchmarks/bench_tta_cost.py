@@ -1,8 +1,8 @@
 """Cost of one TTA iteration against one forward + two backward passes of the same model on the same views.
 
 Scene: the shipped sample scene ``data/sample_scene`` (12 views of an indoor orbit at 192x144,
-18 usable pairs), matches / filter / target from the pipeline's stages (RunConfig preset ``demo``,
-work dir ``.cache/benchmarks/tta_cost``); FAN samples at most ``--views`` (6) views per iteration
+18 usable pairs), matches / filter / target from the pipeline's stages (RunConfig preset ``demo`` with
+SIFT matches, :data:`_common.SYNTHETIC_MATCHER`, as in the record's runs; work dir ``.cache/benchmarks/tta_cost``); FAN samples at most ``--views`` (6) views per iteration
 (``FANConfig.max_views``). Both models use the select_views target (GRV on sg-tiny's baseline:
 DA3's random cameras would pick a target without matched neighbours).
 
@@ -60,7 +60,7 @@ def prepare_scene(work: Path) -> tuple[str, Path]:
     from selfgeom.resources import sample_scene_dir
 
     manifest = load_synthetic(sample_scene_dir())
-    cfg = RunConfig.preset("demo").replace(work_dir=str(work))
+    cfg = RunConfig.preset("demo").replace(work_dir=str(work), matcher=C.SYNTHETIC_MATCHER)
     run = C.run_pipeline(cfg, manifest, ("ingest", "baseline", "match", "filter", "select_views"))
     if not run["ok"]:
         raise RuntimeError(f"bench_tta_cost: preparing the scene failed: {run['stages']}")

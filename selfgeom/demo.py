@@ -1,8 +1,8 @@
 """The main command: environment report, geometry self-check, then the whole pipeline on the embedded scene.
 
-The demo runs every stage on the shipped synthetic scene (exact GT) with sg-tiny and SIFT matches
-(the ``demo`` preset's choice for small renders; ``selfgeom run`` defaults to ALIKED + LightGlue) on
-the CPU: ingest → baseline → match → filter →
+The demo runs every stage on the shipped synthetic scene (exact GT) with sg-tiny and ALIKED + LightGlue
+matches (the packaged weights; SIFT with the reason logged where they are missing) at the ``demo``
+preset's settings for small renders, on the CPU: ingest → baseline → match → filter →
 select_views → adapt (Self-Geometry TTA) → predict (with the no-regression guard) → export
 (COLMAP + PLY) → colmap_reference (SIFT SfM) → evaluate (baseline, adapted and COLMAP against
 GT), then writes the HTML report and prints the paper-style table. A second run finds every

@@ -14,9 +14,10 @@ enter any stage key: changing them never recomputes anything.
 
 Presets:
 
-- ``demo``: CPU, sg-tiny, SIFT matches (the method's pseudo-correspondences on small synthetic
-  renders; see the comment on ``_DEMO``), the full sg-tiny TTA preset (adapt is the longest stage; fewer iterations
-  leave the sample scene's poses where they were), COLMAP's ``small-images`` preset (global
+- ``demo``: CPU, sg-tiny, ALIKED + LightGlue matches at 1024 px and threshold 0.7 (SIFT where the packaged
+  weights are missing), the full sg-tiny TTA preset with one training pair kept per view by the guard's split (see
+  the comment on ``_DEMO``; adapt is the longest stage, and fewer iterations leave the sample scene's poses where
+  they were), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
 - ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
@@ -77,24 +78,25 @@ def _tta(name: str, **changes: Any) -> dict[str, Any]:
 
 
 _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
-# The demo's small synthetic renders: SIFT pseudo-correspondences. ALIKED + LightGlue (the run default) needs
-# these renders enlarged to 1024 px and its match threshold raised to 0.7 (at 384 px / 0.1 it links views that
-# see different sides of the room, and those all-wrong pairs survive the filter); even so, over six TTA seeds of
-# the sample scene (benchmarks/bench_demo_matchers.py, one torch thread) the guard kept SIFT's adaptation on 6 of 6
-# (mean AUC@30 0.22 -> 0.48, +118 %, every seed >= +10 %) and ALIKED + LightGlue's on 5 of 6 (0.38, +72 %; seed 0,
-# the demo's, +5 %), and on the held-out suite (benchmarks/RESULTS.md) the guarded gain is +72 % with SIFT and
-# +55 % with ALIKED + LightGlue at those settings. ALIKED + LightGlue's exported model is the better one there
-# (0.92 on every seed vs SIFT's 0.65-0.72). `selfgeom run` keeps the ALIKED + LightGlue default (real
-# photographs, where it finds about three times SIFT's correct matches).
+# The demo's small synthetic renders: ALIKED + LightGlue (SIFT, with the reason logged, where the packaged weights
+# are missing), with the renders enlarged to 1024 px and the match threshold raised to 0.7 (at 384 px / 0.1 it links
+# views that see different sides of the room, and those all-wrong pairs survive the filter). Its pair graph is
+# sparse (20 usable pairs over 12 views), so the guard keeps at least one training pair per view
+# (``GuardConfig.min_train_pairs_per_view``; the sg-tiny TTA preset leaves it at 0): with any pair free to be held
+# out, two of six TTA seeds starved a view of supervision and their adaptation gained +5 % or was dropped.
+# Measured over six seeds (benchmarks/bench_demo_matchers.py and benchmarks/RESULTS.md, one torch thread) against
+# SIFT on the same settings.
+_DEMO_MATCHER: dict[str, Any] = {"backend": "auto", "filter_threshold": 0.7, "min_image_side_px": 1024}
+_DEMO_GUARD: dict[str, Any] = {"min_train_pairs_per_view": 1}
 _DEMO: dict[str, Any] = {
-    "matcher": {"backend": "sift"},
-    "adapt": {"tta": _tta("sg-tiny")},
+    "matcher": _DEMO_MATCHER,
+    "adapt": {"tta": _tta("sg-tiny", guard=_DEMO_GUARD)},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
 }
 _FAST: dict[str, Any] = {
-    "matcher": {"backend": "sift"},
-    "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10})},
+    "matcher": _DEMO_MATCHER,
+    "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10}, guard=_DEMO_GUARD)},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 20_000},
 }
