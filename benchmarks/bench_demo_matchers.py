@@ -254,8 +254,9 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     C.print_table("bench_demo_matchers: the demo scene over TTA seeds", SUMMARY_HEADERS, summary_rows(summary))
     C.print_table("per seed: +SG AUC@30 (the guard's verdict)", ["seed", *matchers], seed_rows(per_matcher))
-    from selfgeom.tta.config import TTAConfig
+    from selfgeom.pipeline.config import RunConfig
 
+    demo_tta = RunConfig.preset("demo").adapt.tta
     head = {
         "benchmark": "bench_demo_matchers",
         "small": args.small,
@@ -264,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
             "run_config_preset": "demo",
             "scene": manifest.scene_id,
             "matchers": {n: MATCHERS[n] for n in matchers},
-            "iterations": iterations or TTAConfig.preset("sg-tiny").optim.iterations,
+            "iterations": iterations or demo_tta.optim.iterations,
+            "guard": demo_tta.guard.to_dict(),
             "torch_threads": threads,
             "gain_target": GAIN,
         },

@@ -543,12 +543,14 @@ def demo_matchers_section(d: Mapping[str, Any]) -> list[str]:
 
     cfg = d["config"]
     matchers = "; ".join(f"{k}: {v}" for k, v in cfg["matchers"].items())
+    per_view = cfg.get("guard", {}).get("min_train_pairs_per_view", 0)  # records before the demo's guard split: 0
+    split = f", the guard's split keeping {per_view} training pair(s) per view" if per_view else ""
     return [
         "## Demo scene over TTA seeds, per matcher (bench_demo_matchers)",
         "",
         (
             f"Machine: {_machine_line(d)}. The demo run config on the sample scene ({cfg['scene']}), TTA preset "
-            f"sg-tiny with {cfg['iterations']} iterations, TTA seeds {d['seeds']} (LoRA initialisation and the "
+            f"sg-tiny with {cfg['iterations']} iterations{split}, TTA seeds {d['seeds']} (LoRA initialisation and the "
             f"guard's hold-out split), {cfg['torch_threads']} torch thread; matchers: {matchers}. +SG: the adapted "
             f"model, guard off; target: guarded AUC@30 >= {cfg['gain_target']}x the baseline's."
         ),

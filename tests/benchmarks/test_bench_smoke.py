@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from selfgeom.pipeline.config import RunConfig
+from selfgeom.tta.config import TTAConfig
 
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 sys.path.insert(0, str(BENCH))
@@ -65,6 +66,8 @@ def test_the_synthetic_suites_match_with_sift_and_real_scenes_with_the_default(t
     options = bench_quality.matcher_changes("lightglue", ["filter_threshold=0.7", "min_image_side_px=1024"])
     comparison = bench_quality.base_config(tmp_path, matcher=options).matcher
     assert syn.backend == C.SYNTHETIC_MATCHER["backend"] == "sift"
+    # the suites adapt with the method's own sg-tiny preset, not the demo's guard split
+    assert bench_quality.base_config(tmp_path).adapt.tta == TTAConfig.preset("sg-tiny")
     assert (real.backend, real.min_image_side_px, real.filter_threshold) == ("auto", 384, 0.1)
     assert (comparison.backend, comparison.min_image_side_px, comparison.filter_threshold) == ("lightglue", 1024, 0.7)
 
@@ -188,6 +191,9 @@ def demo_seeds(tiny_manifest: Any, tmp_path_factory: pytest.TempPathFactory) -> 
 def test_demo_matchers_rows_and_summary(demo_seeds: dict[str, Any], tmp_path: Path) -> None:
     cfg, rows = demo_seeds["configs"][1], demo_seeds["rows"]
     assert (cfg.adapt.tta.seed, cfg.adapt.tta.optim.iterations, cfg.matcher.backend) == (1, 1, "sift")
+    demo_tta = RunConfig.preset("demo").adapt.tta  # the demo's TTA settings, its guard split included
+    assert cfg.adapt.tta.guard == demo_tta.guard and cfg.adapt.tta.guard.min_train_pairs_per_view == 1
+    assert cfg.adapt.tta.replace(seed=0, optim={"iterations": demo_tta.optim.iterations}) == demo_tta
     assert [r["seed"] for r in rows] == [0, 1]
     assert all(set(r["failed"]) <= {"colmap_reference"} for r in rows)  # COLMAP gives up on this tiny scene
     assert rows[0]["baseline"] == rows[1]["baseline"]  # the seed changes only the adaptation

@@ -75,16 +75,25 @@ def test_default_matcher_is_aliked_lightglue_from_the_package():
 
 
 @needs_package
-def test_a_plain_run_matches_with_aliked_lightglue_and_the_demo_with_sift():
-    """`selfgeom run` with no matcher options resolves to the packaged ALIKED + LightGlue; the demo presets
-    choose SIFT for their small renders (the comment on the presets says why)."""
+def test_a_plain_run_and_the_demo_match_with_aliked_lightglue():
+    """`selfgeom run` with no matcher options and the demo presets resolve to the packaged ALIKED + LightGlue;
+    the demo presets enlarge their small renders and raise the match threshold (the comment on them says why)."""
     from selfgeom.pipeline.config import RunConfig
 
     concrete, reason = resolve_matcher(RunConfig().stage_config("match"))
     assert (concrete.backend, concrete.features) == ("lightglue", "aliked") and "found" in reason
     for preset in ("demo", "fast"):
         concrete, reason = resolve_matcher(RunConfig.preset(preset).stage_config("match"))
-        assert (concrete.backend, reason) == ("sift", "configured")
+        assert (concrete.backend, concrete.features) == ("lightglue", "aliked") and "found" in reason
+        assert (concrete.min_image_side_px, concrete.filter_threshold) == (1024, 0.7)
+
+
+def test_without_weights_the_demo_falls_back_to_plain_sift(no_weights):
+    """The demo's LightGlue settings leave its SIFT fallback (and that run's match key) as a plain SIFT run's."""
+    from selfgeom.pipeline.config import RunConfig
+
+    concrete, reason = resolve_matcher(RunConfig.preset("demo").stage_config("match"))
+    assert concrete == MatcherConfig(backend="sift").concrete() and reason.startswith("SIFT fallback")
 
 
 def test_a_sift_run_is_keyed_without_lightglue_settings(no_weights):
