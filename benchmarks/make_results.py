@@ -544,7 +544,8 @@ def demo_matchers_section(d: Mapping[str, Any]) -> list[str]:
     cfg = d["config"]
     matchers = "; ".join(f"{k}: {v}" for k, v in cfg["matchers"].items())
     per_view = cfg.get("guard", {}).get("min_train_pairs_per_view", 0)  # records before the demo's guard split: 0
-    split = f", the guard's split keeping {per_view} training pair(s) per view" if per_view else ""
+    plural = "s" if per_view != 1 else ""
+    split = f", the guard's split leaving every view at least {per_view} training pair{plural}" if per_view else ""
     return [
         "## Demo scene over TTA seeds, per matcher (bench_demo_matchers)",
         "",

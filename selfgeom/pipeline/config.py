@@ -84,8 +84,9 @@ _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 # sparse (20 usable pairs over 12 views), so the guard keeps at least one training pair per view
 # (``GuardConfig.min_train_pairs_per_view``; the sg-tiny TTA preset leaves it at 0): with any pair free to be held
 # out, two of six TTA seeds starved a view of supervision and their adaptation gained +5 % or was dropped.
-# Measured over six seeds (benchmarks/bench_demo_matchers.py and benchmarks/RESULTS.md, one torch thread) against
-# SIFT on the same settings.
+# Over six TTA seeds (benchmarks/bench_demo_matchers.py, one torch thread) the guard kept the adaptation on 6 of 6,
+# AUC@30 0.22 -> 0.47 (+112 %, every seed >= +10 %; SIFT on the same settings: 0.45, 6 of 6), and the exported
+# model reached 0.922 on every seed (SIFT: 0.65-0.72).
 _DEMO_MATCHER: dict[str, Any] = {"backend": "auto", "filter_threshold": 0.7, "min_image_side_px": 1024}
 _DEMO_GUARD: dict[str, Any] = {"min_train_pairs_per_view": 1}
 _DEMO: dict[str, Any] = {

@@ -148,12 +148,14 @@ class GuardConfig(StageConfig):
     min_train_pairs_per_view: int = 0
     """A pair is not held out when that would leave one of its views with fewer training pairs than
     this (a view whose every pair is held out gets no supervision, and its pose drifts); the next
-    pair of the seeded order is taken instead, so fewer may be held out. 0 (default, as before):
-    any pair may be held out. Measured with 1 (one run each, only where the split changes): on the
-    sample scene with ALIKED + LightGlue the two TTA seeds whose hold-out starved a view went from
-    AUC@30 0.232 / 0.158 (kept / dropped) to 0.523 / 0.460 (both kept); with SIFT the one changed seed
-    fell from 0.488 to 0.302, and the three changed held-out suite scenes (SIFT, unguarded) moved
-    0.115 -> 0.130, 0.097 -> 0.090, 0.022 -> 0.016. Off until the benchmarks show it over seeds."""
+    pair of the seeded order is taken instead, so fewer may be held out. 0 (default, and the sg-tiny
+    preset's): any pair may be held out. The demo presets set 1 (RunConfig presets ``demo``, ``fast``):
+    on the sample scene with ALIKED + LightGlue (20 usable pairs) the two of six TTA seeds whose hold-out
+    starved a view went from AUC@30 0.232 / 0.158 (kept / dropped) to 0.523 / 0.460 (both kept; six-seed
+    mean 0.381 -> 0.470, benchmarks/bench_demo_matchers.py). It stays 0 in the sg-tiny preset as the
+    rule is mixed with SIFT (the one changed demo seed fell from 0.488 to 0.302; the three changed
+    held-out suite scenes, unguarded, moved 0.115 -> 0.130, 0.097 -> 0.090, 0.022 -> 0.016) and leaves
+    the real scenes' splits as they are (every view keeps several training pairs)."""
 
     def validate(self) -> None:
         if not 0.0 < self.holdout_fraction < 1.0:
