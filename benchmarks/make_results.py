@@ -42,6 +42,10 @@ def _load(results: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _threads(n: Any) -> str:
+    return f"{n} thread" + ("" if n in (1, "?") else "s")
+
+
 def _machine_line(d: Mapping[str, Any]) -> str:
     m = d.get("machine") or d.get("env") or {}
     pk = m.get("packages") or {}
@@ -50,7 +54,7 @@ def _machine_line(d: Mapping[str, Any]) -> str:
         f"{m.get('cpu_model') or m.get('processor') or m.get('machine', '?')}",
         f"{m.get('cpu_count', '?')} cores",
         f"load {', '.join(f'{x:.1f}' for x in m['load_average_1_5_15'])}" if m.get("load_average_1_5_15") else None,
-        f"torch {pk.get('torch') or m.get('torch', '?')} ({m.get('torch_threads', '?')} thread)",
+        f"torch {pk.get('torch') or m.get('torch', '?')} ({_threads(m.get('torch_threads', '?'))})",
         f"python {m.get('python', '?')}",
         f"git {str((m.get('git') or {}).get('commit') or m.get('git_head') or '?')[:10]}",
     ]
@@ -546,13 +550,15 @@ def demo_matchers_section(d: Mapping[str, Any]) -> list[str]:
     per_view = cfg.get("guard", {}).get("min_train_pairs_per_view", 0)  # records before the demo's guard split: 0
     plural = "s" if per_view != 1 else ""
     split = f", the guard's split leaving every view at least {per_view} training pair{plural}" if per_view else ""
+    threads = cfg["torch_threads"]
+    title = "per matcher" if threads == 1 else f"per matcher, {threads} torch threads"
     return [
-        "## Demo scene over TTA seeds, per matcher (bench_demo_matchers)",
+        f"## Demo scene over TTA seeds, {title} (bench_demo_matchers)",
         "",
         (
             f"Machine: {_machine_line(d)}. The demo run config on the sample scene ({cfg['scene']}), TTA preset "
             f"sg-tiny with {cfg['iterations']} iterations{split}, TTA seeds {d['seeds']} (LoRA initialisation and the "
-            f"guard's hold-out split), {cfg['torch_threads']} torch thread; matchers: {matchers}. +SG: the adapted "
+            f"guard's hold-out split), {threads} torch thread{'s' if threads != 1 else ''}; matchers: {matchers}. +SG: the adapted "
             f"model, guard off; target: guarded AUC@30 >= {cfg['gain_target']}x the baseline's."
         ),
         "",
@@ -1032,6 +1038,9 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
             lines += section[:2] + notes[name] + section[2:]
         else:
             lines += [f"## {name}", "", f"Not run (no `benchmarks/results/{name}.json`).", ""]
+        if name == "bench_demo_matchers":  # the same benchmark on other settings, e.g. ``--threads 2``
+            for other in sorted(n for n in data if n.startswith("bench_demo_matchers_")):
+                lines += demo_matchers_section(data[other])
         if name == "bench_quality" and "bench_quality" in data:
             for other in sorted(n for n in data if n.startswith("bench_quality_")):
                 lines += matcher_comparison_section(data["bench_quality"], data[other], other) + notes[other]
@@ -1058,7 +1067,8 @@ def render(data: Mapping[str, Mapping[str, Any]]) -> str:
         "bench_pairs",
         "bench_filtering",
     }
-    rest = sorted(n for n in set(data) - known if not n.startswith(("bench_pairs_", "bench_quality_")))
+    prefixes = ("bench_pairs_", "bench_quality_", "bench_demo_matchers_")
+    rest = sorted(n for n in set(data) - known if not n.startswith(prefixes))
     if rest:
         lines += ["Not rendered here (see the JSON): " + ", ".join(f"`benchmarks/results/{n}.json`" for n in rest), ""]
     return "\n".join(lines).rstrip() + "\n"

@@ -74,6 +74,12 @@ class DemoConfig(StageConfig):
     seed: int = dataclasses.field(default=0, metadata={"help": "seed of the self-check"})
     stages: tuple[str, ...] = dataclasses.field(default=STAGE_ORDER, metadata={"help": "stages to run"})
     report: bool = dataclasses.field(default=True, metadata={"help": "write the scene's HTML report"})
+    torch_threads: int | None = dataclasses.field(
+        default=_DEMO.torch_threads,
+        metadata={
+            "help": "torch threads (1: as the benchmarks whose figures the demo reproduces; None: torch's default)"
+        },
+    )
     ingest: IngestConfig = dataclasses.field(default_factory=lambda: _DEMO.ingest)
     baseline: BaselineConfig = dataclasses.field(default_factory=lambda: _DEMO.baseline)
     matcher: MatcherConfig = dataclasses.field(default_factory=lambda: _DEMO.matcher)

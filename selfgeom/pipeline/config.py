@@ -17,7 +17,7 @@ Presets:
 - ``demo``: CPU, sg-tiny, ALIKED + LightGlue matches at 1024 px and threshold 0.7 (SIFT where the packaged
   weights are missing), the full sg-tiny TTA preset with one training pair kept per view by the guard's split (see
   the comment on ``_DEMO``; adapt is the longest stage, and fewer iterations leave the sample scene's poses where
-  they were), COLMAP's ``small-images`` preset (global
+  they were) on one torch thread (the benchmarks' setting), COLMAP's ``small-images`` preset (global
   mapping: the incremental mapper registers few of the sample scene's 192x144 views); evaluation
   samples 100,000 surface points instead of the protocol's 1,000,000 (stated under the demo's table).
 - ``paper``: the paper's TTA settings (``TTAConfig`` preset ``paper``), full protocol evaluation.
@@ -89,13 +89,18 @@ _SMALL_COLMAP = ColmapReferenceConfig.PRESETS["small-images"]
 # model reached 0.922 on every seed (SIFT: 0.65-0.72).
 _DEMO_MATCHER: dict[str, Any] = {"backend": "auto", "filter_threshold": 0.7, "min_image_side_px": 1024}
 _DEMO_GUARD: dict[str, Any] = {"min_train_pairs_per_view": 1}
+# One torch thread, as every benchmark runs: the adaptation's trajectory is chaotic in the floats' last bits, so
+# another thread count lands elsewhere (two threads: seed 0 0.189, dropped by the guard; six seeds 0.415 after the
+# guard, 5 of 6 >= +10 %), and one thread makes the demo print what benchmarks/RESULTS.md records.
 _DEMO: dict[str, Any] = {
+    "torch_threads": 1,
     "matcher": _DEMO_MATCHER,
     "adapt": {"tta": _tta("sg-tiny", guard=_DEMO_GUARD)},
     "colmap_reference": _SMALL_COLMAP,
     "evaluate": {"num_sample_points": 100_000},
 }
 _FAST: dict[str, Any] = {
+    "torch_threads": 1,
     "matcher": _DEMO_MATCHER,
     "adapt": {"tta": _tta("sg-tiny", optim={"iterations": 10}, guard=_DEMO_GUARD)},
     "colmap_reference": _SMALL_COLMAP,

@@ -32,3 +32,19 @@ def test_the_cli_option_sets_it() -> None:
     add_config_arguments(parser, RunConfig)
     cfg = config_from_args(parser.parse_args(["--preset", "demo", "--objective", "tco"]), RunConfig)
     assert cfg.objective == "tco" and cfg.stage_config("adapt").tta.objective == "tco"
+
+
+def test_the_demo_runs_on_one_torch_thread_unless_told_otherwise() -> None:
+    """The demo reproduces the benchmarks' figures, all measured on one thread (the adaptation lands elsewhere
+    on another thread count); ``--torch-threads none`` leaves torch's default, as a plain run does."""
+    from selfgeom.demo import DemoConfig
+
+    assert RunConfig.preset("demo").torch_threads == RunConfig.preset("fast").torch_threads == 1
+    assert RunConfig().torch_threads is None
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, DemoConfig)
+    assert config_from_args(parser.parse_args([]), DemoConfig).run_config().torch_threads == 1
+    told = config_from_args(parser.parse_args(["--torch-threads", "none"]), DemoConfig)
+    assert told.run_config().torch_threads is None
+    # the thread count is an execution field: the demo's stage configs (and keys) are those of any thread count
+    assert told.run_config().stage_config("adapt") == DemoConfig().run_config().stage_config("adapt")
