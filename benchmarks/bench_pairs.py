@@ -17,7 +17,7 @@ Scene: :mod:`selfgeom.datasets.synthetic`, preset ``eval-indoor`` with a ``walk`
    SfM of the subset. Both are scored on the subset's cameras with the DA3 pose AUC (a view that
    is not registered makes each of its pairs a miss).
 
-Usage: ``python benchmarks/bench_pairs.py [--views 100] [--preset fast]``. Prints a table and writes
+Usage: ``python benchmarks/bench_pairs.py [--views 100] [--preset fast] [--threads 2]``. Prints a table and writes
 ``benchmarks/results/bench_pairs.json`` (``bench_pairs_<preset>.json`` with ``--preset``).
 """
 
@@ -201,13 +201,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default=None, help="a MatcherConfig preset (default: the default config)")
     parser.add_argument("--window", type=int, default=None, help="PairSelectionConfig.window (default: its default)")
     parser.add_argument("--retrieval-k", type=int, default=None, help="PairSelectionConfig.retrieval_k")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: the time a free core takes)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     pairs = {k: v for k, v in (("window", args.window), ("retrieval_k", args.retrieval_k)) if v is not None}
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
-    C.pin_threads(1)
+    C.pin_threads(args.threads)
     machine_start = C.machine_record()
     row = run(args.views, args.width, args.height, args.preset, pairs)
     payload = {

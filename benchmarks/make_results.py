@@ -771,6 +771,8 @@ def pairs_section(d: Mapping[str, Any]) -> list[str]:
     sel, allp = r["selected"], r["all_pairs"]
     p = r["selection"]["pairs"]
     preset = r.get("preset") or "default"
+    threads = d["machine"].get("torch_threads", 1)
+    title = f"matcher config: {preset}" + ("" if threads == 1 else f", {_threads(threads)}")
     rows = [
         [
             f"selected pairs of all {r['n_views']} views",
@@ -786,7 +788,7 @@ def pairs_section(d: Mapping[str, Any]) -> list[str]:
         ],
     ]
     return [
-        f"## Long captures (bench_pairs, matcher config: {preset})",
+        f"## Long captures (bench_pairs, {title})",
         "",
         (
             f"{_machine_line(d)}. {r['n_views']} synthetic views ({r['image_hw'][1]}x{r['image_hw'][0]}, indoor walk). "
