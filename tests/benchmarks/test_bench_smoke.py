@@ -234,7 +234,19 @@ def test_demo_matchers_rows_and_summary(demo_seeds: dict[str, Any], tmp_path: Pa
     with pytest.raises(SystemExit, match="other commits"):
         bench_demo_matchers.merge(paths, tmp_path / "merged2.json")
     section = "\n".join(make_results.demo_matchers_section(merged))
-    assert section.startswith("## Demo scene over TTA seeds") and "| aliked-lightglue | 2 |" in section
+    assert section.startswith("## Demo scene over TTA seeds, per matcher (") and "| aliked-lightglue | 2 |" in section
+    assert "training pair" not in section  # a record without guard settings: the split that starves views
+    two = {**merged, "config": {**merged["config"], "torch_threads": 2, "guard": {"min_train_pairs_per_view": 1}}}
+    section = "\n".join(make_results.demo_matchers_section(two))
+    assert section.startswith("## Demo scene over TTA seeds, per matcher, 2 torch threads")
+    assert "leaving every view at least 1 training pair," in section and "2 torch threads;" in section
+
+
+def test_the_pairs_section_names_a_thread_count_other_than_one() -> None:
+    record = json.loads((BENCH / "results" / "bench_pairs_fast_threads2.json").read_text())
+    assert make_results.pairs_section(record)[0] == "## Long captures (bench_pairs, matcher config: fast, 2 threads)"
+    one = {**record, "machine": {**record["machine"], "torch_threads": 1}}
+    assert make_results.pairs_section(one)[0] == "## Long captures (bench_pairs, matcher config: fast)"
 
 
 @pytest.fixture(scope="module")
