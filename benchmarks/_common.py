@@ -48,8 +48,8 @@ def record_path(path: str | Path) -> str:
 SYNTHETIC_MATCHER: dict[str, str] = {"backend": "sift"}
 """The synthetic suites' pseudo-correspondences (bench_quality's synthetic suite, bench_ablations,
 bench_peers; bench_tta_cost's sample scene), set over the ``demo`` preset they start from so that the
-suites do not follow a change of the demo's matcher: SIFT. On these small renders sg-tiny + Self-Geometry after the guard gains more with
-SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +55 % AUC@30;
+suites do not follow a change of the demo's matcher: SIFT. On these small renders sg-tiny + Self-Geometry
+after the guard gains more with SIFT than with ALIKED + LightGlue at 1024 px and threshold 0.7 (bench_quality: +72 % vs +55 % AUC@30;
 ``--matcher-backend lightglue`` with ``--matcher-option`` runs the comparison)."""
 
 ALIKED_SMALL_RENDERS: dict[str, Any] = {"backend": "lightglue", "filter_threshold": 0.7, "min_image_side_px": 1024}

@@ -3,8 +3,8 @@
 Why: an adaptation's trajectory is chaotic in the last bits of its floats (another TTA seed, torch
 thread count or CPU lands on another state), so one run per matcher says little about which
 pseudo-correspondences the demo should adapt on. This runs the demo's run config (RunConfig preset
-``demo``: sg-tiny, TTA preset ``sg-tiny`` with the demo's guard split, COLMAP ``small-images``) on the shipped sample scene
-(``data/sample_scene``: 12 views, 192x144, exact GT) once per TTA seed (the LoRA initialisation and
+``demo``: sg-tiny, TTA preset ``sg-tiny`` with the demo's guard split, COLMAP ``small-images``) on the
+shipped sample scene (``data/sample_scene``: 12 views, 192x144, exact GT) once per TTA seed (the LoRA initialisation and
 the guard's hold-out split change, nothing else) and matcher (:data:`MATCHERS`), in one work dir per
 matcher, so the match, filter and baseline stages run once.
 

@@ -17,8 +17,8 @@ Scene: :mod:`selfgeom.datasets.synthetic`, preset ``eval-indoor`` with a ``walk`
    SfM of the subset. Both are scored on the subset's cameras with the DA3 pose AUC (a view that
    is not registered makes each of its pairs a miss).
 
-Usage: ``python benchmarks/bench_pairs.py [--views 100] [--preset fast] [--threads 2]``. Prints a table and writes
-``benchmarks/results/bench_pairs.json`` (``bench_pairs_<preset>.json`` with ``--preset``).
+Usage: ``python benchmarks/bench_pairs.py [--views 100] [--preset fast] [--threads 2]``. Prints a table and
+writes ``benchmarks/results/bench_pairs.json`` (``bench_pairs_<preset>.json`` with ``--preset``).
 """
 
 from __future__ import annotations

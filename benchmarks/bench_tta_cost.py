@@ -2,7 +2,8 @@
 
 Scene: the shipped sample scene ``data/sample_scene`` (12 views of an indoor orbit at 192x144,
 18 usable pairs), matches / filter / target from the pipeline's stages (RunConfig preset ``demo`` with
-SIFT matches, :data:`_common.SYNTHETIC_MATCHER`, as in the record's runs; work dir ``.cache/benchmarks/tta_cost``); FAN samples at most ``--views`` (6) views per iteration
+SIFT matches, :data:`_common.SYNTHETIC_MATCHER`, as in the record's runs; work dir
+``.cache/benchmarks/tta_cost``); FAN samples at most ``--views`` (6) views per iteration
 (``FANConfig.max_views``). Both models use the select_views target (GRV on sg-tiny's baseline:
 DA3's random cameras would pick a target without matched neighbours).
 

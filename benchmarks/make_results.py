@@ -551,14 +551,15 @@ def demo_matchers_section(d: Mapping[str, Any]) -> list[str]:
     plural = "s" if per_view != 1 else ""
     split = f", the guard's split leaving every view at least {per_view} training pair{plural}" if per_view else ""
     threads = cfg["torch_threads"]
-    title = "per matcher" if threads == 1 else f"per matcher, {threads} torch threads"
+    torch_threads = f"{threads} torch thread" + ("" if threads == 1 else "s")
+    title = "per matcher" if threads == 1 else f"per matcher, {torch_threads}"
     return [
         f"## Demo scene over TTA seeds, {title} (bench_demo_matchers)",
         "",
         (
             f"Machine: {_machine_line(d)}. The demo run config on the sample scene ({cfg['scene']}), TTA preset "
             f"sg-tiny with {cfg['iterations']} iterations{split}, TTA seeds {d['seeds']} (LoRA initialisation and the "
-            f"guard's hold-out split), {threads} torch thread{'s' if threads != 1 else ''}; matchers: {matchers}. +SG: the adapted "
+            f"guard's hold-out split), {torch_threads}; matchers: {matchers}. +SG: the adapted "
             f"model, guard off; target: guarded AUC@30 >= {cfg['gain_target']}x the baseline's."
         ),
         "",
