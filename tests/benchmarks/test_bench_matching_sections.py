@@ -90,7 +90,7 @@ def test_results_sections_render():
     assert "On both cores (2 torch threads): 0.90 s wall clock per pair" in text and "goal is met on this" in text
     sel = {"auc05": 0.9, "auc15": 0.95, "auc30": 0.97, "registered": 20}
     pairs = {
-        "machine": machine,
+        "machine": {**machine, "torch_threads": 1},  # as bench_pairs pins by default
         "row": {
             "n_views": 100,
             "image_hw": [480, 640],
